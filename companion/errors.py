@@ -1,0 +1,53 @@
+"""The companion's exception tree.
+
+IapfError                       base of everything this package raises on purpose
+├── UsageError                  you misused it: bad CLI arguments, a bad connection URL
+├── MissionError                a mission file is malformed (names file, field, expectation)
+├── PeerError                   a peer (autopilot, broker, neighbour) sent something wrong
+│   └── MalformedMessage        bytes that do not decode: dropped and counted, never fatal
+├── CommandRejected             the autopilot refused a command (carries the MAVLink result)
+└── WaitTimeout                 a deadline passed; the message names what was awaited
+"""
+
+from __future__ import annotations
+
+
+class IapfError(Exception):
+    """Base of every error this package raises on purpose."""
+
+
+class UsageError(IapfError):
+    """The caller misused the tool (arguments, URLs, options)."""
+
+
+class MissionError(IapfError):
+    """A mission file is malformed. ``problems`` holds one line per problem."""
+
+    def __init__(self, path: str, problems: list[str]) -> None:
+        self.path = path
+        self.problems = list(problems)
+        super().__init__("\n".join(f"{path}: {p}" for p in self.problems))
+
+
+class PeerError(IapfError):
+    """A peer sent something this side cannot use."""
+
+
+class MalformedMessage(PeerError):
+    """Bytes from a peer that do not decode as the expected message."""
+
+
+class CommandRejected(IapfError):
+    """The autopilot answered a command with a result other than ACCEPTED."""
+
+    def __init__(self, command: str, result: int, result_name: str, peer: str = "") -> None:
+        self.command = command
+        self.result = result
+        self.result_name = result_name
+        self.peer = peer
+        where = f" by {peer}" if peer else ""
+        super().__init__(f"{command} refused{where}: {result_name} ({result})")
+
+
+class WaitTimeout(IapfError):
+    """A deadline passed before the awaited condition held."""
