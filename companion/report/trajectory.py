@@ -34,6 +34,13 @@ class Trajectory:
                       its formation slot for a follower
     tracking_error_m: (T, N) ||q_i - s_i|| for followers; NaN for the leader
     energy:           (T,) the Lyapunov function of eq. 18 (NaN where not computed)
+
+    Optional, for producers that integrate finer than they sample (the simulator steps at
+    ~100 Hz and samples at 10-20 Hz, so a close pass between two samples could be missed):
+    exact_min_separation_m: smallest distance between any two vehicles over the run [m]
+    exact_min_clearance_m:  smallest obstacle clearance (distance to a ball surface minus the
+                            vehicle radius) of any vehicle over the run [m]
+    The report uses min(exact, value found on the samples), and None means "not tracked".
     """
 
     vehicle_ids: tuple[str, ...]
@@ -50,6 +57,8 @@ class Trajectory:
     goal_m: FloatArray
     tracking_error_m: FloatArray
     energy: FloatArray
+    exact_min_separation_m: float | None = None
+    exact_min_clearance_m: float | None = None
 
     @property
     def n_samples(self) -> int:

@@ -1,0 +1,248 @@
+"""PNG plots of a run in the style of the paper's Fig. 3-5 (matplotlib, Agg backend, no display).
+
+- trajectories_3d.png: 3-D paths of all vehicles among the shaded obstacle balls (equal scale)
+- tracking_errors.png: each follower's formation tracking error ||q_i - s_i|| over time
+- top_view.png:        the same paths seen from above, obstacles as discs
+- escape.png:          when each vehicle's rotating field was on (only if it ever was)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import LightSource  # noqa: E402
+from matplotlib.patches import Circle  # noqa: E402
+
+from companion.report.metrics import Scene  # noqa: E402
+from companion.report.trajectory import Trajectory  # noqa: E402
+
+LEADER_COLOUR = "#c0392b"
+OBSTACLE_COLOUR = "#8fa3b8"
+DPI = 120
+# Above this many balls the 3-D plot draws markers instead of shaded spheres (speed).
+MAX_SHADED_BALLS = 150
+
+
+def _follower_colours(n: int) -> list[Any]:
+    cmap = plt.get_cmap("tab10")
+    skip_red = [cmap(k) for k in range(10) if k != 3]  # red is the leader's
+    return [skip_red[k % len(skip_red)] for k in range(n)]
+
+
+def _colours(tr: Trajectory) -> list[Any]:
+    followers = iter(_follower_colours(tr.n_vehicles))
+    return [LEADER_COLOUR if i == tr.leader else next(followers) for i in range(tr.n_vehicles)]
+
+
+def _bounds(tr: Trajectory, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box around the paths, the target and the balls near them [m]."""
+    pts = tr.q_m.reshape(-1, 3)
+    lo = np.minimum(pts.min(axis=0), scene.target_m)
+    hi = np.maximum(pts.max(axis=0), scene.target_m)
+    c, r = scene.obstacle_centres_m, scene.obstacle_radii_m
+    if r.size:
+        margin = 0.15 * float(np.max(hi - lo)) + float(r.max())
+        near = np.all((c >= lo - margin) & (c <= hi + margin), axis=1)
+        if near.any():
+            lo = np.minimum(lo, (c[near] - r[near, None]).min(axis=0))
+            hi = np.maximum(hi, (c[near] + r[near, None]).max(axis=0))
+    lo[2] = min(lo[2], 0.0)  # show the ground
+    pad = 0.04 * float(np.max(hi - lo)) + 1.0
+    return lo - pad, hi + pad
+
+
+def _title(ax: Any, text: str) -> None:
+    if text:
+        ax.set_title(text, fontsize=10)
+
+
+def plot_trajectories_3d(path: Path, tr: Trajectory, scene: Scene, *, title: str = "") -> None:
+    fig = plt.figure(figsize=(9.0, 6.0), dpi=DPI)
+    ax: Any = fig.add_subplot(projection="3d")
+    lo, hi = _bounds(tr, scene)
+    _draw_balls(ax, scene, lo, hi)
+    colours = _colours(tr)
+    for i, vid in enumerate(tr.vehicle_ids):
+        q = tr.q_m[:, i]
+        lead = i == tr.leader
+        ax.plot(
+            q[:, 0],
+            q[:, 1],
+            q[:, 2],
+            color=colours[i],
+            lw=2.4 if lead else 1.2,
+            zorder=10 if lead else 5,
+            label=f"{vid} (leader)" if lead else vid,
+        )
+        ax.scatter(*q[0], color=colours[i], marker="o", s=22, depthshade=False, zorder=11)
+        ax.scatter(*q[-1], color=colours[i], marker="s", s=14, depthshade=False, zorder=11)
+    ax.scatter(
+        *scene.target_m,
+        color="gold",
+        edgecolor="black",
+        marker="*",
+        s=220,
+        depthshade=False,
+        zorder=12,
+        label="target",
+    )
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    span = np.maximum(hi - lo, 1e-6)
+    ax.set_box_aspect(tuple(span / span.max()), zoom=1.15)
+    ax.set_xlabel("x east [m]")
+    ax.set_ylabel("y north [m]")
+    ax.set_zlabel("z up [m]")
+    ax.view_init(elev=28, azim=-60)
+    ax.legend(loc="upper left", fontsize=8, ncol=2, framealpha=0.85)
+    _title(ax, title)
+    fig.savefig(path, bbox_inches="tight", pad_inches=0.15)
+    plt.close(fig)
+
+
+def _draw_balls(ax: Any, scene: Scene, lo: np.ndarray, hi: np.ndarray) -> None:
+    c, r = scene.obstacle_centres_m, scene.obstacle_radii_m
+    if r.size == 0:
+        return
+    visible = np.all((c + r[:, None] >= lo) & (c - r[:, None] <= hi), axis=1)
+    c, r = c[visible], r[visible]
+    if r.size > MAX_SHADED_BALLS:
+        ax.scatter(c[:, 0], c[:, 1], c[:, 2], s=4.0 * r**2, color=OBSTACLE_COLOUR, alpha=0.5)
+        return
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 28), np.linspace(0, np.pi, 15))
+    unit = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)])
+    light = LightSource(azdeg=315, altdeg=45)
+    for centre, radius in zip(c, r, strict=True):
+        x, y, z = (centre[:, None, None] + radius * unit).astype(float)
+        ax.plot_surface(
+            x,
+            y,
+            z,
+            color=OBSTACLE_COLOUR,
+            alpha=0.45,
+            linewidth=0,
+            antialiased=True,
+            shade=True,
+            lightsource=light,
+            zorder=1,
+        )
+
+
+def plot_top_view(path: Path, tr: Trajectory, scene: Scene, *, title: str = "") -> None:
+    lo, hi = _bounds(tr, scene)
+    span = hi - lo
+    width = 8.0
+    height = float(np.clip(width * span[1] / max(span[0], 1e-6), 3.0, 8.0)) + 0.8
+    fig, ax = plt.subplots(figsize=(width, height), dpi=DPI)
+    for centre, radius in zip(scene.obstacle_centres_m, scene.obstacle_radii_m, strict=True):
+        ax.add_patch(Circle((centre[0], centre[1]), radius, color=OBSTACLE_COLOUR, alpha=0.5))
+        if scene.vehicle_radius_m > 0:
+            ax.add_patch(
+                Circle(
+                    (centre[0], centre[1]),
+                    radius + scene.vehicle_radius_m,
+                    fill=False,
+                    ls=":",
+                    lw=0.6,
+                    color=OBSTACLE_COLOUR,
+                )
+            )
+    colours = _colours(tr)
+    for i, vid in enumerate(tr.vehicle_ids):
+        q = tr.q_m[:, i]
+        lead = i == tr.leader
+        ax.plot(q[:, 0], q[:, 1], color=colours[i], lw=2.2 if lead else 1.0, label=vid)
+        ax.plot(*q[0, :2], "o", color=colours[i], ms=4)
+        ax.plot(*q[-1, :2], "s", color=colours[i], ms=3)
+    ax.plot(*scene.target_m[:2], "*", color="gold", mec="black", ms=15, label="target")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x east [m]")
+    ax.set_ylabel("y north [m]")
+    ax.grid(True, lw=0.3)
+    ax.legend(loc="best", fontsize=8, ncol=2, framealpha=0.85)
+    _title(ax, title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_tracking_errors(path: Path, tr: Trajectory, *, title: str = "") -> None:
+    fig, ax = plt.subplots(figsize=(8.0, 4.2), dpi=DPI)
+    followers = [i for i in range(tr.n_vehicles) if i != tr.leader]
+    colours = _colours(tr)
+    for i in followers:
+        ax.plot(
+            tr.t_s, tr.tracking_error_m[:, i], color=colours[i], lw=1.2, label=tr.vehicle_ids[i]
+        )
+    if tr.escape_active[:, tr.leader].any():
+        _shade_active(ax, tr.t_s, tr.escape_active[:, tr.leader], "leader's rotating field on")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("tracking error $\\|q_i - s_i\\|$ [m]")
+    ax.set_xlim(float(tr.t_s[0]), float(tr.t_s[-1]) if tr.n_samples > 1 else 1.0)
+    ax.set_ylim(bottom=0.0)
+    ax.grid(True, lw=0.3)
+    if followers:
+        ax.legend(loc="upper right", fontsize=8, ncol=min(5, len(followers) + 1))
+    else:
+        ax.text(0.5, 0.5, "no followers", ha="center", transform=ax.transAxes)
+    _title(ax, title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _shade_active(ax: Any, t: np.ndarray, active: np.ndarray, label: str) -> None:
+    on = np.flatnonzero(np.diff(np.concatenate([[0], active.astype(int), [0]])) == 1)
+    off = np.flatnonzero(np.diff(np.concatenate([[0], active.astype(int), [0]])) == -1)
+    for k, (a, b) in enumerate(zip(on.tolist(), off.tolist(), strict=True)):
+        ax.axvspan(
+            float(t[a]),
+            float(t[min(b, t.size - 1)]),
+            color="#f5cba7",
+            alpha=0.5,
+            lw=0,
+            label=label if k == 0 else None,
+        )
+
+
+def plot_escape(path: Path, tr: Trajectory, *, title: str = "") -> None:
+    n = tr.n_vehicles
+    fig, ax = plt.subplots(figsize=(8.0, 1.0 + 0.35 * n), dpi=DPI)
+    colours = _colours(tr)
+    for i in range(n):
+        active = tr.escape_active[:, i].astype(float)
+        ax.fill_between(
+            tr.t_s, i - 0.4 * active, i + 0.4 * active, step="post", color=colours[i], lw=0
+        )
+        ax.axhline(i, color="#dddddd", lw=0.5, zorder=0)
+    ax.set_yticks(range(n), list(tr.vehicle_ids))
+    ax.set_ylim(-0.6, n - 0.4)
+    ax.invert_yaxis()
+    ax.set_xlabel("time [s]")
+    ax.set_xlim(float(tr.t_s[0]), float(tr.t_s[-1]) if tr.n_samples > 1 else 1.0)
+    _title(ax, title or "rotating field active")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_plots(out_dir: Path, tr: Trajectory, scene: Scene, *, title: str = "") -> list[str]:
+    """Write every plot into ``out_dir``; returns the file names written."""
+    names = ["trajectories_3d.png", "top_view.png", "tracking_errors.png"]
+    plot_trajectories_3d(out_dir / names[0], tr, scene, title=title)
+    plot_top_view(out_dir / names[1], tr, scene, title=title)
+    plot_tracking_errors(out_dir / names[2], tr, title=title)
+    if tr.escape_active.any():
+        names.append("escape.png")
+        plot_escape(out_dir / names[3], tr, title=title)
+    return names

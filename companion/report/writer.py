@@ -1,0 +1,139 @@
+"""Write a run's report folder: summary.json, trajectory.npz/.csv and the PNG plots."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.mission.schema import Mission
+from companion.report.datafile import save_csv, save_trajectory
+from companion.report.metrics import Scene, compute_summary
+from companion.report.plots import write_plots
+from companion.report.trajectory import BoolArray, Trajectory
+
+SUMMARY_VERSION = 1
+
+# (trajectory, mission) -> (T,) bool: the mission's arrived test on every sample.
+ArrivedFn = Callable[[Trajectory, Mission], BoolArray]
+
+
+def scene_from_mission(mission: Mission) -> Scene:
+    """The geometry the metrics need: target, every ball (explicit and generated), radii."""
+    balls = mission.balls
+    return Scene(
+        target_m=np.array(mission.target_m, dtype=np.float64),
+        obstacle_centres_m=np.array([b.center_m for b in balls], dtype=np.float64).reshape(-1, 3),
+        obstacle_radii_m=np.array([b.radius_m for b in balls], dtype=np.float64),
+        vehicle_radius_m=float(mission.limits.vehicle_radius_m),
+        min_separation_m=float(mission.limits.min_separation_m),
+    )
+
+
+def arrived_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
+    """The core's arrived test (companion.core) evaluated on every sample of the trajectory."""
+    from companion.core.arrival import arrived_mask
+
+    return np.asarray(arrived_mask(trajectory, mission), dtype=bool)
+
+
+def build_summary(
+    mission: Mission,
+    trajectory: Trajectory,
+    *,
+    wall_time_s: float,
+    arrived: ArrivedFn | None = arrived_on_samples,
+    **extra: Any,
+) -> dict[str, Any]:
+    """The summary dict of ``write_report`` without writing anything.
+
+    ``extra`` keys are added to the summary and win over computed ones: a producer that has its
+    own verdict passes ``reached=`` and ``time_to_goal_s=`` (the simulator's SimResult does).
+    """
+    scene = scene_from_mission(mission)
+    mask = None
+    if "reached" not in extra and arrived is not None:
+        mask = arrived(trajectory, mission)
+    metrics = compute_summary(trajectory, scene, arrived=mask)
+    summary: dict[str, Any] = {
+        "summary_version": SUMMARY_VERSION,
+        "mission": mission.name,
+        "escape_method": mission.escape.method,
+    }
+    summary.update(metrics)
+    summary["wall_time_s"] = float(wall_time_s)
+    sim = summary["sim_time_s"]
+    summary["realtime_factor"] = sim / wall_time_s if wall_time_s > 0 else None
+    summary.update(extra)
+    summary.setdefault("reached", False)
+    summary.setdefault("time_to_goal_s", None)
+    clean: dict[str, Any] = _jsonable(summary)
+    return clean
+
+
+def write_report(
+    out_dir: Path,
+    mission: Mission,
+    trajectory: Trajectory,
+    *,
+    wall_time_s: float,
+    plots: bool = True,
+    arrived: ArrivedFn | None = arrived_on_samples,
+    **extra: Any,
+) -> dict[str, Any]:
+    """Write summary.json, trajectory.npz, trajectory.csv and the plots into ``out_dir``.
+
+    Returns the summary dict (what summary.json holds). See ``build_summary`` for ``extra``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = build_summary(mission, trajectory, wall_time_s=wall_time_s, arrived=arrived, **extra)
+    files = ["summary.json", "trajectory.npz"]
+    save_trajectory(
+        out_dir / "trajectory.npz",
+        trajectory,
+        metadata={
+            "mission": mission.name,
+            "origin": mission.origin.model_dump(),
+            "target_m": list(mission.target_m),
+            "escape_method": mission.escape.method,
+            "obstacles": [
+                {"center_m": list(b.center_m), "radius_m": b.radius_m} for b in mission.balls
+            ],
+        },
+    )
+    if save_csv(out_dir / "trajectory.csv", trajectory):
+        files.append("trajectory.csv")
+    if plots and trajectory.n_samples > 0:
+        title = _plot_title(summary)
+        files += write_plots(out_dir, trajectory, scene_from_mission(mission), title=title)
+    summary["files"] = files
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _plot_title(summary: dict[str, Any]) -> str:
+    verdict = "reached" if summary["reached"] else "NOT reached"
+    t = summary.get("time_to_goal_s")
+    when = f" in {t:.1f} s" if isinstance(t, float) else ""
+    return (
+        f"{summary['mission']}  escape={summary['escape_method']}: {verdict}{when}, "
+        f"collisions {summary['collisions']}"
+    )
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain JSON types: numpy scalars unwrapped, non-finite floats as null."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

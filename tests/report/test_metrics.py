@@ -1,0 +1,187 @@
+"""Summary metrics on hand-made trajectories whose answers are known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.report.metrics import (
+    Scene,
+    active_duration_s,
+    compute_summary,
+    path_length_m,
+    rising_edges,
+    segment_point_distance,
+    settled_index,
+)
+from tests.report.synthetic import detour_swarm, make_trajectory
+
+
+def _scene(**kw: object) -> Scene:
+    defaults: dict[str, object] = {"target_m": np.array([0.0, 0.0, 0.0])}
+    defaults.update(kw)
+    return Scene(**defaults)  # type: ignore[arg-type]
+
+
+def test_path_length_of_a_known_polyline() -> None:
+    # 3-4-5 legs: (0,0,0) -> (3,0,0) -> (3,4,0) -> (3,4,12)
+    pts = np.array([[0, 0, 0], [3, 0, 0], [3, 4, 0], [3, 4, 12]], dtype=float)
+    assert path_length_m(pts) == pytest.approx(19.0)
+    tr = make_trajectory(pts[:, None, :])
+    s = compute_summary(tr, _scene(target_m=np.array([3.0, 4.0, 12.0])))
+    assert s["path_length_m"] == pytest.approx(19.0)
+    assert s["straight_line_m"] == pytest.approx(13.0)
+    assert s["path_length_ratio"] == pytest.approx(19.0 / 13.0)
+    assert s["final_distance_to_target_m"] == pytest.approx(0.0)
+
+
+def test_segment_distance_sees_a_pass_between_samples() -> None:
+    d = segment_point_distance(np.array([-5.0, 1.0, 0.0]), np.array([5.0, 1.0, 0.0]), np.zeros(3))
+    assert float(d) == pytest.approx(1.0)
+    # closest point beyond the segment end: distance to the end point
+    d = segment_point_distance(np.array([2.0, 0.0, 0.0]), np.array([5.0, 0.0, 0.0]), np.zeros(3))
+    assert float(d) == pytest.approx(2.0)
+    # degenerate segment
+    d = segment_point_distance(np.array([3.0, 4.0, 0.0]), np.array([3.0, 4.0, 0.0]), np.zeros(3))
+    assert float(d) == pytest.approx(5.0)
+
+
+def test_two_distinct_obstacle_contacts_are_two_collisions() -> None:
+    # A vehicle of radius 0.5 weaves in and out of a ball of radius 2 at the origin:
+    # clearance at each sample = |y| - 2.5; negative twice, with a clear spell between.
+    y = np.array([10.0, 5.0, 2.0, 1.0, 2.0, 5.0, 8.0, 2.2, 5.0, 9.0])
+    q = np.stack([np.zeros_like(y), y, np.zeros_like(y)], axis=-1)[:, None, :]
+    scene = _scene(
+        obstacle_centres_m=np.zeros((1, 3)),
+        obstacle_radii_m=np.array([2.0]),
+        vehicle_radius_m=0.5,
+    )
+    s = compute_summary(make_trajectory(q), scene)
+    assert s["collisions"] == 2
+    assert s["collisions_obstacle"] == 2
+    assert s["collisions_vehicle"] == 0
+    assert s["min_clearance_m"] == pytest.approx(1.0 - 2.5)
+    events = s["collision_events"]
+    assert [e["start_s"] for e in events] == [1.0, 6.0]
+    assert events[0]["depth_m"] == pytest.approx(1.5)
+    assert events[1]["depth_m"] == pytest.approx(0.3)
+    assert all(e["kind"] == "obstacle" and e["other"] == 0 for e in events)
+
+
+def test_a_fly_through_between_two_samples_is_a_collision() -> None:
+    # Samples at x = -10 and x = +10, both far outside the ball; the segment crosses it.
+    q = np.array([[[-10.0, 0.0, 0.0]], [[10.0, 0.0, 0.0]], [[30.0, 0.0, 0.0]]])
+    scene = _scene(obstacle_centres_m=np.zeros((1, 3)), obstacle_radii_m=np.array([3.0]))
+    s = compute_summary(make_trajectory(q), scene)
+    assert s["collisions"] == 1
+    assert s["min_clearance_m"] == pytest.approx(-3.0)
+
+
+def test_no_obstacles_means_no_clearance() -> None:
+    q = np.zeros((3, 1, 3))
+    s = compute_summary(make_trajectory(q), _scene())
+    assert s["min_clearance_m"] is None
+    assert s["collisions"] == 0
+    assert s["n_obstacles"] == 0
+
+
+def test_min_separation_and_vehicle_contacts() -> None:
+    # Two vehicles cross each other on parallel lanes 1 m apart, between samples;
+    # with min separation 2 m that is one vehicle-vehicle contact.
+    t_count = 5
+    x = np.array([-20.0, -10.0, 10.0, 20.0, 30.0])
+    a = np.stack([x, np.zeros(t_count), np.zeros(t_count)], axis=-1)
+    b = np.stack([-x, np.ones(t_count), np.zeros(t_count)], axis=-1)
+    c = np.tile([0.0, 100.0, 0.0], (t_count, 1))  # far away third vehicle
+    q = np.stack([a, b, c], axis=1)
+    s = compute_summary(make_trajectory(q), _scene(min_separation_m=2.0))
+    assert s["min_separation_m"] == pytest.approx(1.0)
+    assert s["collisions_vehicle"] == 1
+    assert s["collisions"] == 1
+    (event,) = s["collision_events"]
+    assert (event["kind"], event["vehicle"], event["other"]) == ("vehicle", "L", "F1")
+    assert event["depth_m"] == pytest.approx(1.0)
+
+
+def test_exact_minima_from_the_producer_win_when_smaller() -> None:
+    q = np.array([[[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]], [[1.0, 0.0, 0.0], [6.0, 0.0, 0.0]]])
+    base = make_trajectory(q)
+    from dataclasses import replace
+
+    tighter = replace(base, exact_min_separation_m=4.2, exact_min_clearance_m=0.7)
+    looser = replace(base, exact_min_separation_m=9.0)
+    scene = _scene(
+        obstacle_centres_m=np.array([[0.0, 10.0, 0.0]]), obstacle_radii_m=np.array([1.0])
+    )
+    assert compute_summary(base, scene)["min_separation_m"] == pytest.approx(5.0)
+    assert compute_summary(tighter, scene)["min_separation_m"] == pytest.approx(4.2)
+    assert compute_summary(tighter, scene)["min_clearance_m"] == pytest.approx(0.7)
+    assert compute_summary(looser, scene)["min_separation_m"] == pytest.approx(5.0)
+
+
+def test_tracking_errors_max_rms_final() -> None:
+    # leader NaN; F1 errors 0,3,4 ; F2 errors 1,1,2
+    te = np.array([[np.nan, 0.0, 1.0], [np.nan, 3.0, 1.0], [np.nan, 4.0, 2.0]])
+    q = np.zeros((3, 3, 3))
+    q[:, 1, 1] = 10.0
+    q[:, 2, 1] = -10.0
+    s = compute_summary(make_trajectory(q, tracking_error_m=te), _scene())
+    assert s["max_tracking_error_m"] == pytest.approx(4.0)
+    assert s["final_tracking_error_m"] == pytest.approx(4.0)
+    assert s["rms_tracking_error_m"] == pytest.approx(np.sqrt((0 + 9 + 16 + 1 + 1 + 4) / 6))
+    assert s["tracking_error_by_vehicle"]["F2"] == {
+        "max_m": pytest.approx(2.0),
+        "rms_m": pytest.approx(np.sqrt(2.0)),
+        "final_m": pytest.approx(2.0),
+    }
+
+
+def test_a_lone_leader_has_no_tracking_error() -> None:
+    s = compute_summary(make_trajectory(np.zeros((4, 1, 3))), _scene())
+    assert s["max_tracking_error_m"] is None
+    assert s["final_tracking_error_m"] is None
+
+
+def test_escape_activations_count_rising_edges_and_durations() -> None:
+    t = np.arange(8, dtype=float) * 0.5
+    lead = np.array([0, 1, 1, 0, 1, 0, 0, 1], dtype=bool)  # 3 rising edges
+    foll = np.array([1, 1, 0, 0, 0, 0, 0, 0], dtype=bool)  # on at the start: 1
+    active = np.stack([lead, foll], axis=1)
+    assert rising_edges(active).tolist() == [3, 1]
+    # on at t_k counts the interval [t_k, t_k+1): lead 0.5+0.5+0.5 (last sample adds 0)
+    assert active_duration_s(t, active).tolist() == pytest.approx([1.5, 1.0])
+    s = compute_summary(
+        make_trajectory(np.zeros((8, 2, 3)) + [[0, 0, 0], [0, 9, 0]], t, escape_active=active),
+        _scene(),
+    )
+    assert s["escape_activations"] == 4
+    assert s["escape_activations_leader"] == 3
+    assert s["escape_duration_s"] == pytest.approx(2.5)
+    assert s["escape_duration_leader_s"] == pytest.approx(1.5)
+
+
+def test_time_to_goal_is_when_arrival_starts_to_hold() -> None:
+    assert settled_index(np.array([0, 1, 0, 1, 1], dtype=bool)) == 3
+    assert settled_index(np.array([1, 1], dtype=bool)) == 0
+    assert settled_index(np.array([1, 0], dtype=bool)) is None
+    tr = detour_swarm(61)
+    arrived = np.zeros(61, dtype=bool)
+    arrived[50:] = True
+    s = compute_summary(tr, _scene(target_m=np.array([200.0, 0.0, 20.0])), arrived=arrived)
+    assert s["reached"] is True
+    assert s["time_to_goal_s"] == pytest.approx(50.0)
+    arrived[-1] = False
+    s = compute_summary(tr, _scene(target_m=np.array([200.0, 0.0, 20.0])), arrived=arrived)
+    assert s["reached"] is False
+    assert s["time_to_goal_s"] is None
+
+
+def test_detour_swarm_summary_is_sane() -> None:
+    tr = detour_swarm()
+    s = compute_summary(tr, _scene(target_m=np.array([200.0, 0.0, 20.0]), min_separation_m=2.0))
+    assert s["sim_time_s"] == pytest.approx(60.0)
+    assert s["path_length_ratio"] > 1.0
+    assert s["collisions"] == 0
+    assert s["min_separation_m"] == pytest.approx(10.0, abs=0.5)  # triangle lattice of side 10
+    assert s["final_tracking_error_m"] < 1e-3
+    assert 0.3 < s["max_tracking_error_m"] <= 0.4 + 1e-9
