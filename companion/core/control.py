@@ -1,0 +1,189 @@
+"""The control law (eq. 17) for a whole swarm or one companion's partial view, and "arrived".
+
+``control_step`` is pure: positions/velocities/time/escape state in, command and forces out.
+The ideal simulator calls it with every vehicle present; a companion calls it with only itself
+and the neighbours it has heard from marked present (absent rows may hold anything, even NaN).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from companion.core.escape import update_escape
+from companion.core.forces import (
+    attraction,
+    attraction_potential,
+    formation,
+    limit_velocity,
+    repulsion,
+    saturate,
+)
+from companion.core.types import BoolArray, ControlOutput, ControlParams, EscapeState, FloatArray
+
+
+def _present(p: ControlParams, present: BoolArray | None) -> BoolArray:
+    if present is None:
+        return np.ones(p.n, dtype=bool)
+    return np.asarray(present, dtype=bool)
+
+
+def goals(p: ControlParams, q: FloatArray, present: BoolArray | None = None) -> FloatArray:
+    """(N, 3) goals [m]: the target for the leader, s_i = q_L + R(psi) o_i for followers.
+
+    Without the leader present a follower's goal is its own position (no attraction).
+    """
+    pres = _present(p, present)
+    if pres[p.leader]:
+        g = q[p.leader][None, :] + p.offsets_m
+    else:
+        g = np.array(q, dtype=float, copy=True)
+    g[p.leader] = p.target_m
+    out: FloatArray = g
+    return out
+
+
+def control_step(
+    p: ControlParams,
+    q: FloatArray,
+    v: FloatArray,
+    t_s: float,
+    escape: EscapeState,
+    present: BoolArray | None = None,
+) -> ControlOutput:
+    """Evaluate eq. 17 at time ``t_s`` for every present vehicle.
+
+    q, v: (N, 3) ENU positions [m] and velocities [m/s]; present: (N,) bool (default all).
+    u = sat(F_a + sum F_r + sum F_ij + F_e - k_d (v_i - v_L), a_max) for followers,
+    with -k_d v_L for the leader.
+    """
+    pres = _present(p, present)
+    all_in = bool(pres.all())
+    if not all_in:
+        q = np.where(pres[:, None], q, 0.0)
+        v = np.where(pres[:, None], v, 0.0)
+    goal = goals(p, q, pres)
+    f_a = attraction(q, goal, p.k_t, p.d_star_m)
+    f_r, _, clearance = repulsion(
+        q,
+        p.centers_m,
+        p.radii_m,
+        k_r=p.k_r,
+        p_o=p.p_o_m,
+        rho_min=p.rho_min_m,
+        vehicle_radius=p.vehicle_radius_m,
+        goal=goal,
+        gnron_n=p.gnron_n,
+        gnron_s0=p.gnron_s0_m,
+    )
+    edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
+    f_f, _, neighbour = formation(q, edges, p.d_des_m, p.k_a)
+    v_ref = v[p.leader] if pres[p.leader] else np.zeros(3)
+    f_d = -p.k_d * (v - v_ref[None, :])
+    f_d[p.leader] = -p.k_d * v[p.leader]
+    f_cons = f_a + f_r + f_f
+    tol = np.full(p.n, p.slot_tolerance_m)
+    tol[p.leader] = p.goal_radius_m
+    esc, f_e = update_escape(
+        p.escape,
+        escape,
+        t_s=t_s,
+        v=v,
+        to_goal=goal - q,
+        f_repulse=f_r,
+        f_conservative=f_cons,
+        goal_tol_m=tol,
+        leader=p.leader,
+        present=pres,
+        preferred=p.preferred_m,
+    )
+    u = saturate(f_cons + f_e + f_d, p.a_max_m_s2)
+    if not all_in:
+        absent = ~pres
+        for arr in (u, f_a, f_r, f_f, f_e, f_d):
+            arr[absent] = 0.0
+        clearance = np.where(pres, clearance, np.inf)
+        neighbour = np.where(pres, neighbour, np.inf)
+    return ControlOutput(
+        u=u,
+        f_attract=f_a,
+        f_repulse=f_r,
+        f_formation=f_f,
+        f_escape=f_e,
+        f_damping=f_d,
+        goal_m=goal,
+        clearance_m=clearance,
+        neighbour_m=neighbour,
+        escape=esc,
+    )
+
+
+def advance(
+    p: ControlParams, q: FloatArray, v: FloatArray, u: FloatArray, dt_s: float
+) -> tuple[FloatArray, FloatArray]:
+    """One semi-implicit (symplectic) Euler step of q'' = u with the velocity limits.
+
+    v' = limit(v + u dt) (whole vector scaled: |v| <= v_max, climb, descent); q' = q + v' dt.
+    """
+    v_new = limit_velocity(v + u * dt_s, p.v_max_m_s, p.climb_m_s, p.descent_m_s)
+    return q + v_new * dt_s, v_new
+
+
+def energy(
+    p: ControlParams,
+    q: FloatArray,
+    v: FloatArray,
+    goal: FloatArray | None = None,
+    present: BoolArray | None = None,
+) -> float:
+    """Eq. 18: sum_i [U_a + sum_o U_r + 1/2 sum_j U_ij + 1/2 |v_i|^2] [m^2/s^2].
+
+    U_ij is shifted to k_a (r + d^2/r - 2d) so a perfect formation has zero formation energy.
+    ``goal`` defaults to ``goals(p, q)``; pass fixed goals to evaluate frozen-slot systems.
+    """
+    pres = _present(p, present)
+    g = goals(p, q, pres) if goal is None else goal
+    qs, gs, vs = q[pres], g[pres], v[pres]
+    u_a = attraction_potential(qs, gs, p.k_t, p.d_star_m)
+    _, u_r, _ = repulsion(
+        qs,
+        p.centers_m,
+        p.radii_m,
+        k_r=p.k_r,
+        p_o=p.p_o_m,
+        rho_min=p.rho_min_m,
+        vehicle_radius=p.vehicle_radius_m,
+        goal=gs,
+        gnron_n=p.gnron_n,
+        gnron_s0=p.gnron_s0_m,
+    )
+    edges = p.adjacency[np.ix_(pres, pres)]
+    _, u_f, _ = formation(qs, edges, p.d_des_m[np.ix_(pres, pres)], p.k_a)
+    kin = 0.5 * np.einsum("ik,ik->i", vs, vs)
+    return float(np.sum(u_a + u_r + 0.5 * u_f + kin))
+
+
+def arrived(
+    p: ControlParams, q: FloatArray, v: FloatArray, present: BoolArray | None = None
+) -> bool:
+    """The one success test: leader within goal radius and slower than goal speed, every
+    present follower within the slot tolerance of its slot."""
+    pres = _present(p, present)
+    lead = p.leader
+    if not pres[lead]:
+        return False
+    if float(np.linalg.norm(q[lead] - p.target_m)) > p.goal_radius_m:
+        return False
+    if float(np.linalg.norm(v[lead])) > p.goal_speed_m_s:
+        return False
+    err = tracking_errors(p, q)
+    err[lead] = 0.0
+    return bool(np.all(err[pres] <= p.slot_tolerance_m))
+
+
+def tracking_errors(p: ControlParams, q: FloatArray) -> FloatArray:
+    """(N,) ||q_i - s_i|| [m] for followers; NaN for the leader."""
+    s = q[p.leader][None, :] + p.offsets_m
+    e = np.linalg.norm(q - s, axis=1)
+    e[p.leader] = np.nan
+    out: FloatArray = e
+    return out

@@ -1,0 +1,85 @@
+"""Compile a validated Mission into the arrays and numbers the control law uses."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from companion.core.formation import (
+    adjacency,
+    formation_offsets,
+    heading_rad,
+    pair_distances,
+    rotation_z,
+)
+from companion.core.types import ControlParams, EscapeParams, FloatArray
+from companion.mission.schema import Mission
+
+
+def _frozen(a: FloatArray) -> FloatArray:
+    a = np.ascontiguousarray(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def control_params(
+    mission: Mission, *, escape: Literal["none", "rotating"] | None = None
+) -> ControlParams:
+    """ControlParams for ``mission``; ``escape`` overrides ``mission.escape.method``."""
+    g, lim, esc, tol = mission.gains, mission.limits, mission.escape, mission.tolerances
+    method = escape if escape is not None else esc.method
+    psi = heading_rad(mission)
+    rot = rotation_z(psi)
+    off = formation_offsets(mission)
+    balls = mission.balls
+    centers = np.array([b.center_m for b in balls], dtype=float).reshape(-1, 3)
+    radii = np.array([b.radius_m for b in balls], dtype=float).reshape(-1)
+    adj = adjacency(mission)
+    adj.setflags(write=False)
+    return ControlParams(
+        n=len(mission.vehicles),
+        leader=mission.leader_index,
+        target_m=_frozen(np.asarray(mission.target_m, dtype=float)),
+        psi_rad=psi,
+        offsets_m=_frozen(off @ rot.T),
+        adjacency=adj,
+        d_des_m=_frozen(pair_distances(off)),
+        centers_m=_frozen(centers),
+        radii_m=_frozen(radii),
+        preferred_m=_frozen(rot @ np.array([0.0, 1.0, 0.0])),
+        k_a=g.k_a,
+        k_t=g.k_t,
+        k_r=g.k_r,
+        k_d=g.k_d,
+        p_o_m=g.p_o_m,
+        d_star_m=g.d_star_m,
+        rho_min_m=g.rho_min_m,
+        vehicle_radius_m=lim.vehicle_radius_m,
+        gnron_n=g.gnron.n if g.gnron is not None else 0.0,
+        gnron_s0_m=g.gnron.s0_m if g.gnron is not None else 1.0,
+        v_max_m_s=lim.v_max_m_s,
+        a_max_m_s2=lim.a_max_m_s2,
+        climb_m_s=lim.climb_m_s,
+        descent_m_s=lim.descent_m_s,
+        min_separation_m=lim.min_separation_m,
+        goal_radius_m=tol.goal_radius_m,
+        goal_speed_m_s=tol.goal_speed_m_s,
+        slot_tolerance_m=tol.slot_tolerance_m,
+        escape=EscapeParams(
+            enabled=method == "rotating",
+            k_e=g.k_e,
+            magnitude_ratio=esc.magnitude_ratio,
+            magnitude_cap=esc.magnitude_cap_m_s2,
+            eta=g.eta,
+            stall_speed=esc.stall_speed_m_s,
+            confirm_s=esc.confirm_s,
+            progress_window_s=esc.progress_window_s,
+            progress_min_m=esc.progress_min_m,
+            oppose_cos=esc.oppose_cos,
+            release_cos=esc.release_cos,
+            timeout_s=esc.timeout_s,
+            cooldown_s=esc.cooldown_s,
+            max_activations=esc.max_activations,
+        ),
+    )

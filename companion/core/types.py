@@ -1,0 +1,171 @@
+"""Value types of the control core: parameters, escape state, step output (frozen, slotted).
+
+Arrays are numpy float64 in the mission ENU frame (x east, y north, z up), SI units. Shapes use
+N for the number of vehicles (mission order) and M for the number of ball obstacles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True, slots=True)
+class EscapeParams:
+    """Rotating-field detector and magnitude (see docs/missions.md, section escape)."""
+
+    enabled: bool
+    k_e: float  # base magnitude [m/s^2]
+    magnitude_ratio: float  # times |resultant repulsion|
+    magnitude_cap: float  # [m/s^2]
+    eta: float  # stall threshold on |F_a + F_r + F_f| [m/s^2]
+    stall_speed: float  # [m/s]
+    confirm_s: float  # trigger condition must hold this long [s]
+    progress_window_s: float
+    progress_min_m: float
+    oppose_cos: float  # activate when n_rep . g_hat <= -oppose_cos
+    release_cos: float  # release when n_rep . g_hat > -release_cos
+    timeout_s: float
+    cooldown_s: float
+    max_activations: int
+
+
+@dataclass(frozen=True, slots=True)
+class ControlParams:
+    """Everything the control law needs, compiled once from a Mission (no I/O afterwards).
+
+    leader:        index of the leader
+    target_m:      (3,) ENU target of the leader [m]
+    psi_rad:       formation heading, CCW from east [rad]
+    offsets_m:     (N, 3) slot offsets from the leader rotated into ENU [m] (leader row = 0)
+    adjacency:     (N, N) bool, symmetric, False diagonal: graph edges (eq. 2)
+    d_des_m:       (N, N) desired pair distances ||o_i - o_j|| [m]
+    centers_m:     (M, 3) obstacle centres [m]; radii_m (M,) obstacle radii [m]
+    preferred_m:   (3,) unit ENU direction used to break exact symmetry (formation left)
+    """
+
+    n: int
+    leader: int
+    target_m: FloatArray
+    psi_rad: float
+    offsets_m: FloatArray
+    adjacency: BoolArray
+    d_des_m: FloatArray
+    centers_m: FloatArray
+    radii_m: FloatArray
+    preferred_m: FloatArray
+    k_a: float
+    k_t: float
+    k_r: float
+    k_d: float
+    p_o_m: float
+    d_star_m: float
+    rho_min_m: float
+    vehicle_radius_m: float
+    gnron_n: float  # 0 when the GNRON factor is off
+    gnron_s0_m: float
+    v_max_m_s: float
+    a_max_m_s2: float
+    climb_m_s: float
+    descent_m_s: float
+    min_separation_m: float
+    goal_radius_m: float
+    goal_speed_m_s: float
+    slot_tolerance_m: float
+    escape: EscapeParams
+
+    @property
+    def m(self) -> int:
+        return int(self.radii_m.shape[0])
+
+    @property
+    def is_leader(self) -> BoolArray:
+        out = np.zeros(self.n, dtype=bool)
+        out[self.leader] = True
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class EscapeState:
+    """Per-vehicle state of the rotating field (all arrays (N,) unless said otherwise).
+
+    active:             rotating field on
+    axis:               (N, 3) latched unit rotation axis k (zeros: none latched yet).
+                        A follower's field turns about the LEADER's axis when it has one; a
+                        companion injects the axis heard on the bus with ``with_leader_axis``.
+    since_s:            activation time [s] (-inf when never active)
+    cooldown_until_s:   no new activation before this time [s]
+    activations:        number of activations so far (int)
+    candidate_since_s:  since when the trigger condition holds [s] (NaN when it does not)
+    window_start_s:     start of the current no-progress window [s]
+    window_ref_m:       distance to goal at the window start [m] (NaN before the first step)
+    no_progress:        verdict of the last complete window
+    """
+
+    active: BoolArray
+    axis: FloatArray
+    since_s: FloatArray
+    cooldown_until_s: FloatArray
+    activations: IntArray
+    candidate_since_s: FloatArray
+    window_start_s: FloatArray
+    window_ref_m: FloatArray
+    no_progress: BoolArray
+
+    @classmethod
+    def initial(cls, n: int, t_s: float = 0.0) -> EscapeState:
+        return cls(
+            active=np.zeros(n, dtype=bool),
+            axis=np.zeros((n, 3)),
+            since_s=np.full(n, -np.inf),
+            cooldown_until_s=np.full(n, -np.inf),
+            activations=np.zeros(n, dtype=np.int64),
+            candidate_since_s=np.full(n, np.nan),
+            window_start_s=np.full(n, float(t_s)),
+            window_ref_m=np.full(n, np.nan),
+            no_progress=np.zeros(n, dtype=bool),
+        )
+
+    def with_leader_axis(self, leader: int, axis: FloatArray, active: bool) -> EscapeState:
+        """Copy with the leader's latched axis and active flag as heard from the bus."""
+        ax = self.axis.copy()
+        ax[leader] = axis
+        act = self.active.copy()
+        act[leader] = active
+        return replace(self, axis=ax, active=act)
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutput:
+    """One evaluation of the control law (eq. 17) for all N vehicles ((N, 3) in [m/s^2]).
+
+    u:            saturated command (|u| <= a_max, direction kept)
+    f_attract:    attraction to goal (target for the leader, slot for followers)
+    f_repulse:    sum of obstacle repulsions (with the GNRON factor when on)
+    f_formation:  sum of pairwise formation forces over graph edges
+    f_escape:     rotating field (zero when inactive)
+    f_damping:    -k_d v (leader) or -k_d (v - v_L) (followers)
+    goal_m:       (N, 3) where each vehicle is pulled to [m]
+    clearance_m:  (N,) surface clearance to the nearest obstacle, minus vehicle radius [m]
+                  (inf without obstacles)
+    neighbour_m:  (N,) distance to the nearest graph neighbour [m] (inf without any)
+    escape:       the updated escape state
+    Rows of absent vehicles are zero (distances inf) and their escape state is unchanged.
+    """
+
+    u: FloatArray
+    f_attract: FloatArray
+    f_repulse: FloatArray
+    f_formation: FloatArray
+    f_escape: FloatArray
+    f_damping: FloatArray
+    goal_m: FloatArray
+    clearance_m: FloatArray
+    neighbour_m: FloatArray
+    escape: EscapeState

@@ -1,0 +1,214 @@
+"""The mission file schema: pydantic models, frozen after loading, unknown keys refused.
+
+Units are in the field names (``_m``, ``_m_s``, ``_deg``, ``_s``). Positions are in the mission
+ENU frame (x east, y north, z up) anchored at ``origin``; the ground is the plane z = 0.
+Every field, its unit and default is documented in docs/missions.md.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, Strict, model_validator
+
+Num = Annotated[float, Strict()]
+PosNum = Annotated[float, Strict(), Field(gt=0)]
+NonNegNum = Annotated[float, Strict(), Field(ge=0)]
+Count = Annotated[int, Strict(), Field(ge=0)]
+Vec3 = tuple[Num, Num, Num]
+Ident = Annotated[str, Strict(), Field(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Origin(_Model):
+    """Geodetic origin of the mission ENU frame (WGS-84)."""
+
+    lat_deg: Annotated[float, Strict(), Field(ge=-90, le=90)]
+    lon_deg: Annotated[float, Strict(), Field(ge=-180, le=180)]
+    alt_m: Num
+
+
+class Vehicle(_Model):
+    """One vehicle; its index in ``Mission.vehicles`` is its emulator instance / sysid - 1."""
+
+    id: Ident
+    start_m: Vec3
+
+
+class Slot(_Model):
+    """A follower's place in the formation, relative to the leader.
+
+    Either ``distance_m`` + ``bearing_deg`` (+ ``elevation_deg``) measured off the leader's
+    rear axis, giving o = -d [cos e cos b, cos e sin b, sin e] in the formation frame
+    (x forward, y left, z up; positive bearing = to the right, positive elevation = below),
+    or an explicit ``offset_m`` in the formation frame.
+    """
+
+    vehicle: Ident
+    distance_m: PosNum | None = None
+    bearing_deg: Num | None = None
+    elevation_deg: Num = 0.0
+    offset_m: Vec3 | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> Slot:
+        polar = self.distance_m is not None or self.bearing_deg is not None
+        if self.offset_m is not None and polar:
+            raise ValueError("give either offset_m or distance_m + bearing_deg, not both")
+        if self.offset_m is None and (self.distance_m is None or self.bearing_deg is None):
+            raise ValueError("expected offset_m, or both distance_m and bearing_deg")
+        if self.offset_m is not None and self.elevation_deg != 0.0:
+            raise ValueError("elevation_deg only goes with distance_m + bearing_deg")
+        return self
+
+
+class Formation(_Model):
+    """Formation geometry and the rule that fixes its heading psi."""
+
+    heading: Literal["start_to_target", "fixed"] = "start_to_target"
+    heading_deg: Num | None = None  # CCW from east (x axis), used when heading is "fixed"
+    slots: tuple[Slot, ...] = ()
+
+
+class Ball(_Model):
+    """A ball obstacle."""
+
+    center_m: Vec3
+    radius_m: PosNum
+
+
+class RandomObstacles(_Model):
+    """Seeded random ball field (deterministic for a given seed)."""
+
+    count: Count
+    region_min_m: Vec3
+    region_max_m: Vec3
+    radius_range_m: tuple[PosNum, PosNum]
+    seed: Count
+    min_gap_m: NonNegNum = 5.0  # surface to every start, and to the target
+    min_spacing_m: NonNegNum = 0.0  # surface to surface between generated balls
+    max_tries: Annotated[int, Strict(), Field(ge=1)] = 10000
+
+
+class Obstacles(_Model):
+    balls: tuple[Ball, ...] = ()
+    random: RandomObstacles | None = None
+
+
+class Graph(_Model):
+    """Who exchanges state with whom (eq. 2): formation forces act along these edges."""
+
+    kind: Literal["complete", "leader_star", "explicit"] = "complete"
+    edges: tuple[tuple[Ident, Ident], ...] = ()
+
+
+class Gnron(_Model):
+    """Bounded Ge-Cui goal factor sigma(s) = s^n / (s^n + s0^n), s = distance to goal."""
+
+    n: PosNum = 2.0
+    s0_m: PosNum = 5.0
+
+
+class Gains(_Model):
+    k_a: NonNegNum = 10.0  # formation potential (eq. 5) [m/s^2 per m]
+    k_t: NonNegNum = 1.0  # attraction (eq. 10) [1/s^2]
+    k_r: NonNegNum = 500.0  # repulsion (eq. 12) [m^4/s^2]
+    k_e: NonNegNum = 0.5  # base magnitude of the rotating field [m/s^2]
+    k_d: NonNegNum = 1.5  # damping [1/s]
+    p_o_m: PosNum = 15.0  # obstacle influence range P_o, surface distance [m]
+    eta: NonNegNum = 0.3  # stall threshold on the resultant force (eq. 14) [m/s^2]
+    d_star_m: PosNum = 5.0  # attraction turns conic beyond this distance [m]
+    rho_min_m: PosNum = 0.05  # clearance clamp in the repulsion [m]
+    gnron: Gnron | None = None
+
+
+class Box(_Model):
+    min_m: Vec3
+    max_m: Vec3
+
+
+class Limits(_Model):
+    v_max_m_s: PosNum = 5.0
+    a_max_m_s2: PosNum = 4.0
+    climb_m_s: PosNum = 3.0
+    descent_m_s: PosNum = 2.0
+    min_separation_m: NonNegNum = 2.0
+    vehicle_radius_m: NonNegNum = 0.5
+    geofence: Box | None = None
+
+
+class Escape(_Model):
+    """The local-minimum escape: ``none`` is traditional APF, ``rotating`` the paper's IAPF."""
+
+    method: Literal["none", "rotating"] = "rotating"
+    stall_speed_m_s: NonNegNum = 0.3
+    confirm_s: NonNegNum = 0.5
+    progress_window_s: PosNum = 4.0
+    progress_min_m: NonNegNum = 0.5
+    oppose_cos: Annotated[float, Strict(), Field(ge=-1, le=1)] = 0.3
+    release_cos: Annotated[float, Strict(), Field(ge=-1, le=1)] = 0.0
+    timeout_s: PosNum = 30.0
+    cooldown_s: NonNegNum = 2.0
+    max_activations: Count = 20
+    magnitude_ratio: NonNegNum = 1.0
+    magnitude_cap_m_s2: PosNum = 6.0
+
+
+class Tolerances(_Model):
+    goal_radius_m: PosNum = 1.0
+    goal_speed_m_s: PosNum = 0.5
+    slot_tolerance_m: PosNum = 0.5
+
+
+class Sim(_Model):
+    dt_s: PosNum = 0.01
+    t_max_s: PosNum = 300.0
+    sample_hz: PosNum = 20.0
+    settle_s: NonNegNum = 2.0
+    stall_stop_s: PosNum = 30.0
+    max_substeps: Annotated[int, Strict(), Field(ge=1)] = 64
+
+
+class Mission(_Model):
+    """A whole mission file. ``balls`` holds the explicit and the generated obstacles."""
+
+    schema_version: Literal[1]
+    name: Annotated[str, Strict(), Field(pattern=r"^[A-Za-z0-9_-]+$")]
+    description: Annotated[str, Strict()] = ""
+    origin: Origin
+    vehicles: Annotated[tuple[Vehicle, ...], Field(min_length=1)]
+    leader: Ident
+    target_m: Vec3
+    on_arrival: Literal["hold", "land"] = "hold"
+    formation: Formation = Formation()
+    obstacles: Obstacles = Obstacles()
+    graph: Graph = Graph()
+    gains: Gains = Gains()
+    limits: Limits = Limits()
+    escape: Escape = Escape()
+    tolerances: Tolerances = Tolerances()
+    sim: Sim = Sim()
+
+    _balls: tuple[Ball, ...] = PrivateAttr(default=())
+
+    @property
+    def balls(self) -> tuple[Ball, ...]:
+        """Every obstacle: the explicit balls, then the generated ones."""
+        return self._balls
+
+    @property
+    def vehicle_ids(self) -> tuple[str, ...]:
+        return tuple(v.id for v in self.vehicles)
+
+    @property
+    def leader_index(self) -> int:
+        return self.vehicle_ids.index(self.leader)
+
+    def with_escape(self, method: Literal["none", "rotating"]) -> Mission:
+        """The same mission with another escape method (obstacles kept)."""
+        new = self.model_copy(update={"escape": self.escape.model_copy(update={"method": method})})
+        new._balls = self._balls
+        return new
