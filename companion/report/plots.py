@@ -159,7 +159,8 @@ def plot_top_view(path: Path, tr: Trajectory, scene: Scene, *, title: str = "") 
     for i, vid in enumerate(tr.vehicle_ids):
         q = tr.q_m[:, i]
         lead = i == tr.leader
-        ax.plot(q[:, 0], q[:, 1], color=colours[i], lw=2.2 if lead else 1.0, label=vid)
+        label = f"{vid} (leader)" if lead else vid
+        ax.plot(q[:, 0], q[:, 1], color=colours[i], lw=2.2 if lead else 1.0, label=label)
         ax.plot(*q[0, :2], "o", color=colours[i], ms=4)
         ax.plot(*q[-1, :2], "s", color=colours[i], ms=3)
     ax.plot(*scene.target_m[:2], "*", color="gold", mec="black", ms=15, label="target")
@@ -171,8 +172,7 @@ def plot_top_view(path: Path, tr: Trajectory, scene: Scene, *, title: str = "") 
     ax.grid(True, lw=0.3)
     ax.legend(loc="best", fontsize=8, ncol=2, framealpha=0.85)
     _title(ax, title)
-    fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
 
 

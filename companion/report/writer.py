@@ -17,6 +17,18 @@ from companion.report.plots import write_plots
 from companion.report.trajectory import BoolArray, Trajectory
 
 SUMMARY_VERSION = 1
+# Every file a report folder can hold (others in the folder are left alone).
+REPORT_FILES = frozenset(
+    {
+        "summary.json",
+        "trajectory.npz",
+        "trajectory.csv",
+        "trajectories_3d.png",
+        "top_view.png",
+        "tracking_errors.png",
+        "escape.png",
+    }
+)
 
 # (trajectory, mission) -> (T,) bool: the mission's arrived test on every sample.
 ArrivedFn = Callable[[Trajectory, Mission], BoolArray]
@@ -35,10 +47,15 @@ def scene_from_mission(mission: Mission) -> Scene:
 
 
 def arrived_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
-    """The core's arrived test (companion.core) evaluated on every sample of the trajectory."""
-    from companion.core.arrival import arrived_mask
+    """The core's arrived test (companion.core.control.arrived) on every sample."""
+    from companion.core.control import arrived
+    from companion.core.params import control_params
 
-    return np.asarray(arrived_mask(trajectory, mission), dtype=bool)
+    p = control_params(mission)
+    return np.array(
+        [arrived(p, trajectory.q_m[k], trajectory.v_m_s[k]) for k in range(trajectory.n_samples)],
+        dtype=bool,
+    )
 
 
 def build_summary(
@@ -112,6 +129,8 @@ def write_report(
         title = _plot_title(summary)
         files += write_plots(out_dir, trajectory, scene_from_mission(mission), title=title)
     summary["files"] = files
+    for stale in REPORT_FILES - set(files):  # from an earlier run into the same folder
+        (out_dir / stale).unlink(missing_ok=True)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -1,0 +1,54 @@
+"""Run the ideal-model simulator and turn its SimResult into what write_report takes."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Literal
+
+from companion.core.simulator import SimResult, simulate
+from companion.mission.schema import Mission
+from companion.report.trajectory import Trajectory
+
+
+@dataclass(frozen=True, slots=True)
+class SimRun:
+    """A finished simulation: its trajectory (with the exact minima), verdict and wall time."""
+
+    mission: Mission
+    result: SimResult
+    trajectory: Trajectory
+    wall_time_s: float
+
+    def report_fields(self) -> dict[str, Any]:
+        """The simulator's own verdict and counters, as extra summary keys."""
+        r = self.result
+        return {
+            "reached": bool(r.reached),
+            "time_to_goal_s": None if r.time_to_goal_s is None else float(r.time_to_goal_s),
+            "stop_reason": r.stop_reason,
+            "sim_steps": int(r.steps),
+        }
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def run_simulation(mission: Mission, escape: Literal["none", "rotating"] | None = None) -> SimRun:
+    """Simulate ``mission`` (escape from the file unless given) and time it on the wall clock."""
+    if escape is not None:
+        mission = mission.with_escape(escape)
+    started = time.perf_counter()
+    result = simulate(mission)
+    wall = time.perf_counter() - started
+    # The simulator tracks minima at every integration step, finer than it samples. Its
+    # separation is between graph neighbours only: exact for all pairs when the graph is complete.
+    exact_sep = _finite(result.min_separation_m) if mission.graph.kind == "complete" else None
+    trajectory = replace(
+        result.trajectory,
+        exact_min_clearance_m=_finite(result.min_clearance_m),
+        exact_min_separation_m=exact_sep,
+    )
+    return SimRun(mission=mission, result=result, trajectory=trajectory, wall_time_s=wall)
