@@ -1,0 +1,31 @@
+"""The IAPF control core: pure numpy, no I/O, no asyncio, no wall clock, no global RNG.
+
+Public API:
+    control_params(mission, *, escape=None) -> ControlParams
+    control_step(params, q, v, t_s, escape_state, present=None) -> ControlOutput
+    advance(params, q, v, u, dt_s) -> (q, v)          semi-implicit Euler with velocity limits
+    goals(params, q, present=None) -> (N, 3)         target (leader) / slots (followers)
+    arrived(params, q, v, present=None) -> bool      the one success test
+    tracking_errors(params, q) -> (N,)
+    energy(params, q, v, goal=None, present=None) -> float   eq. 18
+    EscapeState.initial(n), EscapeState.with_leader_axis(leader, axis, active)
+    simulate(mission, *, escape=None) -> SimResult   (companion.core.simulator)
+"""
+
+from companion.core.control import advance, arrived, control_step, energy, goals, tracking_errors
+from companion.core.params import control_params
+from companion.core.types import ControlOutput, ControlParams, EscapeParams, EscapeState
+
+__all__ = [
+    "ControlOutput",
+    "ControlParams",
+    "EscapeParams",
+    "EscapeState",
+    "advance",
+    "arrived",
+    "control_params",
+    "control_step",
+    "energy",
+    "goals",
+    "tracking_errors",
+]

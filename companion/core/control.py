@@ -23,7 +23,7 @@ from companion.core.types import BoolArray, ControlOutput, ControlParams, Escape
 
 def _present(p: ControlParams, present: BoolArray | None) -> BoolArray:
     if present is None:
-        return np.ones(p.n, dtype=bool)
+        return p.all_present
     return np.asarray(present, dtype=bool)
 
 
@@ -74,15 +74,14 @@ def control_step(
         goal=goal,
         gnron_n=p.gnron_n,
         gnron_s0=p.gnron_s0_m,
+        with_potential=False,
     )
     edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
-    f_f, _, neighbour = formation(q, edges, p.d_des_m, p.k_a)
+    f_f, _, neighbour = formation(q, edges, p.d_des_m, p.k_a, with_potential=False)
     v_ref = v[p.leader] if pres[p.leader] else np.zeros(3)
     f_d = -p.k_d * (v - v_ref[None, :])
     f_d[p.leader] = -p.k_d * v[p.leader]
     f_cons = f_a + f_r + f_f
-    tol = np.full(p.n, p.slot_tolerance_m)
-    tol[p.leader] = p.goal_radius_m
     esc, f_e = update_escape(
         p.escape,
         escape,
@@ -91,7 +90,7 @@ def control_step(
         to_goal=goal - q,
         f_repulse=f_r,
         f_conservative=f_cons,
-        goal_tol_m=tol,
+        goal_tol_m=p.goal_tol_m,
         leader=p.leader,
         present=pres,
         preferred=p.preferred_m,

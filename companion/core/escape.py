@@ -16,8 +16,6 @@ Per vehicle, with N_hat the unit resultant repulsion and g_hat the unit goal dir
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 
 from companion.core.types import BoolArray, EscapeParams, EscapeState, FloatArray
@@ -55,8 +53,18 @@ def latch_axis(
             break
         alt = _project_off(np.asarray(fallback, dtype=float), n_hat)
         t0 = np.where(weak[:, None], alt, t0)
-    axis, _ = _unit(np.cross(n_hat, t0))
+    axis, _ = _unit(_cross(n_hat, t0))
     return axis
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Row-wise cross product of (K, 3) arrays (b may broadcast)."""
+    out: FloatArray = a[..., _I1] * b[..., _I2] - a[..., _I2] * b[..., _I1]
+    return out
+
+
+_I1 = np.array([1, 2, 0])
+_I2 = np.array([2, 0, 1])
 
 
 def update_escape(
@@ -78,39 +86,79 @@ def update_escape(
     to_goal (N, 3) = goal - q [m]; f_conservative = F_a + F_r + F_f; goal_tol_m (N,) is the
     "at goal" radius (goal radius for the leader, slot tolerance for followers).
     """
-    n_hat, fr_n = _unit(f_repulse)
-    g_hat, dg = _unit(to_goal)
+    dg = np.sqrt(np.einsum("ik,ik->i", to_goal, to_goal))
+    fr_n = np.sqrt(np.einsum("ik,ik->i", f_repulse, f_repulse))
     near = present & (fr_n > 1e-9)
+    any_near = bool(near.any())
+
+    # no-progress windows (kept running everywhere, cheap)
+    win_ref = state.window_ref_m
+    win_start = state.window_start_s
+    no_progress = state.no_progress
+    done = present & (t_s - win_start >= ep.progress_window_s)
+    first = np.isnan(win_ref)
+    if done.any() or first.any():
+        ref = np.where(first, dg, win_ref)
+        no_progress = np.where(done, (ref - dg) < ep.progress_min_m, no_progress)
+        win_ref = np.where(done | (first & present), dg, win_ref)
+        win_start = np.where(done, t_s, win_start)
+
+    if not any_near and not state.active.any():
+        if not np.isnan(state.candidate_since_s).all():
+            cand_since = np.full(len(dg), np.nan)
+            cand_since[~present] = state.candidate_since_s[~present]
+        else:
+            cand_since = state.candidate_since_s
+        new = EscapeState(
+            active=state.active,
+            axis=state.axis,
+            since_s=state.since_s,
+            cooldown_until_s=state.cooldown_until_s,
+            activations=state.activations,
+            candidate_since_s=cand_since,
+            window_start_s=win_start,
+            window_ref_m=win_ref,
+            no_progress=no_progress,
+        )
+        return new, np.zeros_like(f_repulse)
+
+    n_hat = f_repulse / np.maximum(fr_n, _EPS)[:, None]
+    g_hat = to_goal / np.maximum(dg, _EPS)[:, None]
     cosg = np.einsum("ik,ik->i", n_hat, g_hat)
-    opposed = near & (cosg <= -ep.oppose_cos)
-    stalled = (_norm(f_conservative) <= ep.eta) & (_norm(v) <= ep.stall_speed)
+    cand = near & (cosg <= -ep.oppose_cos) & (dg > goal_tol_m)
+    any_cand = bool(cand.any())
+    if any_cand:
+        fc = np.einsum("ik,ik->i", f_conservative, f_conservative)
+        vv = np.einsum("ik,ik->i", v, v)
+        cand &= ((fc <= ep.eta * ep.eta) & (vv <= ep.stall_speed * ep.stall_speed)) | no_progress
+        any_cand = bool(cand.any())
+    prev = state.candidate_since_s
+    if any_cand:
+        cand_since = np.where(cand, np.where(np.isnan(prev), t_s, prev), np.nan)
+    else:
+        cand_since = np.full(len(dg), np.nan)
+    if not present.all():
+        cand_since = np.where(present, cand_since, prev)
 
-    # no-progress windows
-    ref = np.where(np.isnan(state.window_ref_m), dg, state.window_ref_m)
-    done = present & (t_s - state.window_start_s >= ep.progress_window_s)
-    no_progress = np.where(done, (ref - dg) < ep.progress_min_m, state.no_progress)
-    window_ref = np.where(done, dg, ref)
-    window_start = np.where(done, t_s, state.window_start_s)
+    active = state.active
+    cooldown = state.cooldown_until_s
+    release = np.zeros(len(dg), dtype=bool)
+    if active.any():
+        release = (
+            active
+            & present
+            & (~near | (cosg > -ep.release_cos) | (t_s - state.since_s >= ep.timeout_s))
+        )
+        if release.any():
+            active = active & ~release
+            cooldown = np.where(release, t_s + ep.cooldown_s, cooldown)
 
-    cand = near & (dg > goal_tol_m) & opposed & (stalled | no_progress)
-    cand_since = np.where(
-        cand, np.where(np.isnan(state.candidate_since_s), t_s, state.candidate_since_s), np.nan
-    )
-
-    active = state.active.copy()
-    cooldown = state.cooldown_until_s.copy()
-    release = (
-        present
-        & active
-        & (~near | (cosg > -ep.release_cos) | (t_s - state.since_s >= ep.timeout_s))
-    )
-    active &= ~release
-    cooldown = np.where(release, t_s + ep.cooldown_s, cooldown)
-
-    axis = state.axis.copy()
-    since = state.since_s.copy()
-    activations = state.activations.copy()
-    if ep.enabled:
+    axis = state.axis
+    since = state.since_s
+    activations = state.activations
+    if not ep.enabled:
+        active = np.zeros_like(active)
+    elif any_cand:
         start = (
             cand
             & ~active
@@ -121,55 +169,43 @@ def update_escape(
         )
         if start.any():
             idx = np.flatnonzero(start)
+            axis = axis.copy()
             axis[idx] = latch_axis(n_hat[idx], g_hat[idx], v[idx], preferred)
-            active[idx] = True
-            since[idx] = t_s
-            activations[idx] += 1
-            window_ref = window_ref.copy()
-            window_ref[idx] = dg[idx]
-            window_start = window_start.copy()
-            window_start[idx] = t_s
-            no_progress = no_progress.copy()
-            no_progress[idx] = False
-            cand_since = cand_since.copy()
-            cand_since[idx] = np.nan
-    else:
-        active[:] = False
-
-    # keep absent vehicles' state as it was
-    keep = ~present
-    if keep.any():
-        active[keep] = state.active[keep]
-        window_ref[keep] = state.window_ref_m[keep]
-        window_start[keep] = state.window_start_s[keep]
-        no_progress[keep] = state.no_progress[keep]
-        cand_since[keep] = state.candidate_since_s[keep]
+            active = active | start
+            since = np.where(start, t_s, since)
+            activations = activations + start
+            win_ref = np.where(start, dg, win_ref)
+            win_start = np.where(start, t_s, win_start)
+            no_progress = no_progress & ~start
+            cand_since = np.where(start, np.nan, cand_since)
 
     f_e = np.zeros_like(f_repulse)
-    if active.any():
-        eff_axis = axis.copy()
+    on = active & near
+    if on.any():
+        eff_axis = axis
         lead_axis = axis[leader]
-        if _norm(lead_axis) > 0.5:
+        if float(lead_axis @ lead_axis) > 0.25:
             follower = np.ones(len(active), dtype=bool)
             follower[leader] = False
             # the leader's axis is usable unless nearly parallel to the follower's repulsion
-            ok = follower & (_norm(np.cross(lead_axis[None, :], n_hat)) > 0.1)
-            eff_axis[ok] = lead_axis
-        tangent, tn = _unit(np.cross(eff_axis, n_hat))
+            c = _cross(lead_axis[None, :], n_hat)
+            ok = follower & (np.einsum("ik,ik->i", c, c) > 0.01)
+            eff_axis = np.where(ok[:, None], lead_axis[None, :], axis)
+        tangent = _cross(eff_axis, n_hat)
+        tn = np.sqrt(np.einsum("ik,ik->i", tangent, tangent))
         mag = np.minimum(ep.k_e + ep.magnitude_ratio * fr_n, ep.magnitude_cap)
-        on = active & near & (tn > 1e-6)
-        f_e = np.where(on[:, None], mag[:, None] * tangent, 0.0)
+        on &= tn > 1e-6
+        f_e = np.where(on[:, None], (mag / np.maximum(tn, _EPS))[:, None] * tangent, 0.0)
 
-    new = replace(
-        state,
+    new = EscapeState(
         active=active,
         axis=axis,
         since_s=since,
         cooldown_until_s=cooldown,
         activations=activations,
         candidate_since_s=cand_since,
-        window_start_s=window_start,
-        window_ref_m=window_ref,
+        window_start_s=win_start,
+        window_ref_m=win_ref,
         no_progress=no_progress,
     )
     return new, f_e

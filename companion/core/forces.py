@@ -8,6 +8,7 @@ differences). Inputs: q (N, 3) ENU positions [m]; outputs (N, 3) [m/s^2] or (N,)
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from companion.core.types import BoolArray, FloatArray
 
@@ -40,18 +41,6 @@ def attraction_potential(q: FloatArray, goal: FloatArray, k_t: float, d_star: fl
 # --- repulsion (eq. 12-13), Khatib on balls, optional bounded GNRON -----------------------
 
 
-def _khatib(
-    rho: FloatArray, k_r: float, p_o: float, rho_min: float
-) -> tuple[FloatArray, FloatArray]:
-    """(U, -dU/drho) of the clamped Khatib potential; zero beyond P_o, linear below rho_min."""
-    rc = np.maximum(rho, rho_min)
-    inv = 1.0 / rc - 1.0 / p_o
-    f = k_r * inv / rc**2
-    u = 0.5 * k_r * inv**2 + np.where(rho < rho_min, f * (rho_min - rho), 0.0)
-    inr = rho <= p_o
-    return np.where(inr, u, 0.0), np.where(inr, f, 0.0)
-
-
 def repulsion(
     q: FloatArray,
     centers: FloatArray,
@@ -64,42 +53,61 @@ def repulsion(
     goal: FloatArray | None = None,
     gnron_n: float = 0.0,
     gnron_s0: float = 1.0,
+    with_potential: bool = True,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Sum of ball repulsions on each vehicle.
 
     rho = ||q - c|| - R - r_vehicle (clamped >= rho_min); F = k_r (1/rho - 1/P_o)/rho^2 n_hat
     within P_o. With gnron_n > 0 the potential is multiplied by sigma(s) = s^n/(s^n + s0^n),
     s = ||q - goal||, which adds a pull toward the goal of size U_r sigma'(s).
-    Returns (force (N, 3), potential (N,), clearance (N,) = min over balls of rho, unclamped).
+    Returns (force (N, 3), potential (N,) (zeros unless ``with_potential`` or GNRON),
+    clearance (N,) = min over balls of rho, unclamped; inf without balls).
     """
     n = q.shape[0]
-    if centers.shape[0] == 0:
-        return np.zeros((n, 3)), np.zeros(n), np.full(n, np.inf)
-    diff = q[:, None, :] - centers[None, :, :]
-    dist = _norm(diff)
-    rho = dist - radii[None, :] - vehicle_radius
-    clearance = rho.min(axis=1)
-    near = clearance <= p_o
     force = np.zeros((n, 3))
     pot = np.zeros(n)
+    if centers.shape[0] == 0:
+        return force, pot, np.full(n, np.inf)
+    diff = q[:, None, :] - centers[None, :, :]
+    dist = np.sqrt(np.einsum("nmk,nmk->nm", diff, diff))
+    rho = dist - (radii + vehicle_radius)
+    clearance = rho.min(axis=1)
+    near = clearance <= p_o
     if not near.any():
         return force, pot, clearance
-    idx = np.flatnonzero(near)
-    d_s, rho_s, diff_s = dist[idx], rho[idx], diff[idx]
-    u, f = _khatib(rho_s, k_r, p_o, rho_min)
-    coef = f / np.maximum(d_s, _TINY)
+    if near.all():
+        d_s, rho_s, diff_s = dist, rho, diff
+        idx: NDArray[np.intp] | None = None
+    else:
+        idx = np.flatnonzero(near)
+        d_s, rho_s, diff_s = dist[idx], rho[idx], diff[idx]
+    inr = rho_s <= p_o
+    rc = np.maximum(rho_s, rho_min)
+    inv = 1.0 / rc - 1.0 / p_o
+    f = k_r * inv / (rc * rc)
+    coef = np.where(inr, f / np.maximum(d_s, _TINY), 0.0)
     fr = np.einsum("nm,nmk->nk", coef, diff_s)
-    ur = u.sum(axis=1)
-    if gnron_n > 0.0 and goal is not None:
-        e = q[idx] - goal[idx]
-        s = _norm(e)
-        sn, s0n = s**gnron_n, gnron_s0**gnron_n
-        sigma = sn / (sn + s0n)
-        dsigma = gnron_n * s ** (gnron_n - 1.0) * s0n / (sn + s0n) ** 2
-        fr = sigma[:, None] * fr - (ur * dsigma / np.maximum(s, _TINY))[:, None] * e
-        ur = sigma * ur
-    force[idx] = fr
-    pot[idx] = ur
+    gn = gnron_n > 0.0 and goal is not None
+    if with_potential or gn:
+        u = 0.5 * k_r * inv * inv + np.where(rho_s < rho_min, f * (rho_min - rho_s), 0.0)
+        ur = np.where(inr, u, 0.0).sum(axis=1)
+        if gn:
+            assert goal is not None
+            e = q - goal if idx is None else q[idx] - goal[idx]
+            s = np.sqrt(np.einsum("nk,nk->n", e, e))
+            sn, s0n = s**gnron_n, gnron_s0**gnron_n
+            sigma = sn / (sn + s0n)
+            dsigma = gnron_n * s ** (gnron_n - 1.0) * s0n / (sn + s0n) ** 2
+            fr = sigma[:, None] * fr - (ur * dsigma / np.maximum(s, _TINY))[:, None] * e
+            ur = sigma * ur
+        if idx is None:
+            pot = ur
+        else:
+            pot[idx] = ur
+    if idx is None:
+        force = fr
+    else:
+        force[idx] = fr
     return force, pot, clearance
 
 
@@ -107,22 +115,32 @@ def repulsion(
 
 
 def formation(
-    q: FloatArray, edges: BoolArray, d_des: FloatArray, k_a: float, r_floor: float = 1e-3
+    q: FloatArray,
+    edges: BoolArray,
+    d_des: FloatArray,
+    k_a: float,
+    r_floor: float = 1e-3,
+    with_potential: bool = True,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """F_i = sum_j -k_a (1 - d_ij^2/r^2) (q_i - q_j)/r over the edges (i, j), r = ||q_i - q_j||.
 
     ``edges`` (N, N) bool must be symmetric with a False diagonal (mask absent vehicles out
     before calling). Returns (force (N, 3), potential per vehicle (N,) = sum_j U_ij with
-    U_ij = k_a (r + d^2/r - 2 d) >= 0, nearest neighbour distance (N,)).
+    U_ij = k_a (r + d^2/r - 2 d) >= 0 (zeros unless ``with_potential``), nearest neighbour
+    distance (N,), inf without neighbours).
     """
     diff = q[:, None, :] - q[None, :, :]
-    r = _norm(diff)
+    r = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
     rs = np.where(edges, np.maximum(r, r_floor), 1.0)
-    d2 = d_des**2
-    coef = np.where(edges, -k_a * (1.0 - d2 / rs**2) / rs, 0.0)
+    d2 = d_des * d_des
+    inv = 1.0 / rs
+    coef = np.where(edges, k_a * (d2 * inv * inv - 1.0) * inv, 0.0)
     force = np.einsum("ij,ijk->ik", coef, diff)
-    pot = np.where(edges, k_a * (rs + d2 / rs - 2.0 * d_des), 0.0).sum(axis=1)
-    nearest = np.where(edges, r, np.inf).min(axis=1) if q.shape[0] else np.zeros(0)
+    if with_potential:
+        pot = np.where(edges, k_a * (rs + d2 * inv - 2.0 * d_des), 0.0).sum(axis=1)
+    else:
+        pot = np.zeros(q.shape[0])
+    nearest = np.where(edges, r, np.inf).min(axis=1, initial=np.inf)
     return force, pot, nearest
 
 
@@ -139,9 +157,15 @@ def saturate(x: FloatArray, limit: float) -> FloatArray:
 
 def limit_velocity(v: FloatArray, v_max: float, climb: float, descent: float) -> FloatArray:
     """Scale each velocity row (direction kept) so |v| <= v_max, v_z <= climb, -v_z <= descent."""
-    n = _norm(v)
+    vv = np.einsum("ik,ik->i", v, v)
     vz = v[:, 2]
-    s = np.minimum(1.0, v_max / np.maximum(n, _TINY))
+    if (
+        vv.max(initial=0.0) <= v_max * v_max
+        and vz.max(initial=0.0) <= climb
+        and -vz.min(initial=0.0) <= descent
+    ):
+        return v
+    s = np.minimum(1.0, v_max / np.maximum(np.sqrt(vv), _TINY))
     s = np.minimum(s, np.where(vz > climb, climb / np.maximum(vz, _TINY), 1.0))
     s = np.minimum(s, np.where(-vz > descent, descent / np.maximum(-vz, _TINY), 1.0))
     out: FloatArray = v * s[:, None]

@@ -27,7 +27,7 @@ def control_params(
     mission: Mission, *, escape: Literal["none", "rotating"] | None = None
 ) -> ControlParams:
     """ControlParams for ``mission``; ``escape`` overrides ``mission.escape.method``."""
-    g, lim, esc, tol = mission.gains, mission.limits, mission.escape, mission.tolerances
+    g, lim, esc, tol_ = mission.gains, mission.limits, mission.escape, mission.tolerances
     method = escape if escape is not None else esc.method
     psi = heading_rad(mission)
     rot = rotation_z(psi)
@@ -37,8 +37,13 @@ def control_params(
     radii = np.array([b.radius_m for b in balls], dtype=float).reshape(-1)
     adj = adjacency(mission)
     adj.setflags(write=False)
+    n = len(mission.vehicles)
+    tol = np.full(n, tol_.slot_tolerance_m)
+    tol[mission.leader_index] = tol_.goal_radius_m
+    everyone = np.ones(n, dtype=bool)
+    everyone.setflags(write=False)
     return ControlParams(
-        n=len(mission.vehicles),
+        n=n,
         leader=mission.leader_index,
         target_m=_frozen(np.asarray(mission.target_m, dtype=float)),
         psi_rad=psi,
@@ -63,9 +68,9 @@ def control_params(
         climb_m_s=lim.climb_m_s,
         descent_m_s=lim.descent_m_s,
         min_separation_m=lim.min_separation_m,
-        goal_radius_m=tol.goal_radius_m,
-        goal_speed_m_s=tol.goal_speed_m_s,
-        slot_tolerance_m=tol.slot_tolerance_m,
+        goal_radius_m=tol_.goal_radius_m,
+        goal_speed_m_s=tol_.goal_speed_m_s,
+        slot_tolerance_m=tol_.slot_tolerance_m,
         escape=EscapeParams(
             enabled=method == "rotating",
             k_e=g.k_e,
@@ -82,4 +87,6 @@ def control_params(
             cooldown_s=esc.cooldown_s,
             max_activations=esc.max_activations,
         ),
+        goal_tol_m=_frozen(tol),
+        all_present=everyone,
     )

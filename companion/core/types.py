@@ -79,6 +79,8 @@ class ControlParams:
     goal_speed_m_s: float
     slot_tolerance_m: float
     escape: EscapeParams
+    goal_tol_m: FloatArray  # (N,) goal radius (leader) / slot tolerance (followers) [m]
+    all_present: BoolArray  # (N,) all True
 
     @property
     def m(self) -> int:
