@@ -90,7 +90,7 @@ def control_step(
         to_goal=goal - q,
         f_repulse=f_r,
         f_conservative=f_cons,
-        goal_tol_m=p.goal_tol_m,
+        trigger_min_m=p.trigger_min_m,
         leader=p.leader,
         present=pres,
         preferred=p.preferred_m,

@@ -76,15 +76,16 @@ def update_escape(
     to_goal: FloatArray,
     f_repulse: FloatArray,
     f_conservative: FloatArray,
-    goal_tol_m: FloatArray,
+    trigger_min_m: FloatArray,
     leader: int,
     present: BoolArray,
     preferred: FloatArray,
 ) -> tuple[EscapeState, FloatArray]:
     """Advance the detector to time ``t_s`` and return (new state, F_e (N, 3) [m/s^2]).
 
-    to_goal (N, 3) = goal - q [m]; f_conservative = F_a + F_r + F_f; goal_tol_m (N,) is the
-    "at goal" radius (goal radius for the leader, slot tolerance for followers).
+    to_goal (N, 3) = goal - q [m]; f_conservative = F_a + F_r + F_f; trigger_min_m (N,) is the
+    distance to the goal under which no trigger fires (leader: goal radius; followers: the
+    larger of slot tolerance and escape.follower_min_error_m).
     """
     dg = np.sqrt(np.einsum("ik,ik->i", to_goal, to_goal))
     fr_n = np.sqrt(np.einsum("ik,ik->i", f_repulse, f_repulse))
@@ -125,7 +126,7 @@ def update_escape(
     n_hat = f_repulse / np.maximum(fr_n, _EPS)[:, None]
     g_hat = to_goal / np.maximum(dg, _EPS)[:, None]
     cosg = np.einsum("ik,ik->i", n_hat, g_hat)
-    cand = near & (cosg <= -ep.oppose_cos) & (dg > goal_tol_m)
+    cand = near & (cosg <= -ep.oppose_cos) & (dg > trigger_min_m)
     any_cand = bool(cand.any())
     if any_cand:
         fc = np.einsum("ik,ik->i", f_conservative, f_conservative)

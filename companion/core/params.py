@@ -38,7 +38,7 @@ def control_params(
     adj = adjacency(mission)
     adj.setflags(write=False)
     n = len(mission.vehicles)
-    tol = np.full(n, tol_.slot_tolerance_m)
+    tol = np.full(n, max(tol_.slot_tolerance_m, esc.follower_min_error_m))
     tol[mission.leader_index] = tol_.goal_radius_m
     everyone = np.ones(n, dtype=bool)
     everyone.setflags(write=False)
@@ -87,6 +87,6 @@ def control_params(
             cooldown_s=esc.cooldown_s,
             max_activations=esc.max_activations,
         ),
-        goal_tol_m=_frozen(tol),
+        trigger_min_m=_frozen(tol),
         all_present=everyone,
     )

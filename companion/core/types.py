@@ -79,7 +79,7 @@ class ControlParams:
     goal_speed_m_s: float
     slot_tolerance_m: float
     escape: EscapeParams
-    goal_tol_m: FloatArray  # (N,) goal radius (leader) / slot tolerance (followers) [m]
+    trigger_min_m: FloatArray  # (N,) no escape trigger closer to the goal than this [m]
     all_present: BoolArray  # (N,) all True
 
     @property

@@ -1,0 +1,45 @@
+# The paper's Fig. 5 case: a random field of balls from the seeded generator (reproducible).
+schema_version: 1
+name: paper_random
+description: Six UAVs through a seeded random field of ball obstacles (paper Fig. 5).
+origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}   # PX4 SITL default, Zurich
+vehicles:
+  - {id: L,  start_m: [0.0, 0.0, 30.0]}
+  - {id: F1, start_m: [-8.660254, -5.0, 30.0]}
+  - {id: F2, start_m: [-8.660254, 5.0, 30.0]}
+  - {id: F3, start_m: [-17.320508, -10.0, 30.0]}
+  - {id: F4, start_m: [-17.320508, 0.0, 30.0]}
+  - {id: F5, start_m: [-17.320508, 10.0, 30.0]}
+leader: L
+target_m: [220.0, 0.0, 30.0]
+on_arrival: hold
+formation:
+  heading: start_to_target
+  slots:                           # the paper's d and theta; bearing = theta / 2 (DESIGN.md 3)
+    - {vehicle: F1, distance_m: 10.0, bearing_deg: 30.0}
+    - {vehicle: F2, distance_m: 10.0, bearing_deg: -30.0}
+    - {vehicle: F3, distance_m: 20.0, bearing_deg: 30.0}
+    - {vehicle: F4, distance_m: 17.320508, bearing_deg: 0.0}
+    - {vehicle: F5, distance_m: 20.0, bearing_deg: -30.0}
+obstacles:
+  random:
+    count: 24
+    region_min_m: [30.0, -45.0, 15.0]
+    region_max_m: [190.0, 45.0, 45.0]
+    radius_range_m: [3.0, 7.0]
+    seed: 20201
+    min_gap_m: 15.0
+    min_spacing_m: 4.0
+graph: {kind: complete}
+gains: {k_a: 10.0, k_t: 1.0, k_r: 500.0, k_e: 0.5, k_d: 1.5, p_o_m: 15.0, eta: 0.3, d_star_m: 6.0}
+limits:
+  v_max_m_s: 5.0
+  a_max_m_s2: 6.0
+  climb_m_s: 3.0
+  descent_m_s: 2.0
+  min_separation_m: 2.0
+  vehicle_radius_m: 0.5
+  geofence: {min_m: [-100.0, -100.0, 2.0], max_m: [320.0, 150.0, 120.0]}
+escape: {method: rotating}
+tolerances: {goal_radius_m: 1.0, goal_speed_m_s: 0.5, slot_tolerance_m: 0.5}
+sim: {dt_s: 0.01, t_max_s: 300.0}
