@@ -50,7 +50,7 @@ def parse_mission(data: Any, *, source: str = "<mission>") -> Mission:
     try:
         mission = Mission.model_validate(data)
     except ValidationError as exc:
-        raise MissionError(source, [format_error(e) for e in exc.errors()]) from None
+        raise MissionError(source, _pydantic_problems(exc)) from None
     problems = cross_check(mission)
     if problems:
         raise MissionError(source, problems)
@@ -64,6 +64,20 @@ def parse_mission(data: Any, *, source: str = "<mission>") -> Mission:
             raise MissionError(source, [f"obstacles.random: {exc}"]) from None
     mission._balls = balls
     return mission
+
+
+def _pydantic_problems(exc: ValidationError) -> list[str]:
+    """One line per error, without length complaints caused by items that failed themselves."""
+    errors = exc.errors()
+    locs = [tuple(e.get("loc", ())) for e in errors]
+    keep = []
+    for e, loc in zip(errors, locs, strict=True):
+        if e.get("type") == "too_short" and any(
+            other[: len(loc)] == loc and len(other) > len(loc) for other in locs
+        ):
+            continue
+        keep.append(format_error(e))
+    return keep
 
 
 def loc_path(loc: Sequence[int | str]) -> str:
