@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import LightSource  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from companion.report.metrics import Scene  # noqa: E402
 from companion.report.trajectory import Trajectory  # noqa: E402
@@ -53,9 +54,13 @@ def _bounds(tr: Trajectory, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
         if near.any():
             lo = np.minimum(lo, (c[near] - r[near, None]).min(axis=0))
             hi = np.maximum(hi, (c[near] + r[near, None]).max(axis=0))
+    ground = lo[2] >= 0.0
     lo[2] = min(lo[2], 0.0)  # show the ground
     pad = 0.04 * float(np.max(hi - lo)) + 1.0
-    return lo - pad, hi + pad
+    lo, hi = lo - pad, hi + pad
+    if ground:
+        lo[2] = 0.0
+    return lo, hi
 
 
 def _title(ax: Any, text: str) -> None:
@@ -98,9 +103,11 @@ def plot_trajectories_3d(path: Path, tr: Trajectory, scene: Scene, *, title: str
     ax.set_zlim(lo[2], hi[2])
     span = np.maximum(hi - lo, 1e-6)
     ax.set_box_aspect(tuple(span / span.max()), zoom=1.15)
-    ax.set_xlabel("x east [m]")
-    ax.set_ylabel("y north [m]")
-    ax.set_zlabel("z up [m]")
+    ax.set_xlabel("x east [m]", labelpad=10)
+    ax.set_ylabel("y north [m]", labelpad=8)
+    ax.set_zlabel("z up [m]", labelpad=6)
+    for axis, extent in zip((ax.xaxis, ax.yaxis, ax.zaxis), span / span.max(), strict=True):
+        axis.set_major_locator(MaxNLocator(nbins=max(2, round(7 * float(extent))), integer=True))
     ax.view_init(elev=28, azim=-60)
     ax.legend(loc="upper left", fontsize=8, ncol=2, framealpha=0.85)
     _title(ax, title)
