@@ -1,0 +1,95 @@
+"""`iapf companion`: fly one vehicle of a mission over MAVLink, with the swarm on MQTT."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import signal
+import sys
+from pathlib import Path
+
+from companion.errors import MissionError, UsageError
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "companion",
+        help="fly one vehicle of a mission (runs on its companion computer or a field laptop)",
+        description="Fly one vehicle of MISSION: MAVLink to its autopilot, MQTT to the swarm.",
+    )
+    p.add_argument("--mission", required=True, type=Path, help="mission YAML file")
+    p.add_argument("--vehicle", required=True, help="this vehicle's id in the mission")
+    p.add_argument(
+        "--connect",
+        required=True,
+        help="autopilot link: udpin://HOST:PORT, udpout://HOST:PORT, tcpout://HOST:PORT, "
+        "serial:///dev/ttyACM0:57600",
+    )
+    p.add_argument("--broker", required=True, help="swarm broker, mqtt://HOST:PORT")
+    p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
+    p.add_argument("--no-arm", action="store_true", help="wait for a pilot to arm and take off")
+    p.add_argument("--log", type=Path, default=None, help="folder for this vehicle's logs")
+    p.add_argument("--rate", type=float, default=25.0, help="control rate [Hz of vehicle time]")
+    p.add_argument("--escape", choices=("none", "rotating"), default=None)
+    p.add_argument(
+        "--on-stop",
+        choices=("hold", "land"),
+        default="hold",
+        help="what the vehicle does when the companion is stopped mid-flight",
+    )
+    p.add_argument(
+        "--swarm-timeout",
+        type=float,
+        default=60.0,
+        help="how long to wait for every vehicle [s of vehicle time]",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.runtime import CompanionConfig
+
+    if args.rate < 20.0 or args.rate > 100.0:
+        print(f"iapf companion: --rate {args.rate:g}: expected 20..100 Hz", file=sys.stderr)
+        return 2
+    cfg = CompanionConfig(
+        mission_path=args.mission,
+        vehicle_id=args.vehicle,
+        connect=args.connect,
+        broker=args.broker,
+        link=args.link,
+        no_arm=args.no_arm,
+        log_dir=args.log,
+        rate_hz=args.rate,
+        escape=args.escape,
+        stop_action=args.on_stop,
+        swarm_timeout_s=args.swarm_timeout,
+    )
+    try:
+        return asyncio.run(_main(cfg))
+    except MissionError as exc:
+        for line in str(exc).splitlines():
+            print(f"iapf companion: {line}", file=sys.stderr)
+        return 2
+    except UsageError as exc:
+        print(f"iapf companion: {exc}", file=sys.stderr)
+        return 2
+
+
+async def _main(cfg: object) -> int:
+    from companion.runtime import Companion, CompanionConfig
+
+    assert isinstance(cfg, CompanionConfig)
+    comp = Companion(cfg)
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+    assert task is not None
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, task.cancel)
+    try:
+        return await comp.run()
+    except asyncio.CancelledError:
+        return 130  # stopped before the vehicle link was up
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)

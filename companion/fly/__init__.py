@@ -1,0 +1,1 @@
+"""Flying one vehicle of the swarm: frames, world state, phases, control loop, logs."""

@@ -1,0 +1,250 @@
+"""The mission phase machine of one companion: pure, on vehicle time, no I/O.
+
+connect -> healthy -> takeoff (or operator, with --no-arm) -> offboard -> wait_swarm
+-> assemble -> ready -> go -> arrived -> hold | land -> done.
+A failed phase ends in a defined outcome (hold in the air, land, or stay on the ground),
+never in silence; swarm commands (abort, hold, land) end the mission the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Literal
+
+
+class Phase(StrEnum):
+    CONNECT = "connect"
+    HEALTHY = "healthy"  # waiting for GPS, home, pre-arm checks
+    TAKEOFF = "takeoff"  # arm + take off to the start altitude
+    OPERATOR = "operator"  # --no-arm: wait for a pilot to arm and take off
+    OFFBOARD = "offboard"  # stream hold setpoints, then switch to OFFBOARD / GUIDED
+    WAIT_SWARM = "wait_swarm"  # every vehicle of the mission ready
+    ASSEMBLE = "assemble"  # followers fly to their slots, the leader holds its start
+    READY = "ready"  # in formation, waiting for the leader's go
+    GO = "go"  # the leader flies to the target
+    ARRIVED = "arrived"
+    HOLD = "hold"  # autopilot hold (PX4 AUTO.LOITER / ArduCopter LOITER)
+    LAND = "land"
+    DONE = "done"
+    FAILED = "failed"  # ended without a vehicle action (e.g. never left the ground)
+
+
+FLYING_PHASES = frozenset({Phase.OFFBOARD, Phase.WAIT_SWARM, Phase.ASSEMBLE, Phase.READY, Phase.GO})
+# Phases in which the companion streams setpoints.
+SWARM_READY_PHASES = frozenset(
+    {Phase.WAIT_SWARM, Phase.ASSEMBLE, Phase.READY, Phase.GO, Phase.ARRIVED}
+)
+
+Action = Literal["arm_takeoff", "enter_offboard", "hold", "land"]
+
+
+@dataclass(frozen=True, slots=True)
+class Timeouts:
+    """Phase deadlines on vehicle time [s]."""
+
+    connect_s: float = 30.0
+    healthy_s: float = 60.0
+    takeoff_s: float = 60.0
+    operator_s: float = 600.0
+    offboard_s: float = 15.0
+    swarm_s: float = 60.0
+    assemble_s: float = 60.0
+    go_s: float = 300.0
+    land_s: float = 120.0
+    offboard_stream_s: float = 1.2  # setpoints streamed before asking for OFFBOARD (PX4 wants ~1 s)
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """What the runtime knows at vehicle time ``t_s``."""
+
+    t_s: float
+    connected: bool = False
+    healthy: bool = False
+    armed: bool = False
+    at_altitude: bool = False
+    offboard_mode: bool = False
+    streaming_since_s: float | None = None
+    swarm_ready: bool = False  # every vehicle online and at least in wait_swarm
+    in_slot: bool = False  # follower: within slot tolerance; leader: at its start
+    followers_ready: bool = False  # leader: every present follower reports ready
+    leader_phase: str | None = None  # follower: the leader's last published phase
+    leader_lost: bool = False
+    leader_success: bool = False  # follower: the leader reported the mission a success
+    stalled: bool = False  # leader: no progress to the target for sim.stall_stop_s
+    arrived: bool = False  # leader: the core's arrived test holds
+    landed: bool = False
+    command: Literal["abort", "hold", "land"] | None = None
+    action_done: Action | None = None
+    action_failed: tuple[Action, str] | None = None
+
+
+@dataclass(slots=True)
+class PhaseMachine:
+    """Decides the next phase and the vehicle action to start; ``update`` is the only entry.
+
+    ``outcome`` is set once the mission is over: "success", or a one-line reason.
+    """
+
+    is_leader: bool
+    on_arrival: Literal["hold", "land"]
+    no_arm: bool = False
+    timeouts: Timeouts = field(default_factory=Timeouts)
+    phase: Phase = Phase.CONNECT
+    since_s: float | None = None
+    outcome: str | None = None
+    success: bool = False
+    pending: Action | None = None
+    history: list[tuple[float, Phase, str]] = field(default_factory=list)
+
+    def _to(self, phase: Phase, t_s: float, why: str = "") -> None:
+        self.phase = phase
+        self.since_s = t_s
+        self.history.append((t_s, phase, why))
+
+    def _act(self, action: Action) -> Action:
+        self.pending = action
+        return action
+
+    def _fail(
+        self, obs: Observation, why: str, airborne: bool, then: Literal["hold", "land"] = "hold"
+    ) -> Action | None:
+        """End the mission unsuccessfully: ``then`` in the air, nothing on the ground."""
+        self.outcome = why
+        self.success = False
+        if not airborne:
+            self._to(Phase.FAILED, obs.t_s, why)
+            return None
+        self._to(Phase.LAND if then == "land" else Phase.HOLD, obs.t_s, why)
+        return self._act(then)
+
+    @property
+    def finished(self) -> bool:
+        return self.phase in (Phase.DONE, Phase.FAILED)
+
+    def update(self, obs: Observation) -> Action | None:
+        """Advance on ``obs``; return the vehicle action to start now (at most one)."""
+        if self.since_s is None:
+            self.since_s = obs.t_s
+        if obs.action_done is not None and obs.action_done == self.pending:
+            self.pending = None
+        if obs.action_failed is not None:
+            action, why = obs.action_failed
+            self.pending = None
+            if action in ("hold", "land"):
+                self.outcome = self.outcome or f"{action} failed: {why}"
+                self._to(Phase.FAILED, obs.t_s, f"{action} failed: {why}")
+                return None
+            airborne = obs.armed and self.phase != Phase.HEALTHY and action != "arm_takeoff"
+            if action == "arm_takeoff" and obs.armed:
+                return self._fail(obs, f"takeoff failed: {why}", True, "land")
+            return self._fail(obs, f"{action} failed: {why}", airborne)
+        if self.finished:
+            return None
+        age = obs.t_s - self.since_s
+        flying = self.phase in FLYING_PHASES
+        if obs.command is not None and self.phase not in (Phase.HOLD, Phase.LAND):
+            airborne = obs.armed and self.phase not in (Phase.CONNECT, Phase.HEALTHY)
+            cmd_then: Literal["hold", "land"] = "hold" if obs.command == "hold" else "land"
+            return self._fail(obs, f"swarm command {obs.command}", airborne, cmd_then)
+        if flying and not self.is_leader:
+            if obs.leader_success and self.phase is Phase.GO:
+                self._to(Phase.ARRIVED, obs.t_s, "leader arrived")
+                self.success = True
+                self.outcome = "success"
+                return None
+            elif obs.leader_lost:
+                return self._fail(obs, "leader lost: holding", True)
+            elif obs.leader_phase in ("hold", "land", "failed"):
+                then: Literal["hold", "land"] = "land" if obs.leader_phase == "land" else "hold"
+                return self._fail(obs, f"leader ended the mission ({obs.leader_phase})", True, then)
+        p = self.phase
+        t = self.timeouts
+        if p is Phase.CONNECT:
+            if obs.connected:
+                self._to(Phase.HEALTHY, obs.t_s)
+            elif age > t.connect_s:
+                return self._fail(obs, "no usable telemetry from the autopilot", False)
+        elif p is Phase.HEALTHY:
+            if obs.healthy:
+                if self.no_arm:
+                    self._to(Phase.OPERATOR, obs.t_s)
+                else:
+                    self._to(Phase.TAKEOFF, obs.t_s)
+                    return self._act("arm_takeoff")
+            elif age > t.healthy_s:
+                return self._fail(obs, "vehicle not healthy (GPS, home, pre-arm)", False)
+        elif p is Phase.TAKEOFF:
+            if obs.at_altitude and self.pending is None:
+                self._to(Phase.OFFBOARD, obs.t_s)
+            elif age > t.takeoff_s:
+                return self._fail(obs, "start altitude not reached", obs.armed, "land")
+        elif p is Phase.OPERATOR:
+            if obs.armed and obs.at_altitude:
+                self._to(Phase.OFFBOARD, obs.t_s, "operator took off")
+            elif age > t.operator_s:
+                return self._fail(obs, "operator did not take off", obs.armed)
+        elif p is Phase.OFFBOARD:
+            if obs.offboard_mode and self.pending is None:
+                self._to(Phase.WAIT_SWARM, obs.t_s)
+            elif (
+                self.pending is None
+                and obs.streaming_since_s is not None
+                and obs.t_s - obs.streaming_since_s >= t.offboard_stream_s
+            ):
+                return self._act("enter_offboard")
+            elif age > t.offboard_s:
+                return self._fail(obs, "offboard mode not entered", True)
+        elif p is Phase.WAIT_SWARM:
+            if obs.swarm_ready:
+                self._to(Phase.ASSEMBLE, obs.t_s)
+            elif age > t.swarm_s:
+                return self._fail(obs, "swarm not ready in time", True)
+        elif p in (Phase.ASSEMBLE, Phase.READY):
+            if not flying_ok(obs):
+                return self._fail(obs, "left offboard mode", True)
+            if self.is_leader:
+                if obs.in_slot and obs.followers_ready:
+                    self._to(Phase.GO, obs.t_s, "formation assembled")
+            else:
+                if obs.leader_phase in ("go", "arrived"):
+                    self._to(Phase.GO, obs.t_s, "leader go")
+                elif p is Phase.ASSEMBLE and obs.in_slot:
+                    self._to(Phase.READY, obs.t_s)
+            if self.phase in (Phase.ASSEMBLE, Phase.READY) and age > t.assemble_s:
+                return self._fail(obs, "formation not assembled in time", True)
+        elif p is Phase.GO:
+            if not flying_ok(obs):
+                return self._fail(obs, "left offboard mode", True)
+            done = obs.arrived if self.is_leader else obs.leader_phase == "arrived"
+            if self.is_leader and obs.stalled:
+                return self._fail(obs, "stalled: no progress to the target", True)
+            if done:
+                self._to(Phase.ARRIVED, obs.t_s)
+                self.success = True
+                self.outcome = "success"
+            elif age > t.go_s:
+                return self._fail(obs, "target not reached in time", True)
+        elif p is Phase.ARRIVED:
+            if self.on_arrival == "land":
+                self._to(Phase.LAND, obs.t_s)
+                return self._act("land")
+            self._to(Phase.HOLD, obs.t_s)
+            return self._act("hold")
+        elif p is Phase.HOLD:
+            if self.pending is None:
+                self._to(Phase.DONE, obs.t_s)
+        elif p is Phase.LAND:
+            if self.pending is None and obs.landed:
+                self._to(Phase.DONE, obs.t_s)
+            elif age > t.land_s:
+                self.outcome = "landing not confirmed"
+                self.success = False
+                self._to(Phase.FAILED, obs.t_s, "landing not confirmed")
+        return None
+
+
+def flying_ok(obs: Observation) -> bool:
+    """Still under our control: armed and in the setpoint-following mode."""
+    return obs.armed and obs.offboard_mode

@@ -1,0 +1,411 @@
+"""`iapf run`'s supervisor: child processes, live progress, the run folder, orderly shutdown."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Literal
+
+import aiomqtt
+import numpy as np
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from companion.core.params import control_params
+from companion.errors import MalformedMessage, UsageError
+from companion.fly.merge import merge_logs
+from companion.mission import Mission
+from companion.swarm.bus import parse_broker_url
+from companion.swarm.codec import StateMsg, StatusMsg, decode_state, decode_status
+from companion.swarm.topics import Topics
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class RunOptions:
+    mission_path: Path
+    out_dir: Path
+    speedup: float = 1.0
+    broker: str | None = None
+    autopilot: Literal["px4", "ardupilot"] = "px4"
+    escape: Literal["none", "rotating"] = "rotating"
+    link: Literal["pymavlink", "mavsdk"] = "pymavlink"
+    rate_hz: float = 25.0
+    base_port: int | None = None
+    plots: bool = True
+    timeout_s: float | None = None
+    ready_timeout_s: float = 60.0
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def free_udp_base(count: int) -> int:
+    """A base port with base..base+count-1 free for UDP on 127.0.0.1."""
+    for _ in range(100):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s0:
+            s0.bind(("127.0.0.1", 0))
+            base = int(s0.getsockname()[1])
+        if base + count >= 65535:
+            continue
+        socks: list[socket.socket] = []
+        try:
+            for i in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+        return base
+    raise UsageError(f"no run of {count} free UDP ports on 127.0.0.1")
+
+
+class Child:
+    """One child process, its log file, and a READY wait on its stdout."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path) -> None:
+        self.name = name
+        self.argv = argv
+        self.log_path = log_path
+        self.proc: asyncio.subprocess.Process | None = None
+        self._log: IO[bytes] | None = None
+        self._pump: asyncio.Task[None] | None = None
+
+    async def start(self, *, wait_ready_s: float | None) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = self.log_path.open("wb")
+        self.proc = await asyncio.create_subprocess_exec(
+            *self.argv,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=self._log,
+            start_new_session=True,  # Ctrl-C in the terminal goes to us; we stop the children
+        )
+        if wait_ready_s is not None:
+            assert self.proc.stdout is not None
+            try:
+                async with asyncio.timeout(wait_ready_s):
+                    while True:
+                        line = await self.proc.stdout.readline()
+                        if not line:
+                            rc = await self.proc.wait()
+                            raise UsageError(
+                                f"{self.name} exited with status {rc} before READY "
+                                f"(see {self.log_path})"
+                            )
+                        self._log.write(line)
+                        if line.strip() == b"READY":
+                            break
+            except TimeoutError:
+                raise UsageError(
+                    f"{self.name} did not print READY within {wait_ready_s:g} s "
+                    f"(see {self.log_path})"
+                ) from None
+        self._pump = asyncio.get_running_loop().create_task(self._drain())
+
+    async def _drain(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None and self._log is not None
+        while chunk := await self.proc.stdout.read(65536):
+            self._log.write(chunk)
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.proc is None else self.proc.returncode
+
+    async def wait(self) -> int:
+        assert self.proc is not None
+        return await self.proc.wait()
+
+    def signal(self, sig: int) -> None:
+        if self.proc is not None and self.proc.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.send_signal(sig)
+
+    async def stop(self, grace_s: float) -> int | None:
+        """SIGTERM, then SIGKILL after ``grace_s``."""
+        if self.proc is None:
+            return None
+        self.signal(signal.SIGTERM)
+        try:
+            async with asyncio.timeout(grace_s):
+                await self.proc.wait()
+        except TimeoutError:
+            self.signal(signal.SIGKILL)
+            await self.proc.wait()
+        if self._pump is not None:
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._pump
+        if self._log is not None:
+            self._log.close()
+        return self.proc.returncode
+
+
+class Progress:
+    """The swarm as seen on the bus: latest state and status of every vehicle."""
+
+    def __init__(self, mission: Mission) -> None:
+        self.mission = mission
+        self.params = control_params(mission)
+        self.states: dict[str, StateMsg] = {}
+        self.statuses: dict[str, StatusMsg] = {}
+        self.d0: float | None = None
+
+    def on_message(self, topics: Topics, topic: str, payload: bytes) -> tuple[str, str] | None:
+        parsed = topics.parse(topic)
+        if parsed is None or not payload:
+            return None
+        vid, kind = parsed
+        try:
+            if kind == "state":
+                self.states[vid] = decode_state(payload)
+            elif kind == "status":
+                prev = self.statuses.get(vid)
+                st = decode_status(payload)
+                self.statuses[vid] = st
+                if prev is None or prev.phase != st.phase or prev.online != st.online:
+                    return (vid, st.phase if st.online else f"offline ({st.detail})")
+        except MalformedMessage:
+            return None
+        return None
+
+    def table(self, wall_s: float) -> Table:
+        ids = self.mission.vehicle_ids
+        lead = self.mission.leader_index
+        target = np.asarray(self.mission.target_m)
+        lead_state = self.states.get(ids[lead])
+        title = f"{self.mission.name}  t={wall_s:5.1f} s wall"
+        if lead_state is not None:
+            d = float(np.linalg.norm(np.asarray(lead_state.q_m) - target))
+            if self.d0 is None and lead_state.phase == "go":
+                self.d0 = d
+            if self.d0:
+                pct = 100.0 * max(0.0, 1.0 - d / self.d0)
+                title += f"   leader to target: {d:6.1f} m ({pct:3.0f} %)"
+        t = Table(title=title, title_justify="left")
+        for col in ("vehicle", "phase", "x [m]", "y [m]", "z [m]", "|v| [m/s]", "slot err [m]"):
+            t.add_column(col, justify="right" if "[" in col else "left")
+        for j, vid in enumerate(ids):
+            st = self.states.get(vid)
+            su = self.statuses.get(vid)
+            phase = su.phase if su is not None else "-"
+            if su is not None and not su.online:
+                phase = f"offline ({su.detail})"
+            if st is None:
+                t.add_row(vid, phase, "-", "-", "-", "-", "-")
+                continue
+            err = "-"
+            if j != lead and lead_state is not None:
+                slot = np.asarray(lead_state.q_m) + self.params.offsets_m[j]
+                err = f"{float(np.linalg.norm(np.asarray(st.q_m) - slot)):.2f}"
+            q = st.q_m
+            t.add_row(
+                vid + (" (L)" if j == lead else ""),
+                phase,
+                f"{q[0]:.1f}",
+                f"{q[1]:.1f}",
+                f"{q[2]:.1f}",
+                f"{float(np.linalg.norm(st.v_m_s)):.2f}",
+                err,
+            )
+        return t
+
+
+class Supervisor:
+    def __init__(self, mission: Mission, opts: RunOptions) -> None:
+        self.mission = mission
+        self.opts = opts
+        self.console = Console(stderr=False, highlight=False)
+        self.progress = Progress(mission)
+        self.interrupted = False
+
+    async def run(self) -> int:
+        opts, mission = self.opts, self.mission
+        out = opts.out_dir
+        out.mkdir(parents=True, exist_ok=True)
+        py = sys.executable
+        n = len(mission.vehicles)
+        t_start = time.perf_counter()
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+
+        def on_signal() -> None:
+            self.interrupted = True
+            stop.set()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, on_signal)
+        children: list[Child] = []
+        companions: list[Child] = []
+        try:
+            if opts.broker is None:
+                port = free_tcp_port()
+                broker_url = f"mqtt://127.0.0.1:{port}"
+                broker = Child(
+                    "broker",
+                    [py, "-m", "companion.swarm.broker", "--port", str(port)],
+                    out / "broker.log",
+                )
+                await broker.start(wait_ready_s=opts.ready_timeout_s)
+                children.append(broker)
+            else:
+                broker_url = opts.broker
+            base = opts.base_port or free_udp_base(n)
+            emu = Child(
+                "emulator",
+                [
+                    py, "-m", "sim_bridge",
+                    "--mission", str(opts.mission_path),
+                    "--base-port", str(base),
+                    "--autopilot", opts.autopilot,
+                    "--speedup", f"{opts.speedup:g}",
+                ],
+                out / "emulator.log",
+            )  # fmt: skip
+            await emu.start(wait_ready_s=opts.ready_timeout_s)
+            children.append(emu)
+            vdirs = {vid: out / "vehicles" / vid for vid in mission.vehicle_ids}
+            for i, vid in enumerate(mission.vehicle_ids):
+                argv = [
+                    py, "-m", "companion", "companion",
+                    "--mission", str(opts.mission_path),
+                    "--vehicle", vid,
+                    "--connect", f"udpin://127.0.0.1:{base + i}",
+                    "--broker", broker_url,
+                    "--link", opts.link,
+                    "--log", str(vdirs[vid]),
+                    "--rate", f"{opts.rate_hz:g}",
+                    "--escape", opts.escape,
+                ]  # fmt: skip
+                c = Child(vid, argv, vdirs[vid] / "companion.log")
+                await c.start(wait_ready_s=None)
+                companions.append(c)
+            rcs = await self._supervise(companions, broker_url, stop, t_start)
+        finally:
+            for c in companions:
+                c.signal(signal.SIGTERM)
+            await asyncio.gather(*(c.stop(15.0) for c in companions))
+            for c in reversed(children):
+                await c.stop(5.0)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
+        wall = time.perf_counter() - t_start
+        return self._report(vdirs, rcs, wall)
+
+    async def _supervise(
+        self, companions: list[Child], broker_url: str, stop: asyncio.Event, t_start: float
+    ) -> dict[str, int | None]:
+        opts = self.opts
+        limit = opts.timeout_s
+        if limit is None:
+            limit = 120.0 + (self.mission.sim.t_max_s + 180.0) / opts.speedup
+        waits = {c.name: asyncio.ensure_future(c.wait()) for c in companions}
+        all_done = asyncio.gather(*waits.values())
+        stop_wait = asyncio.ensure_future(stop.wait())
+        live: Live | None = None
+        if self.console.is_terminal:
+            live = Live(self.progress.table(0.0), console=self.console, refresh_per_second=4)
+            live.start()
+        watcher = asyncio.ensure_future(self._watch(broker_url, live, t_start))
+        try:
+            done, _ = await asyncio.wait(
+                {all_done, stop_wait}, timeout=limit, return_when=asyncio.FIRST_COMPLETED
+            )
+            if all_done not in done:
+                why = "interrupted" if stop.is_set() else f"timeout after {limit:.0f} s"
+                self.console.print(f"[yellow]{why}: holding every vehicle and stopping[/]")
+                if not stop.is_set():
+                    self.timed_out = True
+        finally:
+            watcher.cancel()
+            stop_wait.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await watcher
+            if live is not None:
+                live.update(self.progress.table(time.perf_counter() - t_start))
+                live.stop()
+        if not all_done.done():
+            for c in companions:
+                c.signal(signal.SIGTERM)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(20.0):
+                    await all_done
+        all_done.cancel()
+        return {name: c.returncode for name, c in zip(waits, companions, strict=True)}
+
+    async def _watch(self, broker_url: str, live: Live | None, t_start: float) -> None:
+        b = parse_broker_url(broker_url)
+        topics = Topics(self.mission.name)
+        while True:
+            try:
+                async with aiomqtt.Client(
+                    b.host, b.port, identifier=f"iapf-run-{self.mission.name}-{id(self)}"
+                ) as client:
+                    await client.subscribe(topics.all_state, qos=0)
+                    await client.subscribe(topics.all_status, qos=1)
+                    last = 0.0
+                    async for msg in client.messages:
+                        payload = msg.payload if isinstance(msg.payload, bytes) else b""
+                        change = self.progress.on_message(topics, str(msg.topic), payload)
+                        now = time.perf_counter() - t_start
+                        if change is not None and live is None:
+                            self.console.print(f"{now:7.1f} s  {change[0]}: {change[1]}")
+                        if live is not None and now - last > 0.25:
+                            last = now
+                            live.update(self.progress.table(now))
+            except aiomqtt.MqttError:
+                await asyncio.sleep(0.5)
+
+    timed_out = False
+
+    def _report(self, vdirs: dict[str, Path], rcs: dict[str, int | None], wall: float) -> int:
+        from companion.cli.simulate import succeeded, summary_table
+        from companion.report.writer import write_report
+
+        out = self.opts.out_dir
+        mission = self.mission.with_escape(self.opts.escape)
+        traj = merge_logs(mission, vdirs)
+        for vid, rc in rcs.items():
+            if rc not in (0, None):
+                self.console.print(
+                    f"[red]{vid}: companion exited with status {rc}[/] "
+                    f"(log: {vdirs[vid] / 'companion.log'})"
+                )
+        if traj is None:
+            self.console.print(
+                f"[bold red]FAILED[/]: the swarm never reached the go phase; logs in {out}/"
+            )
+            return 130 if self.interrupted else 1
+        summary = write_report(
+            out,
+            mission,
+            traj,
+            wall_time_s=wall,
+            plots=self.opts.plots,
+            producer="iapf run",
+            autopilot=self.opts.autopilot,
+            link=self.opts.link,
+            speedup=self.opts.speedup,
+            companion_exit_status=rcs,
+        )
+        self.console.print(summary_table(summary))
+        ok = succeeded(summary) and all(rc == 0 for rc in rcs.values())
+        verdict = "[bold green]success[/]" if ok else "[bold red]FAILED[/]"
+        self.console.print(f"{verdict}; report in {out}/", soft_wrap=True)
+        if self.interrupted:
+            return 130
+        return 0 if ok else 1

@@ -1,0 +1,1 @@
+"""The vehicle link: MAVLink codec (no I/O), message translation, asyncio transports, backends."""

@@ -1,0 +1,63 @@
+"""The vehicle-link interface the runtime flies through; the pymavlink and MAVSDK backends implement it."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from companion.mavlink.flavour import Flavour
+from companion.mavlink.types import GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
+
+
+class VehicleLink(Protocol):
+    """One autopilot, seen from its companion. All vectors are local NED at the EKF origin.
+
+    Commands raise ``CommandRejected`` (with the MAVLink result code) when refused and
+    ``WaitTimeout`` (naming what was awaited) when the autopilot does not answer in time.
+    """
+
+    @property
+    def flavour(self) -> Flavour: ...
+
+    @property
+    def peer(self) -> str: ...
+
+    @property
+    def sysid(self) -> int: ...
+
+    def status(self) -> VehicleStatus | None: ...
+
+    def kinematics(self) -> Kinematics | None: ...
+
+    def global_fix(self) -> GlobalFix | None: ...
+
+    def origin(self) -> GeoPoint | None:
+        """The EKF origin (GPS_GLOBAL_ORIGIN), None until the vehicle has sent it."""
+        ...
+
+    def unix_minus_boot_s(self) -> float | None:
+        """Vehicle UNIX time minus vehicle boot time (from SYSTEM_TIME), None if unknown."""
+        ...
+
+    async def next_kinematics(self, timeout_s: float) -> Kinematics:
+        """Wait for a LOCAL_POSITION_NED sample newer than the last one returned."""
+        ...
+
+    async def arm(self) -> None: ...
+
+    async def takeoff(self, alt_rel_m: float) -> None:
+        """Arm-and-go sequence of the flavour up to the takeoff command (not the climb)."""
+        ...
+
+    async def enter_offboard(self) -> None:
+        """Switch to the mode that follows setpoints (PX4 OFFBOARD, ArduCopter GUIDED)."""
+        ...
+
+    async def hold(self) -> None: ...
+
+    async def land(self) -> None: ...
+
+    def send_setpoint(self, vel_ned_m_s: Vec3, acc_ned_m_s2: Vec3) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED, frame LOCAL_NED, type_mask 3079 (velocity + accel)."""
+        ...
+
+    def counters(self) -> dict[str, int]: ...

@@ -1,0 +1,61 @@
+"""MAVLink 2 codec over pymavlink: bytes in -> messages out, messages in -> bytes out; no I/O."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+MAVLinkMessage = mavlink.MAVLink_message
+
+
+@dataclass(slots=True)
+class CodecCounters:
+    """What the codec has seen: good messages, and bytes it had to drop."""
+
+    received: int = 0
+    bad_frames: int = 0
+    sent: int = 0
+    by_type: dict[str, int] = field(default_factory=dict)
+
+
+class MavCodec:
+    """One MAVLink 2 parser/encoder for one peer.
+
+    ``decode`` accepts any chunk of bytes (a datagram, a piece of a stream) and returns the
+    complete, CRC-valid messages in it; garbage, truncated frames and bad CRCs are counted in
+    ``counters.bad_frames`` and dropped. ``encode`` stamps our system/component id and sequence.
+    """
+
+    def __init__(self, system_id: int, component_id: int) -> None:
+        self._mav = mavlink.MAVLink(None, system_id, component_id)
+        self._mav.robust_parsing = True
+        self.counters = CodecCounters()
+
+    @property
+    def mav(self) -> mavlink.MAVLink:
+        """The pymavlink object, for its ``*_encode`` message constructors."""
+        return self._mav
+
+    def decode(self, data: bytes) -> list[MAVLinkMessage]:
+        try:
+            parsed = self._mav.parse_buffer(data)
+        except Exception:  # pymavlink raises bare MAVError/struct.error on some garbage
+            self.counters.bad_frames += 1
+            return []
+        out: list[MAVLinkMessage] = []
+        for msg in parsed or ():
+            kind = msg.get_type()
+            if kind in ("BAD_DATA", "UNKNOWN"):
+                self.counters.bad_frames += 1
+                continue
+            self.counters.received += 1
+            self.counters.by_type[kind] = self.counters.by_type.get(kind, 0) + 1
+            out.append(msg)
+        return out
+
+    def encode(self, msg: MAVLinkMessage) -> bytes:
+        buf: bytes = msg.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        self.counters.sent += 1
+        return buf

@@ -1,0 +1,497 @@
+"""The pymavlink backend: MavCodec over an asyncio transport, heartbeats, streams, commands."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from types import TracebackType
+from typing import Any, Self
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.errors import CommandRejected, UsageError, WaitTimeout
+from companion.mavlink.codec import MavCodec, MAVLinkMessage
+from companion.mavlink.flavour import Flavour, ModeRequest, flavour_from_heartbeat
+from companion.mavlink.transport import Transport, open_transport
+from companion.mavlink.types import GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
+from companion.mavlink.url import LinkUrl
+
+log = logging.getLogger(__name__)
+
+TYPE_MASK_VEL_ACC = 3079  # 0x0C07: ignore position, yaw, yaw rate (DESIGN.md §4)
+_NAN = float("nan")
+
+
+def _result_name(result: int) -> str:
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name if entry is not None else f"MAV_RESULT_{result}"
+
+
+def _command_name(command: int) -> str:
+    entry = mavlink.enums["MAV_CMD"].get(command)
+    return entry.name if entry is not None else f"MAV_CMD_{command}"
+
+
+class MavlinkLink:
+    """One autopilot over one transport, pymavlink used as the codec only.
+
+    The link locks onto the first system whose HEARTBEAT names an autopilot (PX4 or ArduPilot)
+    and ignores (counts) everything from other systems. It sends its own HEARTBEAT as an
+    onboard controller (same sysid as the vehicle, compid 191) once per second of vehicle time.
+    """
+
+    def __init__(
+        self,
+        url: LinkUrl,
+        *,
+        telemetry_hz: float = 50.0,
+        command_timeout_s: float = 1.0,
+        command_retries: int = 3,
+        name: str = "vehicle",
+    ) -> None:
+        self._url = url
+        self._name = name
+        self._telemetry_hz = telemetry_hz
+        self._cmd_timeout_s = command_timeout_s
+        self._cmd_retries = command_retries
+        self._codec = MavCodec(0, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
+        self._transport: Transport | None = None
+        self._stack: contextlib.AsyncExitStack | None = None
+        self._tg: asyncio.TaskGroup | None = None
+        self._hb_task: asyncio.Task[None] | None = None
+        self._entered = False
+        self._flavour: Flavour | None = None
+        self._target: tuple[int, int] | None = None
+        self._locked = asyncio.Event()
+        self._status: VehicleStatus | None = None
+        self._armed = False
+        self._mode = ""
+        self._landed_state = 0
+        self._gps_ok = False
+        self._prearm_ok = False
+        self._home: GeoPoint | None = None
+        self._origin: GeoPoint | None = None
+        self._kin: Kinematics | None = None
+        self._kin_returned_t = -1.0
+        self._kin_event = asyncio.Event()
+        self._hb_event = asyncio.Event()
+        self._second_event = asyncio.Event()
+        self._global: GlobalFix | None = None
+        self._unix_minus_boot: float | None = None
+        self._acks: dict[int, asyncio.Future[int]] = {}
+        self._params: dict[str, asyncio.Future[float]] = {}
+        self._count: dict[str, int] = {"foreign": 0, "setpoints": 0, "statustext": 0}
+
+    # -- lifetime -----------------------------------------------------------------------
+
+    async def __aenter__(self) -> Self:
+        if self._entered:
+            raise RuntimeError("MavlinkLink is not re-entrant")
+        self._entered = True
+        self._stack = contextlib.AsyncExitStack()
+        await self._stack.__aenter__()
+        try:
+            self._transport = await self._stack.enter_async_context(
+                open_transport(self._url, self._on_data)
+            )
+            self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
+            self._hb_task = self._tg.create_task(self._heartbeat_loop())
+        except BaseException:
+            await self._stack.__aexit__(None, None, None)
+            raise
+        return self
+
+    async def __aexit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        assert self._stack is not None
+        if self._hb_task is not None:
+            self._hb_task.cancel()
+        await self._stack.__aexit__(et, e, tb)
+
+    # -- the interface --------------------------------------------------------------------
+
+    @property
+    def flavour(self) -> Flavour:
+        if self._flavour is None:
+            raise UsageError("link not connected yet: call wait_connected() first")
+        return self._flavour
+
+    @property
+    def peer(self) -> str:
+        tail = f" sysid {self._target[0]}" if self._target else ""
+        return f"{self._url}{tail}"
+
+    @property
+    def sysid(self) -> int:
+        return self._target[0] if self._target else 0
+
+    def status(self) -> VehicleStatus | None:
+        return self._status
+
+    def kinematics(self) -> Kinematics | None:
+        return self._kin
+
+    def global_fix(self) -> GlobalFix | None:
+        return self._global
+
+    def origin(self) -> GeoPoint | None:
+        return self._origin
+
+    def home(self) -> GeoPoint | None:
+        return self._home
+
+    def unix_minus_boot_s(self) -> float | None:
+        return self._unix_minus_boot
+
+    def counters(self) -> dict[str, int]:
+        c = self._codec.counters
+        return {"rx": c.received, "bad_frames": c.bad_frames, "tx": c.sent, **self._count}
+
+    async def wait_connected(self, timeout_s: float) -> None:
+        """Wait for an autopilot's HEARTBEAT, then request the streams the companion needs."""
+        try:
+            async with asyncio.timeout(timeout_s):
+                await self._locked.wait()
+        except TimeoutError:
+            raise WaitTimeout(
+                f"no autopilot HEARTBEAT on {self._url} within {timeout_s:g} s"
+            ) from None
+        self._send_heartbeat()
+        await self._request_streams()
+
+    async def next_kinematics(self, timeout_s: float) -> Kinematics:
+        try:
+            async with asyncio.timeout(timeout_s):
+                while self._kin is None or self._kin.time_boot_s <= self._kin_returned_t:
+                    self._kin_event.clear()
+                    await self._kin_event.wait()
+        except TimeoutError:
+            raise WaitTimeout(
+                f"no LOCAL_POSITION_NED from {self.peer} within {timeout_s:g} s"
+            ) from None
+        self._kin_returned_t = self._kin.time_boot_s
+        return self._kin
+
+    async def arm(self) -> None:
+        await self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        await self._wait_heartbeat(lambda: self._armed, "armed in HEARTBEAT")
+
+    async def takeoff(self, alt_rel_m: float) -> None:
+        fl = self.flavour
+        if fl.name == "px4":
+            await self.set_param("MIS_TAKEOFF_ALT", alt_rel_m)
+            await self.arm()
+            await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([_NAN] * 7))
+        else:
+            await self.set_mode(fl.offboard)
+            await self.arm()
+            await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, _NAN, _NAN, _NAN, alt_rel_m)
+
+    async def enter_offboard(self) -> None:
+        await self.set_mode(self.flavour.offboard)
+
+    async def hold(self) -> None:
+        await self.set_mode(self.flavour.hold)
+
+    async def land(self) -> None:
+        await self.set_mode(self.flavour.land)
+
+    def send_setpoint(self, vel_ned_m_s: Vec3, acc_ned_m_s2: Vec3) -> None:
+        if self._target is None or self._kin is None:
+            return
+        msg = self._codec.mav.set_position_target_local_ned_encode(
+            int(self._kin.time_boot_s * 1000) & 0xFFFFFFFF,
+            self._target[0],
+            self._target[1],
+            mavlink.MAV_FRAME_LOCAL_NED,
+            TYPE_MASK_VEL_ACC,
+            0.0,
+            0.0,
+            0.0,
+            *vel_ned_m_s,
+            *acc_ned_m_s2,
+            0.0,
+            0.0,
+        )
+        self._count["setpoints"] += 1
+        self._send(msg)
+
+    # -- commands ---------------------------------------------------------------------------
+
+    async def command(self, command: int, *params: float) -> None:
+        """COMMAND_LONG with retries; returns on ACCEPTED, raises CommandRejected otherwise."""
+        if self._target is None:
+            raise UsageError("link not connected yet: call wait_connected() first")
+        name = _command_name(command)
+        p = list(params) + [0.0] * (7 - len(params))
+        if command in self._acks:
+            raise UsageError(f"{name} already in flight to {self.peer}")
+        fut: asyncio.Future[int] = asyncio.get_running_loop().create_future()
+        self._acks[command] = fut
+        try:
+            for attempt in range(self._cmd_retries + 1):
+                self._send(
+                    self._codec.mav.command_long_encode(
+                        self._target[0], self._target[1], command, attempt, *p
+                    )
+                )
+                try:
+                    async with asyncio.timeout(self._cmd_timeout_s):
+                        result = await asyncio.shield(fut)
+                except TimeoutError:
+                    continue
+                while result == mavlink.MAV_RESULT_IN_PROGRESS:
+                    fut = asyncio.get_running_loop().create_future()
+                    self._acks[command] = fut
+                    try:
+                        async with asyncio.timeout(10 * self._cmd_timeout_s):
+                            result = await fut
+                    except TimeoutError:
+                        raise WaitTimeout(
+                            f"final COMMAND_ACK for {name} from {self.peer}"
+                        ) from None
+                if result != mavlink.MAV_RESULT_ACCEPTED:
+                    raise CommandRejected(name, result, _result_name(result), self.peer)
+                log.info("%s: %s accepted", self._name, name)
+                return
+            raise WaitTimeout(
+                f"COMMAND_ACK for {name} from {self.peer} "
+                f"({self._cmd_retries + 1} attempts, {self._cmd_timeout_s:g} s each)"
+            )
+        finally:
+            self._acks.pop(command, None)
+
+    async def set_mode(self, mode: ModeRequest) -> None:
+        await self.command(mavlink.MAV_CMD_DO_SET_MODE, mode.param1, mode.param2, mode.param3)
+        await self._wait_heartbeat(
+            lambda: self._mode == mode.name, f"mode {mode.name} in HEARTBEAT"
+        )
+
+    async def set_param(self, name: str, value: float) -> None:
+        """PARAM_SET (REAL32) until a PARAM_VALUE with the same name and value comes back."""
+        assert self._target is not None
+        fut: asyncio.Future[float] = asyncio.get_running_loop().create_future()
+        self._params[name] = fut
+        try:
+            for _ in range(self._cmd_retries + 1):
+                self._send(
+                    self._codec.mav.param_set_encode(
+                        self._target[0],
+                        self._target[1],
+                        name.encode(),
+                        value,
+                        mavlink.MAV_PARAM_TYPE_REAL32,
+                    )
+                )
+                try:
+                    async with asyncio.timeout(self._cmd_timeout_s):
+                        got = await asyncio.shield(fut)
+                except TimeoutError:
+                    continue
+                if not math.isclose(got, value, rel_tol=1e-5, abs_tol=1e-6):
+                    raise CommandRejected(
+                        f"PARAM_SET {name}={value:g}", -1, f"kept {got:g}", self.peer
+                    )
+                return
+            raise WaitTimeout(f"PARAM_VALUE {name} from {self.peer}")
+        finally:
+            self._params.pop(name, None)
+
+    async def _wait_heartbeat(self, pred: Any, what: str, timeout_s: float = 5.0) -> None:
+        try:
+            async with asyncio.timeout(timeout_s):
+                while not pred():
+                    self._hb_event.clear()
+                    await self._hb_event.wait()
+        except TimeoutError:
+            raise WaitTimeout(f"{what} from {self.peer} within {timeout_s:g} s") from None
+
+    async def _request_streams(self) -> None:
+        fl = self.flavour
+        assert self._target is not None
+        if fl.needs_stream_requests:
+            for stream, hz in (
+                (mavlink.MAV_DATA_STREAM_POSITION, self._telemetry_hz),
+                (mavlink.MAV_DATA_STREAM_EXTENDED_STATUS, 2),
+                (mavlink.MAV_DATA_STREAM_EXTRA1, 4),
+            ):
+                self._send(
+                    self._codec.mav.request_data_stream_encode(
+                        self._target[0], self._target[1], stream, int(hz), 1
+                    )
+                )
+        rates = {
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._telemetry_hz,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+            mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: 5.0,
+        }
+        for msg_id, hz in rates.items():
+            try:
+                await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            except (CommandRejected, WaitTimeout) as exc:
+                log.warning("%s: stream request for message %d: %s", self._name, msg_id, exc)
+        for msg_id in (
+            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+        ):
+            try:
+                await self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, msg_id)
+            except (CommandRejected, WaitTimeout) as exc:
+                log.warning("%s: request for message %d: %s", self._name, msg_id, exc)
+
+    # -- I/O --------------------------------------------------------------------------------
+
+    def _send(self, msg: MAVLinkMessage) -> None:
+        if self._transport is not None:
+            self._transport.send(self._codec.encode(msg))
+
+    def _send_heartbeat(self) -> None:
+        if self._target is None:
+            return
+        self._send(
+            self._codec.mav.heartbeat_encode(
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                mavlink.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                mavlink.MAV_STATE_ACTIVE,
+            )
+        )
+
+    async def _heartbeat_loop(self) -> None:
+        while True:
+            self._second_event.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(1.0):
+                    await self._second_event.wait()
+            self._send_heartbeat()
+
+    def _on_data(self, data: bytes) -> None:
+        rx = time.perf_counter()
+        for msg in self._codec.decode(data):
+            self._handle(msg, rx)
+
+    def _handle(self, msg: MAVLinkMessage, rx: float) -> None:
+        kind = msg.get_type()
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if self._target is None:
+            if kind != "HEARTBEAT":
+                return
+            fl = flavour_from_heartbeat(msg.autopilot)
+            if fl is None:
+                return
+            self._target = src
+            self._flavour = fl
+            self._codec.mav.srcSystem = src[0]
+            log.info(
+                "%s: %s autopilot sysid %d compid %d on %s", self._name, fl.name, *src, self._url
+            )
+            self._locked.set()
+        if src[0] != self._target[0]:
+            self._count["foreign"] += 1
+            return
+        handler = _HANDLERS.get(kind)
+        if handler is not None:
+            handler(self, msg, rx)
+
+    def _on_heartbeat(self, msg: Any, rx: float) -> None:
+        if (msg.get_srcSystem(), msg.get_srcComponent()) != self._target:
+            return
+        self._armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        self._mode = self.flavour.mode_name(msg.custom_mode)
+        self._update_status()
+        self._hb_event.set()
+
+    def _on_local_position(self, msg: Any, rx: float) -> None:
+        t = msg.time_boot_ms / 1000.0
+        prev = self._kin
+        self._kin = Kinematics(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), rx)
+        self._kin_event.set()
+        if prev is None or int(t) != int(prev.time_boot_s):
+            self._second_event.set()
+
+    def _on_global_position(self, msg: Any, rx: float) -> None:
+        self._global = GlobalFix(
+            msg.time_boot_ms / 1000.0,
+            msg.lat / 1e7,
+            msg.lon / 1e7,
+            msg.alt / 1000.0,
+            msg.relative_alt / 1000.0,
+            (msg.vx / 100.0, msg.vy / 100.0, msg.vz / 100.0),
+        )
+
+    def _on_origin(self, msg: Any, rx: float) -> None:
+        self._origin = GeoPoint(msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+
+    def _on_home(self, msg: Any, rx: float) -> None:
+        self._home = GeoPoint(msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+        self._update_status()
+
+    def _on_sys_status(self, msg: Any, rx: float) -> None:
+        gps = mavlink.MAV_SYS_STATUS_SENSOR_GPS
+        self._gps_ok = bool(msg.onboard_control_sensors_health & gps)
+        prearm = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        if msg.onboard_control_sensors_present & prearm:
+            self._prearm_ok = bool(msg.onboard_control_sensors_health & prearm)
+        else:
+            self._prearm_ok = True
+        self._update_status()
+
+    def _on_ext_state(self, msg: Any, rx: float) -> None:
+        self._landed_state = msg.landed_state
+        self._update_status()
+
+    def _on_system_time(self, msg: Any, rx: float) -> None:
+        if msg.time_unix_usec > 0:
+            self._unix_minus_boot = msg.time_unix_usec / 1e6 - msg.time_boot_ms / 1000.0
+
+    def _on_ack(self, msg: Any, rx: float) -> None:
+        if msg.target_system not in (0, self._codec.mav.srcSystem):
+            return
+        if msg.target_component not in (0, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER):
+            return
+        fut = self._acks.get(msg.command)
+        if fut is not None and not fut.done():
+            fut.set_result(msg.result)
+
+    def _on_param(self, msg: Any, rx: float) -> None:
+        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+        fut = self._params.get(name.rstrip("\x00"))
+        if fut is not None and not fut.done():
+            fut.set_result(float(msg.param_value))
+
+    def _on_statustext(self, msg: Any, rx: float) -> None:
+        self._count["statustext"] += 1
+        log.info("%s: autopilot says: %s", self._name, msg.text)
+
+    def _update_status(self) -> None:
+        self._status = VehicleStatus(
+            armed=self._armed,
+            mode=self._mode,
+            landed_state=self._landed_state,
+            gps_ok=self._gps_ok,
+            prearm_ok=self._prearm_ok,
+            home_set=self._home is not None,
+        )
+
+
+_HANDLERS = {
+    "HEARTBEAT": MavlinkLink._on_heartbeat,
+    "LOCAL_POSITION_NED": MavlinkLink._on_local_position,
+    "GLOBAL_POSITION_INT": MavlinkLink._on_global_position,
+    "GPS_GLOBAL_ORIGIN": MavlinkLink._on_origin,
+    "HOME_POSITION": MavlinkLink._on_home,
+    "SYS_STATUS": MavlinkLink._on_sys_status,
+    "EXTENDED_SYS_STATE": MavlinkLink._on_ext_state,
+    "SYSTEM_TIME": MavlinkLink._on_system_time,
+    "COMMAND_ACK": MavlinkLink._on_ack,
+    "PARAM_VALUE": MavlinkLink._on_param,
+    "STATUSTEXT": MavlinkLink._on_statustext,
+}

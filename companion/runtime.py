@@ -1,0 +1,483 @@
+"""The one place that wires a vehicle link, the swarm bus, the phase machine and the control loop."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from companion.core.params import control_params
+from companion.errors import CommandRejected, PeerError, UsageError, WaitTimeout
+from companion.fly.control import Controller, Mode, World
+from companion.fly.frames import VehicleFrame, geodetic_to_mission
+from companion.fly.log import VehicleLog
+from companion.fly.phases import (
+    SWARM_READY_PHASES,
+    Action,
+    Observation,
+    Phase,
+    PhaseMachine,
+    Timeouts,
+)
+from companion.mavlink.api import VehicleLink
+from companion.mavlink.types import GeoPoint, Kinematics
+from companion.mavlink.url import parse_link_url
+from companion.mission import Mission, load_mission
+from companion.swarm.bus import SwarmBus, parse_broker_url
+from companion.swarm.codec import StateMsg, StatusMsg
+from companion.swarm.topics import Topics
+
+log = logging.getLogger(__name__)
+
+LinkKind = Literal["pymavlink", "mavsdk"]
+
+
+@dataclass(frozen=True, slots=True)
+class CompanionConfig:
+    """Everything `iapf companion` is told on its command line."""
+
+    mission_path: Path
+    vehicle_id: str
+    connect: str
+    broker: str
+    link: LinkKind = "pymavlink"
+    no_arm: bool = False
+    log_dir: Path | None = None
+    rate_hz: float = 25.0
+    state_hz: float = 10.0
+    telemetry_hz: float = 50.0
+    escape: Literal["none", "rotating"] | None = None
+    stop_action: Literal["hold", "land"] = "hold"
+    swarm_timeout_s: float = 60.0
+    neighbour_max_age_s: float = 1.0
+    connect_timeout_s: float = 30.0
+
+
+@contextlib.asynccontextmanager
+async def open_link(cfg: CompanionConfig, name: str) -> AsyncIterator[VehicleLink]:
+    url = parse_link_url(cfg.connect)
+    if cfg.link == "mavsdk":
+        from companion.mavlink.mavsdk_link import MavsdkLink
+
+        async with MavsdkLink(url, name=name, telemetry_hz=cfg.telemetry_hz) as mlink:
+            await mlink.wait_connected(cfg.connect_timeout_s)
+            yield mlink
+    else:
+        from companion.mavlink.link import MavlinkLink
+
+        async with MavlinkLink(url, name=name, telemetry_hz=cfg.telemetry_hz) as plink:
+            await plink.wait_connected(cfg.connect_timeout_s)
+            yield plink
+
+
+class Companion:
+    """One vehicle of the swarm: run() flies the mission and returns the exit status."""
+
+    def __init__(self, cfg: CompanionConfig, mission: Mission | None = None) -> None:
+        self.cfg = cfg
+        self.mission = mission or load_mission(cfg.mission_path)
+        ids = self.mission.vehicle_ids
+        if cfg.vehicle_id not in ids:
+            raise UsageError(
+                f"--vehicle {cfg.vehicle_id!r}: not in mission {self.mission.name!r} "
+                f"(expected one of {', '.join(ids)})"
+            )
+        self.id = cfg.vehicle_id
+        self.ids = ids
+        self.index = ids.index(cfg.vehicle_id)
+        self.params = control_params(self.mission, escape=cfg.escape)
+        self.leader = self.params.leader
+        self.is_leader = self.index == self.leader
+        self.start_m = np.asarray(self.mission.vehicles[self.index].start_m, dtype=float)
+        leader_start = np.asarray(self.mission.vehicles[self.leader].start_m, dtype=float)
+        fence = self.mission.limits.geofence
+        self.controller = Controller(
+            self.params,
+            self.index,
+            start_m=leader_start,
+            geofence=None
+            if fence is None
+            else (np.asarray(fence.min_m, dtype=float), np.asarray(fence.max_m, dtype=float)),
+        )
+        neigh = {ids[j] for j in np.flatnonzero(self.params.adjacency[self.index])}
+        self.sources = neigh | {ids[self.leader]}
+        sim = self.mission.sim
+        self.machine = PhaseMachine(
+            is_leader=self.is_leader,
+            on_arrival=self.mission.on_arrival,
+            no_arm=cfg.no_arm,
+            timeouts=Timeouts(swarm_s=cfg.swarm_timeout_s, go_s=sim.t_max_s),
+        )
+        self._origin = GeoPoint(
+            self.mission.origin.lat_deg, self.mission.origin.lon_deg, self.mission.origin.alt_m
+        )
+        self._frame: VehicleFrame | None = None
+        self._action_done: Action | None = None
+        self._action_failed: tuple[Action, str] | None = None
+        self._streaming_since: float | None = None
+        self._next_tick: float | None = None
+        self._last_pub = -1e18
+        self._status_t = -1e18
+        self._seq = 0
+        self._lost: set[str] = set()
+        self._seen_online: set[str] = set()
+        self._best_dist = float("inf")
+        self._best_t = 0.0
+        self.latencies_ms: list[float] = []
+        self.overruns = 0
+        self.ticks = 0
+        self.last_setpoint_enu: tuple[np.ndarray, np.ndarray] | None = None
+
+    # -- the top ---------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        cfg = self.cfg
+        folder = cfg.log_dir
+        with VehicleLog(folder, self.id) as vlog:
+            self.vlog = vlog
+            vlog.event(None, "start", mission=self.mission.name, connect=cfg.connect, link=cfg.link)
+            topics = Topics(self.mission.name)
+            broker = parse_broker_url(cfg.broker)
+            try:
+                async with (
+                    SwarmBus(broker, topics, self.id, self.sources) as bus,
+                    open_link(cfg, self.id) as link,
+                ):
+                    self.bus, self.link = bus, link
+                    vlog.event(None, "connected", peer=link.peer, flavour=link.flavour.name)
+                    try:
+                        async with asyncio.TaskGroup() as tg:
+                            await self._loop(tg)
+                    except asyncio.CancelledError:
+                        task = asyncio.current_task()
+                        if task is not None:
+                            task.uncancel()
+                        await self._safe_stop("interrupted")
+                        self._final_status(bus, "interrupted")
+                        await self._drain_status()
+                        return 130
+                    except BaseExceptionGroup as eg:
+                        await self._safe_stop(f"error: {eg.exceptions[0]}")
+                        raise eg.exceptions[0] from None
+                    self._final_status(bus, self.machine.outcome or "")
+                    await self._drain_status()
+            except (WaitTimeout, PeerError, CommandRejected) as exc:
+                vlog.event(None, "error", error=str(exc))
+                log.error("%s: %s", self.id, exc)
+                return 1
+            finally:
+                vlog.event(None, "end", outcome=self.machine.outcome, counters=self.counters())
+        return 0 if self.machine.success else 1
+
+    def counters(self) -> dict[str, object]:
+        lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.zeros(1)
+        out: dict[str, object] = {
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "resyncs": self.controller.resyncs,
+            "latency_ms_median": float(np.median(lat)),
+            "latency_ms_p99": float(np.percentile(lat, 99)),
+        }
+        if hasattr(self, "link"):
+            out["mavlink"] = self.link.counters()
+        if hasattr(self, "bus"):
+            out["bus"] = dict(self.bus.counters)
+        return out
+
+    def _final_status(self, bus: SwarmBus, detail: str) -> None:
+        bus.set_status(
+            StatusMsg(self.id, False, self.machine.phase.value, None, f"exited: {detail}")
+        )
+
+    async def _drain_status(self) -> None:
+        """Give the bus a moment to send the final retained status (bounded)."""
+        await self.bus.flush_status(0.5)
+
+    async def _safe_stop(self, why: str) -> None:
+        """Leave the vehicle in the autopilot's own hold (or land) when we stop mid-flight."""
+        st = self.link.status() if hasattr(self, "link") else None
+        if st is None or not st.armed or self.machine.phase in (Phase.DONE, Phase.HOLD):
+            return
+        action = self.cfg.stop_action
+        self.vlog.event(None, "safe_stop", why=why, action=action)
+        try:
+            async with asyncio.timeout(5.0):
+                await (self.link.land() if action == "land" else self.link.hold())
+        except (TimeoutError, WaitTimeout, CommandRejected) as exc:
+            log.error("%s: could not %s on stop: %s", self.id, action, exc)
+
+    # -- the loop --------------------------------------------------------------------------
+
+    async def _loop(self, tg: asyncio.TaskGroup) -> None:
+        m = self.machine
+        while not m.finished:
+            kin = await self.link.next_kinematics(timeout_s=5.0)
+            obs, q, v = self._observe(kin)
+            prev = m.phase
+            action = m.update(obs)
+            if m.phase is not prev:
+                self._on_phase(prev, m.phase, obs.t_s)
+            if action is not None:
+                tg.create_task(self._run_action(action))
+            self._maybe_control(kin, obs, q, v)
+
+    def _swarm_t(self, t_boot: float) -> float:
+        off = self.link.unix_minus_boot_s()
+        return t_boot + (off if off is not None else 0.0)
+
+    def _observe(self, kin: Kinematics) -> tuple[Observation, np.ndarray, np.ndarray]:
+        link, bus, m = self.link, self.bus, self.machine
+        t = kin.time_boot_s
+        if self._frame is None and link.origin() is not None:
+            origin = link.origin()
+            assert origin is not None
+            self._frame = VehicleFrame.between(origin, self._origin)
+            self.vlog.event(t, "frame", origin=origin, offset_m=self._frame.offset_m)
+        st = link.status()
+        if self._frame is None or st is None:
+            return Observation(t_s=t), np.zeros(3), np.zeros(3)
+        q = self._frame.position_to_mission(kin.pos_ned_m)
+        v = self._frame.vector_to_mission(kin.vel_ned_m_s)
+        home = link.home() if hasattr(link, "home") else None
+        ground_z = geodetic_to_mission(home, self._origin)[2] if home is not None else 0.0
+        self._alt_rel = float(self.start_m[2] - ground_z)
+        tol = max(0.5, 0.05 * self._alt_rel)
+        now = self._swarm_t(t)
+        commands = bus.take_commands()
+        statuses = bus.statuses
+        for vid, su in statuses.items():
+            if su.online:
+                self._seen_online.add(vid)
+                self._lost.discard(vid)
+            elif vid in self._seen_online and vid != self.id:
+                if vid not in self._lost:
+                    self.vlog.event(t, "vehicle_lost", vehicle=vid, detail=su.detail)
+                self._lost.add(vid)
+        others = [vid for vid in self.ids if vid != self.id]
+        swarm_ready = all(self._ready(statuses.get(vid), now) for vid in others)
+        lead_id = self.ids[self.leader]
+        lead_status = statuses.get(lead_id)
+        lead_state = bus.neighbours.get(lead_id)
+        leader_phase = None
+        if lead_state is not None and now - lead_state.t_s < self.cfg.neighbour_max_age_s:
+            leader_phase = lead_state.phase
+        elif lead_status is not None:
+            leader_phase = lead_status.phase
+        leader_success = (
+            lead_status is not None and lead_status.detail.endswith("success")
+        ) or leader_phase == "arrived"
+        followers = [vid for vid in others if vid != lead_id and vid not in self._lost]
+        followers_ready = all(
+            (su := statuses.get(vid)) is not None
+            and su.online
+            and (su.in_slot or su.phase == "ready")
+            for vid in followers
+        )
+        followers_in_slot = all(
+            (su := statuses.get(vid)) is not None and su.online and su.in_slot for vid in followers
+        )
+        p = self.params
+        if self.is_leader:
+            goal = self.params.target_m if m.phase is Phase.GO else self.start_m
+            at_goal = float(np.linalg.norm(q - goal)) <= p.goal_radius_m
+            self._in_slot = at_goal and float(np.linalg.norm(v)) <= p.goal_speed_m_s
+        else:
+            err = self._tracking_error(q, now)
+            self._in_slot = err is not None and err <= p.slot_tolerance_m
+        stalled = False
+        if self.is_leader and m.phase is Phase.GO:
+            d = float(np.linalg.norm(q - p.target_m))
+            if d < self._best_dist - self.mission.escape.progress_min_m:
+                self._best_dist, self._best_t = d, t
+            stalled = t - self._best_t > self.mission.sim.stall_stop_s
+        cmd = commands[-1].command if commands else None
+        if commands:
+            self.vlog.event(t, "command", command=cmd, sender=commands[-1].sender)
+        obs = Observation(
+            t_s=t,
+            connected=True,
+            healthy=st.gps_ok and st.home_set and st.prearm_ok,
+            armed=st.armed,
+            at_altitude=st.armed and q[2] >= self.start_m[2] - tol,
+            offboard_mode=st.mode == link.flavour.offboard.name,
+            streaming_since_s=self._streaming_since,
+            swarm_ready=swarm_ready,
+            in_slot=self._in_slot,
+            followers_ready=followers_ready,
+            leader_phase=leader_phase,
+            leader_lost=lead_id in self._lost,
+            leader_success=leader_success,
+            arrived=self.is_leader and self._in_slot and followers_in_slot,
+            stalled=stalled,
+            landed=st.landed_state == 1 or not st.armed,
+            command=cmd,
+            action_done=self._action_done,
+            action_failed=self._action_failed,
+        )
+        self._action_done = None
+        self._action_failed = None
+        return obs, q, v
+
+    def _ready(self, su: StatusMsg | None, now: float) -> bool:
+        if su is None or not su.online or su.phase not in SWARM_READY_PHASES:
+            return False
+        return su.t_s is not None and abs(now - su.t_s) < 5.0
+
+    def _tracking_error(self, q: np.ndarray, now: float) -> float | None:
+        lead = self.bus.neighbours.get(self.ids[self.leader])
+        if lead is None or now - lead.t_s > self.cfg.neighbour_max_age_s:
+            return None
+        age = min(max(now - lead.t_s, 0.0), 0.5)
+        q_l = np.asarray(lead.q_m) + age * np.asarray(lead.v_m_s)
+        return float(np.linalg.norm(q - (q_l + self.params.offsets_m[self.index])))
+
+    def _on_phase(self, prev: Phase, new: Phase, t: float) -> None:
+        why = self.machine.history[-1][2] if self.machine.history else ""
+        log.info("%s: phase %s -> %s %s", self.id, prev.value, new.value, why)
+        self.vlog.event(
+            t, "phase", phase=new.value, previous=prev.value, why=why, swarm_t_s=self._swarm_t(t)
+        )
+        if new in (Phase.ASSEMBLE, Phase.GO):
+            self.controller.reset_reference()
+        if new is Phase.GO:
+            self.controller.escape = self.controller.escape.__class__.initial(self.params.n, t)
+            self._best_dist, self._best_t = float("inf"), t
+
+    async def _run_action(self, action: Action) -> None:
+        link = self.link
+        t0 = time.perf_counter()
+        try:
+            if action == "arm_takeoff":
+                await link.takeoff(self._alt_rel)
+            elif action == "enter_offboard":
+                await link.enter_offboard()
+            elif action == "hold":
+                await link.hold()
+            else:
+                await link.land()
+        except (CommandRejected, WaitTimeout) as exc:
+            log.error("%s: %s failed: %s", self.id, action, exc)
+            self.vlog.event(None, "action_failed", action=action, error=str(exc))
+            self._action_failed = (action, str(exc))
+            return
+        self.vlog.event(None, "action_done", action=action, wall_s=time.perf_counter() - t0)
+        self._action_done = action
+
+    # -- control ---------------------------------------------------------------------------
+
+    def _mode(self) -> Mode | None:
+        ph = self.machine.phase
+        if ph in (Phase.OFFBOARD, Phase.WAIT_SWARM):
+            return "hold_point"
+        if ph in (Phase.ASSEMBLE, Phase.READY):
+            return "assemble"
+        if ph is Phase.GO:
+            return "go"
+        st = self.link.status()
+        if (
+            ph in (Phase.ARRIVED, Phase.HOLD, Phase.LAND)
+            and st is not None
+            and st.mode == self.link.flavour.offboard.name
+            and self.machine.pending is not None
+        ):
+            return "hold_point"  # keep the stream alive until the hold/land mode is in
+        return None
+
+    def _maybe_control(
+        self, kin: Kinematics, obs: Observation, q: np.ndarray, v: np.ndarray
+    ) -> None:
+        mode = self._mode()
+        if mode is None or self._frame is None:
+            self._streaming_since = None
+            self._next_tick = None
+            return
+        t = kin.time_boot_s
+        period = 1.0 / self.cfg.rate_hz
+        if self._next_tick is not None and t < self._next_tick - 1e-6:
+            return
+        if self._next_tick is None:
+            self._next_tick = t + period
+        elif t > self._next_tick + period:
+            self.overruns += 1
+            self._next_tick = t + period
+        else:
+            self._next_tick += period
+        now = self._swarm_t(t)
+        world, leader_axis = self._world(now, q, v)
+        sp = self.controller.step(world, mode, leader_axis)
+        vel_ned = self._frame.vector_to_ned(sp.vel_m_s)
+        acc_ned = self._frame.vector_to_ned(sp.acc_m_s2)
+        self.link.send_setpoint(
+            (float(vel_ned[0]), float(vel_ned[1]), float(vel_ned[2])),
+            (float(acc_ned[0]), float(acc_ned[1]), float(acc_ned[2])),
+        )
+        latency_ms = (time.perf_counter() - kin.rx_perf_s) * 1000.0
+        self.latencies_ms.append(latency_ms)
+        self.ticks += 1
+        self.last_setpoint_enu = (sp.vel_m_s, sp.acc_m_s2)
+        if self._streaming_since is None:
+            self._streaming_since = t
+        phase = self.machine.phase.value
+        self.vlog.sample(now, phase, q, v, sp, latency_ms, int(world.present.sum()))
+        if now - self._last_pub >= 1.0 / self.cfg.state_hz - 1e-6:
+            self._last_pub = now
+            self._seq += 1
+            ax = sp.escape_axis
+            self.bus.publish_state(
+                StateMsg(
+                    vehicle_id=self.id,
+                    seq=self._seq,
+                    t_s=now,
+                    q_m=(float(q[0]), float(q[1]), float(q[2])),
+                    v_m_s=(float(v[0]), float(v[1]), float(v[2])),
+                    phase=phase,
+                    healthy=True,
+                    escape_active=sp.escape_active,
+                    escape_axis=None if ax is None else (float(ax[0]), float(ax[1]), float(ax[2])),
+                )
+            )
+        self._publish_status(now)
+
+    def _publish_status(self, now: float) -> None:
+        m = self.machine
+        if now - self._status_t >= 1.0:
+            self._status_t = now
+        self.bus.set_status(
+            StatusMsg(
+                self.id,
+                True,
+                m.phase.value,
+                self._status_t,
+                detail=m.outcome or "",
+                in_slot=bool(getattr(self, "_in_slot", False)),
+            )
+        )
+
+    def _world(
+        self, now: float, q: np.ndarray, v: np.ndarray
+    ) -> tuple[World, tuple[np.ndarray, bool] | None]:
+        n = self.params.n
+        qs = np.zeros((n, 3))
+        vs = np.zeros((n, 3))
+        present = np.zeros(n, dtype=bool)
+        qs[self.index], vs[self.index], present[self.index] = q, v, True
+        leader_axis = None
+        lead_id = self.ids[self.leader]
+        for vid, st in self.bus.fresh_neighbours(now, self.cfg.neighbour_max_age_s).items():
+            j = self.ids.index(vid)
+            age = min(max(now - st.t_s, 0.0), 0.5)
+            vj = np.asarray(st.v_m_s)
+            qs[j] = np.asarray(st.q_m) + age * vj
+            vs[j] = vj
+            present[j] = True
+            if vid == lead_id:
+                ax = st.escape_axis
+                leader_axis = (np.zeros(3) if ax is None else np.asarray(ax), st.escape_active)
+        return World(now, qs, vs, present), leader_axis

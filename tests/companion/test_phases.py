@@ -1,0 +1,136 @@
+"""The phase machine: the happy path for leader and follower, and every failure's outcome."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from companion.fly.phases import Observation, Phase, PhaseMachine
+
+
+def flying(t: float, **kw: object) -> Observation:
+    base = Observation(
+        t_s=t, connected=True, healthy=True, armed=True, at_altitude=True, offboard_mode=True,
+        streaming_since_s=0.0,
+    )  # fmt: skip
+    return replace(base, **kw)  # type: ignore[arg-type]
+
+
+def drive_to_wait_swarm(m: PhaseMachine) -> None:
+    assert m.update(Observation(t_s=0.0)) is None
+    assert m.phase is Phase.CONNECT
+    m.update(Observation(t_s=0.1, connected=True))
+    assert m.phase is Phase.HEALTHY
+    assert m.update(Observation(t_s=0.2, connected=True, healthy=True)) == "arm_takeoff"
+    assert m.phase is Phase.TAKEOFF
+    m.update(Observation(t_s=5.0, connected=True, healthy=True, armed=True, at_altitude=True))
+    assert m.phase is Phase.TAKEOFF, "waits for the takeoff action to complete"
+    m.update(
+        Observation(t_s=5.1, connected=True, healthy=True, armed=True, at_altitude=True,
+                    action_done="arm_takeoff")
+    )  # fmt: skip
+    assert m.phase is Phase.OFFBOARD
+    assert m.update(flying(5.2, offboard_mode=False, streaming_since_s=None)) is None
+    assert m.update(flying(6.5, offboard_mode=False, streaming_since_s=5.2)) == "enter_offboard"
+    m.update(flying(6.6, action_done="enter_offboard"))
+    assert m.phase is Phase.WAIT_SWARM
+
+
+def test_leader_happy_path_ends_in_hold_success() -> None:
+    m = PhaseMachine(is_leader=True, on_arrival="hold")
+    drive_to_wait_swarm(m)
+    m.update(flying(7.0, swarm_ready=True))
+    assert m.phase is Phase.ASSEMBLE
+    m.update(flying(8.0, in_slot=True, followers_ready=False))
+    assert m.phase is Phase.ASSEMBLE, "the leader waits for every follower"
+    m.update(flying(9.0, in_slot=True, followers_ready=True))
+    assert m.phase is Phase.GO
+    m.update(flying(30.0, arrived=True))
+    assert m.phase is Phase.ARRIVED and m.success
+    assert m.update(flying(30.1)) == "hold"
+    m.update(flying(31.0, action_done="hold"))
+    assert m.phase is Phase.DONE and m.outcome == "success"
+
+
+def test_follower_follows_the_leader_phases_and_lands_on_arrival() -> None:
+    m = PhaseMachine(is_leader=False, on_arrival="land")
+    drive_to_wait_swarm(m)
+    m.update(flying(7.0, swarm_ready=True))
+    m.update(flying(8.0, in_slot=True))
+    assert m.phase is Phase.READY
+    m.update(flying(9.0, leader_phase="go"))
+    assert m.phase is Phase.GO
+    m.update(flying(40.0, leader_phase="go", leader_success=True))
+    assert m.phase is Phase.ARRIVED
+    assert m.update(flying(40.1)) == "land"
+    m.update(flying(45.0, action_done="land", landed=False))
+    assert m.phase is Phase.LAND
+    m.update(flying(50.0, landed=True, armed=False))
+    assert m.phase is Phase.DONE and m.success
+
+
+def test_refused_arm_on_the_ground_fails_without_flying() -> None:
+    m = PhaseMachine(is_leader=True, on_arrival="hold")
+    m.update(Observation(t_s=0.0, connected=True))
+    assert m.update(Observation(t_s=0.1, connected=True, healthy=True)) == "arm_takeoff"
+    out = m.update(
+        Observation(t_s=0.5, connected=True, healthy=True,
+                    action_failed=("arm_takeoff", "MAV_CMD_COMPONENT_ARM_DISARM refused: DENIED (2)"))
+    )  # fmt: skip
+    assert out is None
+    assert m.phase is Phase.FAILED and not m.success
+    assert m.outcome is not None and "DENIED" in m.outcome
+
+
+def test_refused_offboard_holds_in_the_air() -> None:
+    m = PhaseMachine(is_leader=False, on_arrival="hold")
+    drive_to_wait_swarm(m)
+    m2 = PhaseMachine(is_leader=False, on_arrival="hold")
+    m2.update(Observation(t_s=0.0, connected=True))
+    m2.update(Observation(t_s=0.1, connected=True, healthy=True))
+    m2.update(flying(3.0, action_done="arm_takeoff", offboard_mode=False, streaming_since_s=None))
+    assert m2.phase is Phase.OFFBOARD
+    assert m2.update(flying(5.0, offboard_mode=False)) == "enter_offboard"
+    out = m2.update(flying(5.2, offboard_mode=False, action_failed=("enter_offboard", "DENIED")))
+    assert out == "hold" and m2.phase is Phase.HOLD and not m2.success
+
+
+def test_timeouts_and_swarm_commands_have_defined_outcomes() -> None:
+    m = PhaseMachine(is_leader=True, on_arrival="hold")
+    drive_to_wait_swarm(m)
+    assert m.update(flying(6.6 + 61.0)) == "hold"
+    assert m.outcome == "swarm not ready in time"
+    m = PhaseMachine(is_leader=True, on_arrival="hold")
+    drive_to_wait_swarm(m)
+    assert m.update(flying(7.0, command="abort")) == "land"
+    m = PhaseMachine(is_leader=True, on_arrival="hold")
+    drive_to_wait_swarm(m)
+    m.update(flying(7.0, swarm_ready=True))
+    m.update(flying(8.0, in_slot=True, followers_ready=True))
+    assert m.update(flying(20.0, stalled=True)) == "hold"
+    assert m.outcome is not None and "stalled" in m.outcome
+    m = PhaseMachine(is_leader=False, on_arrival="hold")
+    m.update(Observation(t_s=0.0))
+    assert m.update(Observation(t_s=31.0)) is None
+    assert m.phase is Phase.FAILED, "no autopilot: nothing to fly, fail on the ground"
+
+
+def test_follower_holds_when_the_leader_is_lost_or_ends_early() -> None:
+    m = PhaseMachine(is_leader=False, on_arrival="hold")
+    drive_to_wait_swarm(m)
+    m.update(flying(7.0, swarm_ready=True))
+    m.update(flying(8.0, leader_phase="go"))
+    assert m.update(flying(9.0, leader_lost=True)) == "hold"
+    m = PhaseMachine(is_leader=False, on_arrival="hold")
+    drive_to_wait_swarm(m)
+    m.update(flying(7.0, swarm_ready=True))
+    m.update(flying(8.0, leader_phase="go"))
+    assert m.update(flying(9.0, leader_phase="land")) == "land"
+
+
+def test_no_arm_waits_for_the_operator() -> None:
+    m = PhaseMachine(is_leader=True, on_arrival="hold", no_arm=True)
+    m.update(Observation(t_s=0.0, connected=True))
+    assert m.update(Observation(t_s=0.1, connected=True, healthy=True)) is None
+    assert m.phase is Phase.OPERATOR
+    m.update(Observation(t_s=50.0, connected=True, healthy=True, armed=True, at_altitude=True))
+    assert m.phase is Phase.OFFBOARD
