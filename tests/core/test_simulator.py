@@ -1,0 +1,96 @@
+"""The ideal simulator reproduces the paper's verdicts: plain APF stalls in the collinear
+trap, IAPF reaches the target in every paper scenario with no collision."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.core.control import arrived
+from companion.core.params import control_params
+from companion.core.simulator import SimResult, simulate
+from companion.mission import Mission, load_mission
+
+MISSIONS = Path(__file__).resolve().parents[2] / "missions"
+PAPER = ("paper_local_minimum", "paper_complex", "paper_random")
+
+
+@pytest.fixture(scope="module")
+def runs() -> dict[tuple[str, str], tuple[Mission, SimResult]]:
+    """Each long run once per session of this module."""
+    out = {}
+    for name in (*PAPER, "demo"):
+        m = load_mission(MISSIONS / f"{name}.yaml")
+        out[(name, "rotating")] = (m, simulate(m, escape="rotating"))
+    m = load_mission(MISSIONS / "paper_local_minimum.yaml")
+    out[("paper_local_minimum", "none")] = (m, simulate(m, escape="none"))
+    return out
+
+
+def test_plain_apf_stalls_in_front_of_the_collinear_obstacle(runs: dict) -> None:
+    m, r = runs[("paper_local_minimum", "none")]
+    assert not r.reached and r.time_to_goal_s is None
+    assert r.stop_reason == "stalled"
+    lead = r.trajectory.q_m[-1, r.trajectory.leader]
+    ball = m.balls[0]
+    assert lead[0] < ball.center_m[0] - ball.radius_m  # stopped short of the ball
+    assert abs(lead[1]) < 1e-6 and abs(lead[2] - ball.center_m[2]) < 1e-6  # still on the line
+    assert np.linalg.norm(r.trajectory.v_m_s[-1]) < 0.05
+    assert int(r.escape_activations.sum()) == 0
+
+
+@pytest.mark.parametrize("name", [*PAPER, "demo"])
+def test_iapf_reaches_the_target_without_collision(runs: dict, name: str) -> None:
+    m, r = runs[(name, "rotating")]
+    tr = r.trajectory
+    p = control_params(m)
+    assert r.reached and r.stop_reason == "arrived"
+    assert r.time_to_goal_s is not None and r.time_to_goal_s < m.sim.t_max_s
+    assert arrived(p, tr.q_m[-1], tr.v_m_s[-1])
+    assert r.min_clearance_m > 0.0  # the vehicle ball never touched an obstacle
+    assert r.min_separation_m > m.limits.min_separation_m
+    assert np.nanmax(tr.tracking_error_m[-1]) < 0.5
+    assert (
+        np.linalg.norm(tr.q_m[-1, tr.leader] - np.array(m.target_m)) <= m.tolerances.goal_radius_m
+    )
+
+
+def test_local_minimum_needs_the_rotating_field(runs: dict) -> None:
+    _, r = runs[("paper_local_minimum", "rotating")]
+    tr = r.trajectory
+    assert r.escape_activations[tr.leader] >= 1
+    assert tr.escape_active[:, tr.leader].any()
+
+
+def test_trajectory_contract_shapes_and_sampling(runs: dict) -> None:
+    m, r = runs[("demo", "rotating")]
+    tr = r.trajectory
+    t, n = tr.n_samples, len(m.vehicles)
+    assert tr.vehicle_ids == m.vehicle_ids and tr.leader == m.leader_index
+    for name in (
+        "q_m",
+        "v_m_s",
+        "u_m_s2",
+        "f_attract",
+        "f_repulse",
+        "f_formation",
+        "f_escape",
+        "goal_m",
+    ):
+        assert getattr(tr, name).shape == (t, n, 3), name
+    assert tr.escape_active.shape == (t, n) and tr.tracking_error_m.shape == (t, n)
+    assert np.isnan(tr.tracking_error_m[:, tr.leader]).all()
+    assert np.all(np.diff(tr.t_s) > 0)
+    assert np.allclose(np.diff(tr.t_s)[:-1], 1.0 / m.sim.sample_hz, atol=0.011)
+    assert np.all(np.linalg.norm(tr.u_m_s2, axis=2) <= m.limits.a_max_m_s2 + 1e-9)
+    assert np.all(np.linalg.norm(tr.v_m_s, axis=2) <= m.limits.v_max_m_s + 1e-9)
+    assert tr.t_s[-1] == pytest.approx(r.sim_time_s)
+
+
+def test_simulation_is_deterministic(runs: dict) -> None:
+    m, first = runs[("demo", "rotating")]
+    again = simulate(m, escape="rotating")
+    np.testing.assert_array_equal(first.trajectory.q_m, again.trajectory.q_m)
+    assert first.time_to_goal_s == again.time_to_goal_s
