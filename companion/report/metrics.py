@@ -106,7 +106,9 @@ class _ContactScan:
         """clearance: (K, *shape) smallest clearance per interval; < 0 means contact."""
         if clearance.size == 0:
             return
-        self.minimum = min(self.minimum, float(np.min(clearance)))
+        finite = clearance[np.isfinite(clearance)]
+        if finite.size:
+            self.minimum = min(self.minimum, float(finite.min()))
         contact = clearance < 0.0
         previous = self._previous if self._previous is not None else np.zeros_like(contact[0])
         rising = contact & ~np.concatenate([previous[None], contact[:-1]], axis=0)
@@ -178,7 +180,7 @@ def path_length_m(points: FloatArray) -> float:
     """Length of the polyline through (T, 3) points [m]."""
     if points.shape[0] < 2:
         return 0.0
-    return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=-1)))
+    return float(np.nansum(np.linalg.norm(np.diff(points, axis=0), axis=-1)))
 
 
 def settled_index(mask: BoolArray) -> int | None:
@@ -191,6 +193,17 @@ def settled_index(mask: BoolArray) -> int | None:
 
 def _nan_to_none(x: float) -> float | None:
     return None if not np.isfinite(x) else float(x)
+
+
+def _nanmax(x: FloatArray) -> float | None:
+    """Largest finite value, None if there is none (no warning on all-NaN input)."""
+    finite = x[np.isfinite(x)]
+    return float(finite.max()) if finite.size else None
+
+
+def _nanrms(x: FloatArray) -> float | None:
+    finite = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(finite**2))) if finite.size else None
 
 
 def compute_summary(
@@ -254,13 +267,13 @@ def compute_summary(
     # formation tracking errors (followers only)
     if followers:
         te = tr.tracking_error_m[:, followers]
-        out["max_tracking_error_m"] = _nan_to_none(float(np.nanmax(te)))
-        out["rms_tracking_error_m"] = _nan_to_none(float(np.sqrt(np.nanmean(te**2))))
-        out["final_tracking_error_m"] = _nan_to_none(float(np.nanmax(te[-1])))
+        out["max_tracking_error_m"] = _nanmax(te)
+        out["rms_tracking_error_m"] = _nanrms(te)
+        out["final_tracking_error_m"] = _nanmax(te[-1])
         out["tracking_error_by_vehicle"] = {
             ids[i]: {
-                "max_m": _nan_to_none(float(np.nanmax(tr.tracking_error_m[:, i]))),
-                "rms_m": _nan_to_none(float(np.sqrt(np.nanmean(tr.tracking_error_m[:, i] ** 2)))),
+                "max_m": _nanmax(tr.tracking_error_m[:, i]),
+                "rms_m": _nanrms(tr.tracking_error_m[:, i]),
                 "final_m": _nan_to_none(float(tr.tracking_error_m[-1, i])),
             }
             for i in followers
@@ -282,8 +295,8 @@ def compute_summary(
     # dynamics and run size
     speed = np.linalg.norm(tr.v_m_s, axis=-1)
     accel = np.linalg.norm(tr.u_m_s2, axis=-1)
-    out["max_speed_m_s"] = float(speed.max()) if speed.size else 0.0
-    out["max_accel_m_s2"] = float(accel.max()) if accel.size else 0.0
+    out["max_speed_m_s"] = _nanmax(speed)
+    out["max_accel_m_s2"] = _nanmax(accel)
     out["sim_time_s"] = float(t[-1] - t[0]) if t.size else 0.0
     out["n_samples"] = tr.n_samples
     out["n_vehicles"] = tr.n_vehicles

@@ -185,3 +185,25 @@ def test_detour_swarm_summary_is_sane() -> None:
     assert s["min_separation_m"] == pytest.approx(10.0, abs=0.5)  # triangle lattice of side 10
     assert s["final_tracking_error_m"] < 1e-3
     assert 0.3 < s["max_tracking_error_m"] <= 0.4 + 1e-9
+
+
+def test_missing_samples_as_nan_are_skipped_not_propagated() -> None:
+    # A merged flight log may lack a vehicle's position for a while (NaN rows).
+    q = np.zeros((6, 2, 3))
+    q[:, 0, 0] = np.arange(6.0)  # leader moves 1 m per sample
+    q[:, 1, 1] = 10.0
+    q[2, 1] = np.nan  # follower missing at sample 2
+    te = np.full((6, 2), np.nan)
+    te[:, 1] = [0.0, 1.0, np.nan, 2.0, 0.5, np.nan]
+    scene = _scene(
+        target_m=np.array([5.0, 0.0, 0.0]),
+        obstacle_centres_m=np.array([[2.5, 5.0, 0.0]]),
+        obstacle_radii_m=np.array([1.0]),
+    )
+    s = compute_summary(make_trajectory(q, tracking_error_m=te), scene)
+    assert s["path_length_m"] == pytest.approx(5.0)
+    assert s["min_separation_m"] == pytest.approx(10.0)  # first sample
+    assert s["min_clearance_m"] == pytest.approx(5.0 - 1.0)  # leader passes under it
+    assert s["max_tracking_error_m"] == pytest.approx(2.0)
+    assert s["final_tracking_error_m"] is None
+    assert s["collisions"] == 0
