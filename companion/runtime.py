@@ -227,6 +227,7 @@ class Companion:
             if action is not None:
                 tg.create_task(self._run_action(action))
             self._maybe_control(kin, obs, q, v)
+            self._publish_status(self._swarm_t(kin.time_boot_s))
 
     def _swarm_t(self, t_boot: float) -> float:
         off = self.link.unix_minus_boot_s()
@@ -443,7 +444,6 @@ class Companion:
                     escape_axis=None if ax is None else (float(ax[0]), float(ax[1]), float(ax[2])),
                 )
             )
-        self._publish_status(now)
 
     def _publish_status(self, now: float) -> None:
         m = self.machine

@@ -9,7 +9,7 @@ import os
 import termios
 import tty
 from collections.abc import AsyncIterator, Callable
-from typing import Protocol
+from typing import Protocol, cast
 
 from companion.errors import PeerError, UsageError
 from companion.mavlink.url import LinkUrl
@@ -36,8 +36,7 @@ class _Datagram(asyncio.DatagramProtocol):
         self.remote: tuple[str, int] | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.DatagramTransport)
-        self.transport = transport
+        self.transport = cast(asyncio.DatagramTransport, transport)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         if self._learn_peer:

@@ -49,7 +49,9 @@ async def exchange(url: str) -> None:
         async with aiomqtt.Client(b.host, b.port) as raw:
             await raw.publish(TOPICS.state("L"), b"\x00\xffnot json", qos=1)
             await raw.publish(TOPICS.state("L"), b'{"ver":1,"kind":"state","id":"L"}', qos=1)
-            await raw.publish(TOPICS.cmd, b'{"ver":1,"kind":"cmd","cmd":"explode","from":"x"}', qos=1)
+            await raw.publish(
+                TOPICS.cmd, b'{"ver":1,"kind":"cmd","cmd":"explode","from":"x"}', qos=1
+            )
             await raw.publish(TOPICS.cmd, b'{"ver":1,"kind":"cmd","cmd":"hold","from":"op"}', qos=1)
         await wait_until(lambda: fol.counters["malformed"] >= 3, 10.0, "malformed counted")
         await wait_until(lambda: bool(fol._commands), 10.0, "hold command received")
@@ -131,5 +133,3 @@ def test_bad_broker_url(bad: str) -> None:
 
     with pytest.raises(UsageError, match="mqtt://HOST:PORT"):
         parse_broker_url(bad)
-
-
