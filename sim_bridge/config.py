@@ -1,0 +1,333 @@
+"""Command line and mission file -> ``Config`` (validated once, here; errors are one line)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from .errors import ConfigError
+from .faults import FaultConfig
+from .geo import Geodetic
+from .physics import F64
+
+DEFAULT_ORIGIN = Geodetic(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
+_ID = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+
+
+@dataclass(frozen=True)
+class Config:
+    autopilot: str
+    ids: tuple[str, ...]
+    starts_enu_m: F64  # (N, 3) boot points in the world ENU frame (z ignored) [m]
+    world: Geodetic
+    base_port: int = 14540
+    gcs_port: int | None = None
+    speedup: float = 1.0
+    seed: int = 0
+    faults: FaultConfig = FaultConfig()
+    physics_hz: float = 250.0
+    control_hz: float = 50.0
+    lag_s: float = 0.25
+    boot_s: float = 3.0
+    offboard_warmup_s: float = 1.0
+    origin_offset_m: float = 4.0
+    stats_s: float = 0.0
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+
+def _origin(text: str) -> Geodetic:
+    parts = text.split(",")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise ConfigError(
+            f"--origin: expected LAT,LON,ALT in degrees and metres (got {text!r})"
+        ) from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
+        raise ConfigError(f"--origin: latitude/longitude out of range (got {text!r})")
+    return Geodetic(lat, lon, alt)
+
+
+def _number(doc: dict[str, Any], key: str, where: str) -> float:
+    value = doc.get(key)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ConfigError(f"{where}.{key}: expected a number (got {value!r})")
+    return float(value)
+
+
+def load_mission(path: Path) -> tuple[Geodetic, tuple[str, ...], F64]:
+    """Read only ``origin`` and ``vehicles[*].id/start_m`` of a mission file."""
+    try:
+        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the mission file ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}: not valid YAML{where}") from None
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level (got {type(doc).__name__})")
+    origin = doc.get("origin")
+    if not isinstance(origin, dict):
+        raise ConfigError(f"{path}: origin: expected {{lat_deg, lon_deg, alt_m}} (got {origin!r})")
+    lat = _number(origin, "lat_deg", f"{path}: origin")
+    lon = _number(origin, "lon_deg", f"{path}: origin")
+    alt = _number(origin, "alt_m", f"{path}: origin")
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise ConfigError(f"{path}: origin: latitude/longitude out of range (got {lat}, {lon})")
+    vehicles = doc.get("vehicles")
+    if not isinstance(vehicles, list) or not vehicles:
+        raise ConfigError(f"{path}: vehicles: expected a non-empty list (got {vehicles!r})")
+    ids: list[str] = []
+    starts: list[list[float]] = []
+    for k, veh in enumerate(vehicles):
+        where = f"{path}: vehicles[{k}]"
+        if not isinstance(veh, dict):
+            raise ConfigError(f"{where}: expected {{id, start_m}} (got {veh!r})")
+        vid = veh.get("id")
+        if not isinstance(vid, str) or not _ID.match(vid):
+            raise ConfigError(f"{where}.id: expected [A-Za-z0-9_-]{{1,32}} (got {vid!r})")
+        if vid in ids:
+            raise ConfigError(f"{where}.id: duplicate id {vid!r}")
+        start = veh.get("start_m")
+        if (
+            not isinstance(start, list)
+            or len(start) != 3
+            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in start)
+            or not all(math.isfinite(float(x)) for x in start)
+        ):
+            raise ConfigError(f"{where}.start_m: expected [x, y, z] in metres (got {start!r})")
+        ids.append(vid)
+        starts.append([float(x) for x in start])
+    return Geodetic(lat, lon, alt), tuple(ids), np.array(starts, dtype=np.float64)
+
+
+def _wind(text: str) -> tuple[float, float]:
+    parts = text.split(",")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise ConfigError(f"--wind: expected SPEED[,FROM_DEG] (got {text!r})") from None
+    if len(vals) not in (1, 2) or vals[0] < 0 or not all(math.isfinite(v) for v in vals):
+        raise ConfigError(f"--wind: expected SPEED[,FROM_DEG] with SPEED >= 0 (got {text!r})")
+    return vals[0], vals[1] if len(vals) == 2 else 270.0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m sim_bridge",
+        description="MAVLink point-mass emulator: N vehicles that speak like PX4 or ArduCopter, "
+        "one UDP socket each on 127.0.0.1.",
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--vehicles", type=int, metavar="N", help="number of vehicles (default 1)")
+    src.add_argument(
+        "--mission", type=Path, metavar="FILE", help="start vehicles at a mission's start positions"
+    )
+    p.add_argument(
+        "--autopilot", choices=("px4", "ardupilot"), default="px4", help="personality (default px4)"
+    )
+    p.add_argument(
+        "--base-port",
+        type=int,
+        default=14540,
+        help="vehicle i sends to 127.0.0.1:BASE+i (default 14540)",
+    )
+    p.add_argument(
+        "--gcs-port",
+        type=int,
+        default=None,
+        help="also send every vehicle's stream to 127.0.0.1:PORT (e.g. 14550 for QGroundControl)",
+    )
+    p.add_argument(
+        "--speedup", type=float, default=1.0, help="simulated seconds per wall second (default 1)"
+    )
+    p.add_argument(
+        "--origin",
+        default=None,
+        metavar="LAT,LON,ALT",
+        help="world origin for --vehicles (default PX4 SITL's 47.397742,8.545594,488)",
+    )
+    p.add_argument(
+        "--spacing",
+        type=float,
+        default=5.0,
+        metavar="M",
+        help="--vehicles: metres between vehicles along east (default 5)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of every random draw (EKF origins, faults)"
+    )
+    f = p.add_argument_group("faults")
+    f.add_argument(
+        "--loss",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="drop each datagram with probability P (both ways)",
+    )
+    f.add_argument("--latency-ms", type=float, default=0.0, help="one-way latency in simulated ms")
+    f.add_argument(
+        "--jitter-ms", type=float, default=0.0, help="extra uniform latency 0..J simulated ms"
+    )
+    f.add_argument(
+        "--gps-noise-m",
+        type=float,
+        default=0.0,
+        help="white noise on GPS_RAW_INT position (1 sigma, m)",
+    )
+    f.add_argument(
+        "--pos-drift-m",
+        type=float,
+        default=0.0,
+        help="slowly wandering error of reported positions (1 sigma, m)",
+    )
+    f.add_argument(
+        "--wind",
+        default=None,
+        metavar="SPEED[,FROM_DEG]",
+        help="mean wind in m/s, blowing from FROM_DEG (default 270)",
+    )
+    f.add_argument("--gust-m-s", type=float, default=0.0, help="gust intensity (1 sigma, m/s)")
+    m = p.add_argument_group("model")
+    m.add_argument(
+        "--lag-s", type=float, default=0.25, help="velocity-loop time constant (default 0.25 s)"
+    )
+    m.add_argument(
+        "--physics-hz", type=float, default=250.0, help="physics rate in simulated Hz (>= 250)"
+    )
+    m.add_argument(
+        "--boot-s",
+        type=float,
+        default=3.0,
+        help="simulated seconds until GPS fix and home (default 3)",
+    )
+    m.add_argument(
+        "--offboard-warmup-s",
+        type=float,
+        default=1.0,
+        help="PX4: setpoint stream needed before OFFBOARD is accepted (default 1 s)",
+    )
+    m.add_argument(
+        "--origin-offset-m",
+        type=float,
+        default=4.0,
+        help="distance of each EKF origin from its boot point (default 4 m)",
+    )
+    p.add_argument(
+        "--stats-s",
+        type=float,
+        default=0.0,
+        help="log traffic counters every S wall seconds (0: at exit only)",
+    )
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    return p
+
+
+def _check(ok: bool, text: str) -> None:
+    if not ok:
+        raise ConfigError(text)
+
+
+def from_args(ns: argparse.Namespace) -> Config:
+    """Validate parsed options into a ``Config``; raises ``ConfigError`` with one clear line."""
+    _check(
+        math.isfinite(ns.speedup) and 0.01 <= ns.speedup <= 1000,
+        f"--speedup: expected 0.01..1000 (got {ns.speedup})",
+    )
+    _check(1 <= ns.base_port <= 65535, f"--base-port: expected 1..65535 (got {ns.base_port})")
+    if ns.gcs_port is not None:
+        _check(1 <= ns.gcs_port <= 65535, f"--gcs-port: expected 1..65535 (got {ns.gcs_port})")
+    _check(0.0 <= ns.loss < 1.0, f"--loss: expected a probability 0 <= P < 1 (got {ns.loss})")
+    for name in (
+        "latency_ms",
+        "jitter_ms",
+        "gps_noise_m",
+        "pos_drift_m",
+        "gust_m_s",
+        "origin_offset_m",
+    ):
+        val = getattr(ns, name)
+        _check(
+            math.isfinite(val) and val >= 0,
+            f"--{name.replace('_', '-')}: expected >= 0 (got {val})",
+        )
+    _check(
+        math.isfinite(ns.lag_s) and 0.02 <= ns.lag_s <= 5.0,
+        f"--lag-s: expected 0.02..5 s (got {ns.lag_s})",
+    )
+    _check(
+        math.isfinite(ns.physics_hz) and 250 <= ns.physics_hz <= 2000,
+        f"--physics-hz: expected 250..2000 (got {ns.physics_hz})",
+    )
+    _check(
+        math.isfinite(ns.boot_s) and 0 <= ns.boot_s <= 600,
+        f"--boot-s: expected 0..600 s (got {ns.boot_s})",
+    )
+    _check(
+        math.isfinite(ns.offboard_warmup_s) and 0 <= ns.offboard_warmup_s <= 10,
+        f"--offboard-warmup-s: expected 0..10 s (got {ns.offboard_warmup_s})",
+    )
+    _check(
+        math.isfinite(ns.stats_s) and ns.stats_s >= 0,
+        f"--stats-s: expected >= 0 (got {ns.stats_s})",
+    )
+    if ns.mission is not None:
+        if ns.origin is not None:
+            raise ConfigError(
+                "--origin: not allowed with --mission (the mission file gives the origin)"
+            )
+        world, ids, starts = load_mission(ns.mission)
+    else:
+        n = 1 if ns.vehicles is None else ns.vehicles
+        _check(1 <= n <= 250, f"--vehicles: expected 1..250 (got {n})")
+        _check(
+            math.isfinite(ns.spacing) and ns.spacing >= 0,
+            f"--spacing: expected >= 0 (got {ns.spacing})",
+        )
+        world = DEFAULT_ORIGIN if ns.origin is None else _origin(ns.origin)
+        ids = tuple(f"v{i}" for i in range(n))
+        starts = np.array([[ns.spacing * i, 0.0, 0.0] for i in range(n)], dtype=np.float64)
+    _check(len(ids) <= 250, f"vehicles: at most 250 (sysid = index + 1), got {len(ids)}")
+    _check(
+        ns.base_port + len(ids) - 1 <= 65535,
+        f"--base-port: {ns.base_port}+{len(ids)} vehicles exceeds 65535",
+    )
+    wind, wind_dir = _wind(ns.wind) if ns.wind is not None else (0.0, 270.0)
+    faults = FaultConfig(
+        loss=ns.loss,
+        latency_s=ns.latency_ms / 1000.0,
+        jitter_s=ns.jitter_ms / 1000.0,
+        gps_noise_m=ns.gps_noise_m,
+        pos_drift_m=ns.pos_drift_m,
+        wind_m_s=wind,
+        wind_dir_deg=wind_dir,
+        gust_m_s=ns.gust_m_s,
+    )
+    return Config(
+        autopilot=ns.autopilot,
+        ids=ids,
+        starts_enu_m=starts,
+        world=world,
+        base_port=ns.base_port,
+        gcs_port=ns.gcs_port,
+        speedup=ns.speedup,
+        seed=ns.seed,
+        faults=faults,
+        physics_hz=ns.physics_hz,
+        lag_s=ns.lag_s,
+        boot_s=ns.boot_s,
+        offboard_warmup_s=ns.offboard_warmup_s,
+        origin_offset_m=ns.origin_offset_m,
+        stats_s=ns.stats_s,
+    )

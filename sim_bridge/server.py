@@ -1,0 +1,380 @@
+"""asyncio server: one UDP endpoint per vehicle, the physics tick and the telemetry tick.
+
+The loop body reads "advance the clock -> step physics and autopilots -> deliver due datagrams ->
+send due telemetry". Received datagrams are decoded with one pymavlink parser per (vehicle,
+peer) and handed to ``protocol`` at once; its replies go out immediately.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import heapq
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from struct import error as struct_error
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from . import telemetry as tm
+from .clock import SimClock
+from .config import Config
+from .faults import Faults
+from .geo import Layout, layout, ned_to_geodetic
+from .params import ParamStore
+from .physics import Physics
+from .protocol import PERSONALITIES, VehicleLink
+from .telemetry import Schedule, Snapshot
+from .vehicle import Timing, Vehicle
+
+log = logging.getLogger(__name__)
+
+Addr = tuple[str, int]
+LOOPBACK = "127.0.0.1"
+#: A peer that has not sent anything for this long (wall seconds) is no longer sent to.
+PEER_TIMEOUT_S = 10.0
+#: Shortest wall-clock sleep between ticks (batches work at high speed-ups).
+MIN_SLEEP_S = 0.002
+#: At most this much simulated time is stepped in one tick; beyond it the clock slips.
+MAX_CATCH_UP_S = 0.25
+
+
+@dataclass
+class LinkStats:
+    rx_datagrams: int = 0
+    rx_bytes: int = 0
+    tx_datagrams: int = 0
+    tx_errors: int = 0
+    parse_errors: int = 0
+    peers_seen: int = 0
+
+
+@dataclass(order=True)
+class _Delayed:
+    due_s: float
+    seq: int
+    inbound: bool = field(compare=False)
+    index: int = field(compare=False)
+    data: bytes = field(compare=False)
+    addr: Addr = field(compare=False)
+
+
+class _Writer:
+    """File-like sink of one vehicle's pymavlink encoder: ``write`` sends to all its peers."""
+
+    def __init__(self, emu: Emulator, index: int) -> None:
+        self.emu = emu
+        self.index = index
+
+    def write(self, buf: bytes) -> None:
+        self.emu.send_raw(self.index, buf)
+
+
+class _Endpoint(asyncio.DatagramProtocol):
+    def __init__(self, emu: Emulator, index: int) -> None:
+        self.emu = emu
+        self.index = index
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.emu.on_datagram(self.index, data, (str(addr[0]), int(addr[1])))
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable from a peer that is gone: count it, keep serving.
+        self.emu.stats[self.index].tx_errors += 1
+
+
+class Emulator:
+    """N emulated vehicles; use as ``async with Emulator(cfg) as emu: await emu.wait_closed()``."""
+
+    def __init__(self, cfg: Config, *, wall: Any = time.monotonic) -> None:
+        self.cfg = cfg
+        n = cfg.n
+        rng = np.random.default_rng(cfg.seed)
+        self.layout: Layout = layout(cfg.world, cfg.starts_enu_m, rng, cfg.origin_offset_m)
+        self.faults = Faults(cfg.faults, n, rng)
+        self.phys = Physics(n)
+        self.phys.tau_s[:] = cfg.lag_s
+        self.phys.k_pos[:] = min(1.0, 1.0 / (4.0 * cfg.lag_s))
+        if cfg.faults.any_wind:
+            self.phys.drag_per_s = 0.3
+            self.phys.k_int = 1.0 / cfg.lag_s
+        personality = PERSONALITIES[cfg.autopilot]()
+        self.personality = personality
+        self.schedule = Schedule(n, personality.default_rates_hz)
+        timing = Timing(boot_s=cfg.boot_s, offboard_warmup_s=cfg.offboard_warmup_s)
+        self.links: list[VehicleLink] = []
+        self.encoders: list[mav.MAVLink] = []
+        for i in range(n):
+            self.phys.place(i, self.layout.start_ned[i])
+            params = ParamStore(personality.params, personality.encoding)
+            for sysid_param in ("MAV_SYS_ID", "SYSID_THISMAV"):
+                if params.index_of(sysid_param) is not None:
+                    params.values[sysid_param] = float(i + 1)
+            veh = Vehicle(i, personality.flavour, params, self.phys, timing)
+            self.links.append(
+                VehicleLink(i, personality, veh, self.layout, self.schedule, self.faults)
+            )
+            enc = mav.MAVLink(_Writer(self, i), srcSystem=i + 1, srcComponent=1)
+            self.encoders.append(enc)
+        self.clock = SimClock(cfg.speedup, wall)
+        self._wall = wall
+        self.stats = [LinkStats() for _ in range(n)]
+        self._transports: list[asyncio.DatagramTransport | None] = [None] * n
+        self._parsers: list[dict[Addr, mav.MAVLink]] = [{} for _ in range(n)]
+        self._peers: list[dict[Addr, float]] = [{} for _ in range(n)]
+        self._fixed: list[list[Addr]] = []
+        for i in range(n):
+            dests = [(LOOPBACK, cfg.base_port + i)]
+            if cfg.gcs_port is not None:
+                dests.append((LOOPBACK, cfg.gcs_port))
+            self._fixed.append(dests)
+        self._delayed: list[_Delayed] = []
+        self._delayed_seq = 0
+        self._snap: Snapshot | None = None
+        self._unix_epoch_s = time.time()
+        self._dt = 1.0 / cfg.physics_hz
+        self._ctrl_every = max(1, round(cfg.physics_hz / cfg.control_hz))
+        self._steps = 0
+        self._tg: asyncio.TaskGroup | None = None
+        self._entered = False
+        self._closed = asyncio.Event()
+        self.ticks = 0
+        self.messages_sent = 0
+
+    # ------------------------------------------------------------ lifetime
+    async def __aenter__(self) -> Emulator:
+        if self._entered:
+            raise RuntimeError("Emulator is not re-entrant")
+        self._entered = True
+        loop = asyncio.get_running_loop()
+        try:
+            for i in range(self.cfg.n):
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda i=i: _Endpoint(self, i), local_addr=(LOOPBACK, 0)
+                )
+                self._transports[i] = transport
+        except OSError:
+            self._close_transports()
+            raise
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+        self._tg.create_task(self._run(), name="sim_bridge tick")
+        if self.cfg.stats_s > 0:
+            self._tg.create_task(self._report_stats(), name="sim_bridge stats")
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self._closed.set()
+        assert self._tg is not None
+        try:
+            await self._tg.__aexit__(exc_type, exc, tb)
+        finally:
+            self._close_transports()
+            self.log_summary()
+
+    def close(self) -> None:
+        """Ask the emulator to stop; ``wait_closed`` returns and the tasks end."""
+        self._closed.set()
+
+    async def wait_closed(self) -> None:
+        await self._closed.wait()
+
+    def _close_transports(self) -> None:
+        for t in self._transports:
+            if t is not None:
+                t.close()
+
+    def local_port(self, i: int) -> int:
+        t = self._transports[i]
+        assert t is not None
+        return int(t.get_extra_info("sockname")[1])
+
+    @property
+    def now_s(self) -> float:
+        return self.phys.t_s
+
+    # ----------------------------------------------------------- receiving
+    def on_datagram(self, i: int, data: bytes, addr: Addr) -> None:
+        st = self.stats[i]
+        st.rx_datagrams += 1
+        st.rx_bytes += len(data)
+        if self.faults.drop_in():
+            return
+        if self.faults.delays:
+            self._delay(True, i, data, addr)
+            return
+        self._receive(i, data, addr)
+
+    def _receive(self, i: int, data: bytes, addr: Addr) -> None:
+        peers = self._peers[i]
+        if addr not in peers:
+            self.stats[i].peers_seen += 1
+            if addr not in self._fixed[i]:
+                log.info("vehicle %d: new peer %s:%d", i, *addr)
+        peers[addr] = self._wall()
+        parser = self._parsers[i].get(addr)
+        if parser is None:
+            parser = mav.MAVLink(None, srcSystem=i + 1, srcComponent=1)
+            parser.robust_parsing = True
+            self._parsers[i][addr] = parser
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except (mav.MAVError, struct_error, ValueError, IndexError, TypeError) as exc:
+            self.stats[i].parse_errors += 1
+            self.links[i].counters.bad_data += 1
+            log.debug("vehicle %d: undecodable datagram from %s:%d (%s)", i, *addr, exc)
+            parser.buf = bytearray()
+            parser.buf_index = 0
+            return
+        link, enc = self.links[i], self.encoders[i]
+        for msg in msgs:
+            for reply in link.handle(msg, self.phys.t_s, self.snapshot):
+                enc.send(reply)
+                self.messages_sent += 1
+
+    # ------------------------------------------------------------- sending
+    def send_raw(self, i: int, buf: bytes) -> None:
+        for dest in self._destinations(i):
+            if self.faults.drop_out():
+                continue
+            if self.faults.delays:
+                self._delay(False, i, buf, dest)
+            else:
+                self._sendto(i, buf, dest)
+
+    def _sendto(self, i: int, buf: bytes, dest: Addr) -> None:
+        t = self._transports[i]
+        if t is None or t.is_closing():
+            return
+        t.sendto(buf, dest)
+        self.stats[i].tx_datagrams += 1
+
+    def _destinations(self, i: int) -> list[Addr]:
+        fixed = self._fixed[i]
+        peers = self._peers[i]
+        if not peers:
+            return fixed
+        now = self._wall()
+        dests = list(fixed)
+        stale = []
+        for addr, seen in peers.items():
+            if now - seen > PEER_TIMEOUT_S:
+                stale.append(addr)
+            elif addr not in fixed:
+                dests.append(addr)
+        for addr in stale:
+            del peers[addr]
+            self._parsers[i].pop(addr, None)
+        return dests
+
+    def _delay(self, inbound: bool, i: int, data: bytes, addr: Addr) -> None:
+        self._delayed_seq += 1
+        due = self.phys.t_s + self.faults.delay_s()
+        heapq.heappush(self._delayed, _Delayed(due, self._delayed_seq, inbound, i, data, addr))
+
+    def _deliver_delayed(self) -> None:
+        q = self._delayed
+        while q and q[0].due_s <= self.phys.t_s:
+            d = heapq.heappop(q)
+            if d.inbound:
+                self._receive(d.index, d.data, d.addr)
+            else:
+                self._sendto(d.index, d.data, d.addr)
+
+    # ------------------------------------------------------------ the tick
+    def snapshot(self) -> Snapshot:
+        """Telemetry view of the fleet now (cached per physics step)."""
+        snap = self._snap
+        if snap is not None and snap.t_s == self.phys.t_s:
+            return snap
+        ph = self.phys
+        roll, pitch = ph.attitude()
+        pos = ph.pos + self.faults.pos_error if self.cfg.faults.pos_drift_m > 0 else ph.pos.copy()
+        snap = Snapshot(
+            ph.t_s,
+            self._unix_epoch_s,
+            pos,
+            ph.vel.copy(),
+            roll,
+            pitch,
+            ph.yaw.copy(),
+            ph.yaw_rate.copy(),
+        )
+        snap.lat, snap.lon, snap.alt = ned_to_geodetic(self.layout, pos)
+        self._snap = snap
+        return snap
+
+    def advance(self, target_s: float) -> None:
+        """Step physics and autopilots in fixed steps up to ``target_s`` (simulated)."""
+        dt, ph = self._dt, self.phys
+        ctrl_dt = dt * self._ctrl_every
+        while ph.t_s + dt <= target_s + 1e-12:
+            if self._steps % self._ctrl_every == 0:
+                now = ph.t_s
+                for link in self.links:
+                    link.vehicle.update(now)
+                self.faults.advance(ctrl_dt)
+                if self.cfg.faults.any_wind:
+                    ph.wind[:] = self.faults.wind()
+            ph.step(dt)
+            self._steps += 1
+            # Keep t_s an exact multiple of dt, whatever the rounding of the sums.
+            ph.t_s = self._steps * dt
+
+    def emit_telemetry(self) -> None:
+        rows, cols = self.schedule.due(self.phys.t_s)
+        if rows.size == 0:
+            return
+        snap = self.snapshot()
+        links, encs = self.links, self.encoders
+        for i, j in zip(rows.tolist(), cols.tolist(), strict=True):
+            msg = tm.BUILDERS[tm.STREAM_IDS[j]](links[i], snap)
+            if msg is not None:
+                encs[i].send(msg)
+                self.messages_sent += 1
+
+    async def _run(self) -> None:
+        clock = self.clock
+        while not self._closed.is_set():
+            target = clock.target_s()
+            if target - self.phys.t_s > MAX_CATCH_UP_S:
+                target = self.phys.t_s + MAX_CATCH_UP_S
+                clock.slip(target)
+            self.advance(target)
+            self._deliver_delayed()
+            self.emit_telemetry()
+            self.ticks += 1
+            nxt = min(
+                self.schedule.next_deadline(),
+                self.phys.t_s + self._dt * self._ctrl_every,
+                self._delayed[0].due_s if self._delayed else math.inf,
+            )
+            await asyncio.sleep(max(clock.wall_delay_s(nxt), MIN_SLEEP_S))
+
+    async def _report_stats(self) -> None:
+        while not self._closed.is_set():
+            await asyncio.sleep(self.cfg.stats_s)
+            self.log_summary()
+
+    def log_summary(self) -> None:
+        for i, (link, st) in enumerate(zip(self.links, self.stats, strict=True)):
+            log.info(
+                "vehicle %d (sysid %d): rx_datagrams=%d tx_datagrams=%d tx_errors=%d %s",
+                i,
+                link.sysid,
+                st.rx_datagrams,
+                st.tx_datagrams,
+                st.tx_errors,
+                link.counters.summary(),
+            )
+        if self.clock.slipped_s > 0:
+            log.warning("simulated clock fell behind real time by %.2f s", self.clock.slipped_s)

@@ -1,0 +1,200 @@
+"""The real MAVSDK native binding flies the PX4 personality: discovery to landing, no disconnects."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+import pytest
+from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync
+from mavsdk.asyncio.plugins.param import ParamAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.offboard import OffboardError, VelocityNedYaw
+from mavsdk.plugins.telemetry import FlightMode, LandedState
+
+from tests.sim_bridge.conftest import run_emulator
+from tests.support import wait_until
+
+SPEEDUP = 2.0
+
+
+class Latest:
+    """Latest value of several MAVSDK subscriptions, filled by background tasks."""
+
+    def __init__(self) -> None:
+        self.values: dict[str, Any] = {}
+        self.counts: dict[str, int] = {}
+        self.connection: list[bool] = []
+
+    async def follow(self, name: str, gen: AsyncIterator[Any]) -> None:
+        async for value in gen:
+            self.values[name] = value
+            self.counts[name] = self.counts.get(name, 0) + 1
+
+    async def follow_connection(self, gen: AsyncIterator[bool]) -> None:
+        async for value in gen:
+            self.connection.append(value)
+
+    def get(self, name: str) -> Any:
+        return self.values.get(name)
+
+    def has(self, name: str, pred: Callable[[Any], bool]) -> bool:
+        v = self.values.get(name)
+        return v is not None and pred(v)
+
+
+@asynccontextmanager
+async def mavsdk_system(port: int) -> AsyncIterator[Any]:
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await mavsdk.first_autopilot(timeout_s=10.0)
+        assert system is not None, "MAVSDK did not discover the emulated autopilot"
+        yield system
+
+
+@pytest.mark.timeout(90)
+async def test_mavsdk_full_flight() -> None:
+    async with (
+        run_emulator("--speedup", str(SPEEDUP)) as emu,
+        mavsdk_system(emu.base_port) as system,
+    ):
+        assert await system.get_system_id() == 1
+        assert await system.autopilot_type() == Autopilot.PX4
+        tel, act = TelemetryAsync(system), ActionAsync(system)
+        off, par = OffboardAsync(system), ParamAsync(system)
+        latest = Latest()
+        async with asyncio.TaskGroup() as tg:
+            tasks = [
+                tg.create_task(latest.follow("pv", tel.subscribe_position_velocity_ned())),
+                tg.create_task(latest.follow("pos", tel.subscribe_position())),
+                tg.create_task(latest.follow("health", tel.subscribe_health())),
+                tg.create_task(latest.follow("armed", tel.subscribe_armed())),
+                tg.create_task(latest.follow("mode", tel.subscribe_flight_mode())),
+                tg.create_task(latest.follow("landed", tel.subscribe_landed_state())),
+                tg.create_task(latest.follow("in_air", tel.subscribe_in_air())),
+                tg.create_task(latest.follow_connection(system.is_connected_state())),
+            ]
+            try:
+                await _fly(latest, act, off, par)
+            finally:
+                for t in tasks:
+                    t.cancel()
+        assert False not in latest.connection, "MAVSDK saw the vehicle disconnect"
+
+
+async def _fly(latest: Latest, act: Any, off: Any, par: Any) -> None:
+    # position_velocity_ned streams at >= 10 Hz of simulated time.
+    await wait_until(lambda: latest.counts.get("pv", 0) >= 1, 10, "position_velocity_ned")
+    n0, t0 = latest.counts["pv"], time.monotonic()
+    await wait_until(lambda: latest.counts["pv"] >= n0 + 40, 10, "40 more pv updates")
+    rate_sim_hz = (latest.counts["pv"] - n0) / (time.monotonic() - t0) / SPEEDUP
+    assert rate_sim_hz >= 10.0, f"position_velocity_ned at {rate_sim_hz:.1f} Hz"
+
+    # Position: vehicle 0 boots at the world origin (PX4 SITL's default home).
+    await wait_until(lambda: latest.get("pos") is not None, 10, "position")
+    pos = latest.get("pos")
+    assert pos.latitude_deg == pytest.approx(47.397742, abs=2e-6)
+    assert pos.longitude_deg == pytest.approx(8.545594, abs=2e-6)
+    assert pos.absolute_altitude_m == pytest.approx(488.0, abs=0.05)
+    assert abs(pos.relative_altitude_m) < 0.05
+
+    await wait_until(
+        lambda: latest.has(
+            "health",
+            lambda h: (
+                h.is_armable
+                and h.is_global_position_ok
+                and h.is_local_position_ok
+                and h.is_home_position_ok
+            ),
+        ),
+        15,
+        "health ok and armable",
+    )
+
+    await act.set_takeoff_altitude(4.0)
+    assert await act.get_takeoff_altitude() == pytest.approx(4.0)
+    assert await par.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(4.0)
+    # An INT32 parameter round-trips through MAVSDK's PX4 (bytewise) encoding.
+    await par.set_param_int("COM_OBL_RC_ACT", 0)
+    assert await par.get_param_int("COM_OBL_RC_ACT") == 0
+    await par.set_param_float("MPC_XY_VEL_MAX", 8.0)
+    assert await par.get_param_float("MPC_XY_VEL_MAX") == pytest.approx(8.0)
+
+    await act.arm()
+    await wait_until(lambda: latest.get("armed") is True, 5, "armed")
+    await act.takeoff()
+    await wait_until(
+        lambda: latest.has("pos", lambda p: p.relative_altitude_m > 3.8), 20, "takeoff altitude"
+    )
+    await wait_until(lambda: latest.get("in_air") is True, 5, "in air")
+    # PX4 switches to Hold once the takeoff altitude is reached.
+    await wait_until(lambda: latest.get("mode") == FlightMode.HOLD, 10, "hold after takeoff")
+    assert latest.get("pos").relative_altitude_m < 4.3
+
+    await act.hold()
+    assert latest.get("mode") == FlightMode.HOLD
+
+    # Offboard: a velocity setpoint is streamed by MAVSDK; PX4 wants ~1 s of it before switching.
+    await off.set_velocity_ned(VelocityNedYaw(1.5, -0.5, 0.0, 0.0))
+    await _start_offboard(off)
+    await wait_until(lambda: latest.get("mode") == FlightMode.OFFBOARD, 5, "offboard mode")
+    assert await off.is_active()
+    await wait_until(
+        lambda: latest.has(
+            "pv",
+            lambda pv: (
+                abs(pv.velocity.north_m_s - 1.5) < 0.05
+                and abs(pv.velocity.east_m_s + 0.5) < 0.05
+                and abs(pv.velocity.down_m_s) < 0.05
+            ),
+        ),
+        10,
+        "velocity setpoint tracked",
+    )
+    north0 = latest.get("pv").position.north_m
+    await wait_until(
+        lambda: latest.get("pv").position.north_m > north0 + 3.0, 10, "moving north at 1.5 m/s"
+    )
+    alt = latest.get("pos").relative_altitude_m
+    assert alt == pytest.approx(4.0, abs=0.3)
+
+    await off.stop()
+    await wait_until(lambda: latest.get("mode") == FlightMode.HOLD, 5, "hold after offboard stop")
+    await wait_until(
+        lambda: latest.has(
+            "pv", lambda pv: math.hypot(pv.velocity.north_m_s, pv.velocity.east_m_s) < 0.1
+        ),
+        10,
+        "stopped after offboard stop",
+    )
+
+    await act.land()
+    await wait_until(lambda: latest.get("mode") == FlightMode.LAND, 5, "land mode")
+    await wait_until(
+        lambda: latest.get("landed") == LandedState.ON_GROUND and latest.get("armed") is False,
+        40,
+        "landed and disarmed",
+    )
+    assert latest.get("in_air") is False
+    assert abs(latest.get("pos").relative_altitude_m) < 0.1
+
+
+async def _start_offboard(off: Any) -> None:
+    """Start offboard, retrying while PX4 still refuses because the stream is too young."""
+    deadline = time.monotonic() + 5.0
+    while True:
+        try:
+            await off.start()
+            return
+        except OffboardError:
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.1)
