@@ -75,6 +75,7 @@ def control_step(
         gnron_n=p.gnron_n,
         gnron_s0=p.gnron_s0_m,
         with_potential=False,
+        sorted_axis=p.obstacle_axis,
     )
     edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
     f_f, _, neighbour = formation(q, edges, p.d_des_m, p.k_a, with_potential=False)
@@ -154,6 +155,7 @@ def energy(
         goal=gs,
         gnron_n=p.gnron_n,
         gnron_s0=p.gnron_s0_m,
+        sorted_axis=p.obstacle_axis,
     )
     edges = p.adjacency[np.ix_(pres, pres)]
     _, u_f, _ = formation(qs, edges, p.d_des_m[np.ix_(pres, pres)], p.k_a)

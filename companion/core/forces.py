@@ -41,6 +41,31 @@ def attraction_potential(q: FloatArray, goal: FloatArray, k_t: float, d_star: fl
 # --- repulsion (eq. 12-13), Khatib on balls, optional bounded GNRON -----------------------
 
 
+def _candidate_pairs(
+    q: FloatArray, centers: FloatArray, reach: float, sorted_axis: int | None
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """(rows, cols) of vehicle-ball pairs within ``reach`` along one axis, rows sorted."""
+    n, m = q.shape[0], centers.shape[0]
+    if m <= 32:
+        return np.repeat(np.arange(n), m), np.tile(np.arange(m), n)
+    if sorted_axis is None:
+        axis = int(np.argmax(np.ptp(centers, axis=0)))
+        order: NDArray[np.intp] | None = np.argsort(centers[:, axis], kind="stable")
+        keys = centers[order, axis]
+    else:
+        axis, order, keys = sorted_axis, None, centers[:, sorted_axis]
+    x = q[:, axis]
+    lo = np.searchsorted(keys, x - reach, side="left")
+    counts = np.searchsorted(keys, x + reach, side="right") - lo
+    total = int(counts.sum())
+    rows = np.repeat(np.arange(n), counts)
+    offset = np.repeat(np.cumsum(counts) - counts - lo, counts)
+    cols = np.arange(total) - offset
+    if order is not None:
+        cols = order[cols]
+    return rows, cols
+
+
 def repulsion(
     q: FloatArray,
     centers: FloatArray,
@@ -54,6 +79,7 @@ def repulsion(
     gnron_n: float = 0.0,
     gnron_s0: float = 1.0,
     with_potential: bool = True,
+    sorted_axis: int | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Sum of ball repulsions on each vehicle.
 
@@ -61,53 +87,54 @@ def repulsion(
     within P_o. With gnron_n > 0 the potential is multiplied by sigma(s) = s^n/(s^n + s0^n),
     s = ||q - goal||, which adds a pull toward the goal of size U_r sigma'(s).
     Returns (force (N, 3), potential (N,) (zeros unless ``with_potential`` or GNRON),
-    clearance (N,) = min over balls of rho, unclamped; inf without balls).
+    clearance (N,) = min rho (unclamped) over the balls within P_o, inf when there are none).
+
+    Cost: candidate pairs come from a sweep along one axis (the balls sorted by that
+    coordinate, a binary search per vehicle), then exact work on the candidates only; the
+    result does not depend on the pruning. ``sorted_axis``: the balls are already sorted
+    along this axis (ControlParams stores them so); otherwise they are sorted here.
     """
     n = q.shape[0]
     force = np.zeros((n, 3))
     pot = np.zeros(n)
-    if centers.shape[0] == 0:
-        return force, pot, np.full(n, np.inf)
-    diff = q[:, None, :] - centers[None, :, :]
-    dist = np.sqrt(np.einsum("nmk,nmk->nm", diff, diff))
-    rho = dist - (radii + vehicle_radius)
-    clearance = rho.min(axis=1)
-    near = clearance <= p_o
-    if not near.any():
+    clearance = np.full(n, np.inf)
+    m = centers.shape[0]
+    if m == 0 or n == 0:
         return force, pot, clearance
-    if near.all():
-        d_s, rho_s, diff_s = dist, rho, diff
-        idx: NDArray[np.intp] | None = None
-    else:
-        idx = np.flatnonzero(near)
-        d_s, rho_s, diff_s = dist[idx], rho[idx], diff[idx]
-    inr = rho_s <= p_o
-    rc = np.maximum(rho_s, rho_min)
+    rows, cols = _candidate_pairs(
+        q, centers, float(radii.max()) + vehicle_radius + p_o, sorted_axis
+    )
+    diff = q[rows] - centers[cols]
+    dist = np.sqrt(np.einsum("kj,kj->k", diff, diff))
+    rho = dist - radii[cols] - vehicle_radius
+    keep = np.flatnonzero(rho <= p_o)
+    if keep.size == 0:
+        return force, pot, clearance
+    rows, diff, dist, rho = rows[keep], diff[keep], dist[keep], rho[keep]
+    rc = np.maximum(rho, rho_min)
     inv = 1.0 / rc - 1.0 / p_o
     f = k_r * inv / (rc * rc)
-    coef = np.where(inr, f / np.maximum(d_s, _TINY), 0.0)
-    fr = np.einsum("nm,nmk->nk", coef, diff_s)
+    coef = f / np.maximum(dist, _TINY)
+    # rows stay sorted: sum each vehicle's segment
+    starts = np.flatnonzero(np.concatenate(([True], rows[1:] != rows[:-1])))
+    who = rows[starts]
+    fr = np.add.reduceat(coef[:, None] * diff, starts, axis=0)
+    clearance[who] = np.minimum.reduceat(rho, starts)
     gn = gnron_n > 0.0 and goal is not None
     if with_potential or gn:
-        u = 0.5 * k_r * inv * inv + np.where(rho_s < rho_min, f * (rho_min - rho_s), 0.0)
-        ur = np.where(inr, u, 0.0).sum(axis=1)
+        u = 0.5 * k_r * inv * inv + np.where(rho < rho_min, f * (rho_min - rho), 0.0)
+        ur = np.add.reduceat(u, starts)
         if gn:
             assert goal is not None
-            e = q - goal if idx is None else q[idx] - goal[idx]
+            e = q[who] - goal[who]
             s = np.sqrt(np.einsum("nk,nk->n", e, e))
             sn, s0n = s**gnron_n, gnron_s0**gnron_n
             sigma = sn / (sn + s0n)
             dsigma = gnron_n * s ** (gnron_n - 1.0) * s0n / (sn + s0n) ** 2
             fr = sigma[:, None] * fr - (ur * dsigma / np.maximum(s, _TINY))[:, None] * e
             ur = sigma * ur
-        if idx is None:
-            pot = ur
-        else:
-            pot[idx] = ur
-    if idx is None:
-        force = fr
-    else:
-        force[idx] = fr
+        pot[who] = ur
+    force[who] = fr
     return force, pot, clearance
 
 

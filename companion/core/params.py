@@ -35,6 +35,10 @@ def control_params(
     balls = mission.balls
     centers = np.array([b.center_m for b in balls], dtype=float).reshape(-1, 3)
     radii = np.array([b.radius_m for b in balls], dtype=float).reshape(-1)
+    # balls sorted along the axis of largest spread: the repulsion sweeps along it
+    axis = int(np.argmax(np.ptp(centers, axis=0))) if len(balls) else 0
+    order = np.argsort(centers[:, axis], kind="stable")
+    centers, radii = centers[order], radii[order]
     adj = adjacency(mission)
     adj.setflags(write=False)
     n = len(mission.vehicles)
@@ -52,6 +56,7 @@ def control_params(
         d_des_m=_frozen(pair_distances(off)),
         centers_m=_frozen(centers),
         radii_m=_frozen(radii),
+        obstacle_axis=axis,
         preferred_m=_frozen(rot @ np.array([0.0, 1.0, 0.0])),
         k_a=g.k_a,
         k_t=g.k_t,

@@ -46,7 +46,8 @@ class ControlParams:
     offsets_m:     (N, 3) slot offsets from the leader rotated into ENU [m] (leader row = 0)
     adjacency:     (N, N) bool, symmetric, False diagonal: graph edges (eq. 2)
     d_des_m:       (N, N) desired pair distances ||o_i - o_j|| [m]
-    centers_m:     (M, 3) obstacle centres [m]; radii_m (M,) obstacle radii [m]
+    centers_m:     (M, 3) obstacle centres [m]; radii_m (M,) obstacle radii [m], sorted along
+                   ``obstacle_axis`` (not in mission order)
     preferred_m:   (3,) unit ENU direction used to break exact symmetry (formation left)
     """
 
@@ -59,6 +60,7 @@ class ControlParams:
     d_des_m: FloatArray
     centers_m: FloatArray
     radii_m: FloatArray
+    obstacle_axis: int
     preferred_m: FloatArray
     k_a: float
     k_t: float
@@ -154,8 +156,8 @@ class ControlOutput:
     f_escape:     rotating field (zero when inactive)
     f_damping:    -k_d v (leader) or -k_d (v - v_L) (followers)
     goal_m:       (N, 3) where each vehicle is pulled to [m]
-    clearance_m:  (N,) surface clearance to the nearest obstacle, minus vehicle radius [m]
-                  (inf without obstacles)
+    clearance_m:  (N,) surface clearance to the nearest obstacle, minus vehicle radius [m],
+                  computed within the influence range P_o (inf when no ball is that close)
     neighbour_m:  (N,) distance to the nearest graph neighbour [m] (inf without any)
     escape:       the updated escape state
     Rows of absent vehicles are zero (distances inf) and their escape state is unchanged.

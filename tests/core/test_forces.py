@@ -63,7 +63,7 @@ def test_repulsion_pushes_away_and_vanishes_beyond_influence() -> None:
     assert f[1, 1] < 0 and np.allclose(f[1, [0, 2]], 0.0)
     np.testing.assert_array_equal(f[2], 0.0)
     assert pot[2] == 0.0
-    np.testing.assert_allclose(clearance, [1.5, 0.5, 8.01])
+    np.testing.assert_allclose(clearance, [1.5, 0.5, np.inf])  # inf: nothing within P_o
 
 
 def test_repulsion_is_finite_inside_a_ball() -> None:
@@ -128,3 +128,23 @@ def test_velocity_limit_scales_whole_vector() -> None:
         np.testing.assert_allclose(np.cross(row, orig), 0.0, atol=1e-12)  # same direction
     np.testing.assert_allclose(out[0], v[0] * 0.25)  # climb-limited: 8 -> 2
     np.testing.assert_array_equal(out[2], v[2])
+
+
+def test_repulsion_pruning_matches_all_pairs() -> None:
+    # 200 balls (the sweep-pruned path) against a plain sum over every pair
+    rng = np.random.default_rng(7)
+    centers = rng.uniform(-60.0, 60.0, size=(200, 3))
+    radii = rng.uniform(0.5, 3.0, size=200)
+    q = rng.uniform(-60.0, 60.0, size=(40, 3))
+    f, pot, clearance = repulsion(q, centers, radii, **REP)  # type: ignore[arg-type]
+    diff = q[:, None, :] - centers[None, :, :]
+    dist = np.linalg.norm(diff, axis=2)
+    rho = dist - radii[None, :] - REP["vehicle_radius"]
+    rc = np.maximum(rho, REP["rho_min"])
+    mag = np.where(rho <= REP["p_o"], REP["k_r"] * (1 / rc - 1 / REP["p_o"]) / rc**2, 0.0)
+    expect = np.einsum("nm,nmk->nk", mag / dist, diff)
+    np.testing.assert_allclose(f, expect, rtol=1e-10, atol=1e-12)
+    near = rho <= REP["p_o"]
+    assert near.any(axis=1).sum() > 10 and not near.all()
+    np.testing.assert_allclose(clearance, np.where(near, rho, np.inf).min(axis=1))
+    assert np.all((pot > 0) == near.any(axis=1))
