@@ -58,6 +58,7 @@ class CompanionConfig:
     swarm_timeout_s: float = 60.0
     neighbour_max_age_s: float = 1.0
     connect_timeout_s: float = 30.0
+    lost_grace_s: float = 2.0  # offline this long (vehicle time) before a vehicle counts as lost
 
 
 @contextlib.asynccontextmanager
@@ -128,6 +129,7 @@ class Companion:
         self._seq = 0
         self._lost: set[str] = set()
         self._seen_online: set[str] = set()
+        self._offline_since: dict[str, float] = {}
         self._best_dist = float("inf")
         self._best_t = 0.0
         self.latencies_ms: list[float] = []
@@ -256,11 +258,22 @@ class Companion:
         for vid, su in statuses.items():
             if su.online:
                 self._seen_online.add(vid)
-                self._lost.discard(vid)
+                if vid in self._offline_since:
+                    del self._offline_since[vid]
+                    if vid in self._lost:
+                        self._lost.discard(vid)
+                        self.vlog.event(t, "vehicle_back", vehicle=vid)
             elif vid in self._seen_online and vid != self.id:
-                if vid not in self._lost:
+                # A last-will can also come from a broker restart: lost only if it stays away.
+                since = self._offline_since.setdefault(vid, t)
+                fresh = bus.neighbours.get(vid)
+                if (
+                    vid not in self._lost
+                    and t - since >= self.cfg.lost_grace_s
+                    and (fresh is None or now - fresh.t_s > self.cfg.neighbour_max_age_s)
+                ):
                     self.vlog.event(t, "vehicle_lost", vehicle=vid, detail=su.detail)
-                self._lost.add(vid)
+                    self._lost.add(vid)
         others = [vid for vid in self.ids if vid != self.id]
         swarm_ready = all(self._ready(statuses.get(vid), now) for vid in others)
         lead_id = self.ids[self.leader]

@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--rate", type=float, default=25.0, help="companion control rate [Hz]")
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder")
     p.add_argument("--base-port", type=int, default=None, help="first emulator UDP port")
+    p.add_argument(
+        "--gcs-port", type=int, default=None, help="emulator also streams to 127.0.0.1:PORT (QGC)"
+    )
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--timeout", type=float, default=None, help="give up after this many wall s")
     p.set_defaults(func=run)
@@ -71,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
             base_port=args.base_port,
             plots=not args.no_plots,
             timeout_s=args.timeout,
+            gcs_port=args.gcs_port,
         )
         return asyncio.run(Supervisor(mission, opts).run())
     except UsageError as exc:

@@ -44,6 +44,7 @@ class RunOptions:
     plots: bool = True
     timeout_s: float | None = None
     ready_timeout_s: float = 60.0
+    gcs_port: int | None = None
 
 
 def free_tcp_port() -> int:
@@ -273,6 +274,7 @@ class Supervisor:
                     "--base-port", str(base),
                     "--autopilot", opts.autopilot,
                     "--speedup", f"{opts.speedup:g}",
+                    *(["--gcs-port", str(opts.gcs_port)] if opts.gcs_port else []),
                 ],
                 out / "emulator.log",
             )  # fmt: skip

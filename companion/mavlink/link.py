@@ -59,6 +59,7 @@ class MavlinkLink:
         self._cmd_retries = command_retries
         self._codec = MavCodec(0, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
         self._transport: Transport | None = None
+        self._source: object = None
         self._stack: contextlib.AsyncExitStack | None = None
         self._tg: asyncio.TaskGroup | None = None
         self._hb_task: asyncio.Task[None] | None = None
@@ -373,20 +374,24 @@ class MavlinkLink:
                     await self._second_event.wait()
             self._send_heartbeat()
 
-    def _on_data(self, data: bytes) -> None:
+    def _on_data(self, data: bytes, source: object) -> None:
         rx = time.perf_counter()
         for msg in self._codec.decode(data):
-            self._handle(msg, rx)
+            if self._handle(msg, rx) and source is not None and source != self._source:
+                self._source = source
+                if self._transport is not None:
+                    self._transport.accept_peer(source)
 
-    def _handle(self, msg: MAVLinkMessage, rx: float) -> None:
+    def _handle(self, msg: MAVLinkMessage, rx: float) -> bool:
+        """Dispatch ``msg``; True when it came from our autopilot."""
         kind = msg.get_type()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if self._target is None:
             if kind != "HEARTBEAT":
-                return
+                return False
             fl = flavour_from_heartbeat(msg.autopilot)
             if fl is None:
-                return
+                return False
             self._target = src
             self._flavour = fl
             self._codec.mav.srcSystem = src[0]
@@ -396,10 +401,11 @@ class MavlinkLink:
             self._locked.set()
         if src[0] != self._target[0]:
             self._count["foreign"] += 1
-            return
+            return False
         handler = _HANDLERS.get(kind)
         if handler is not None:
             handler(self, msg, rx)
+        return True
 
     def _on_heartbeat(self, msg: Any, rx: float) -> None:
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self._target:

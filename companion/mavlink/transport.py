@@ -16,7 +16,7 @@ from companion.mavlink.url import LinkUrl
 
 log = logging.getLogger(__name__)
 
-OnData = Callable[[bytes], None]
+OnData = Callable[[bytes, object], None]  # (bytes, source address or None)
 
 
 class Transport(Protocol):
@@ -24,14 +24,17 @@ class Transport(Protocol):
 
     def send(self, data: bytes) -> None: ...
 
+    def accept_peer(self, source: object) -> None:
+        """Reply to ``source`` from now on (udpin: once the link has validated its traffic)."""
+        ...
+
     @property
     def peer(self) -> str: ...
 
 
 class _Datagram(asyncio.DatagramProtocol):
-    def __init__(self, on_data: OnData, learn_peer: bool) -> None:
+    def __init__(self, on_data: OnData) -> None:
         self._on_data = on_data
-        self._learn_peer = learn_peer
         self.transport: asyncio.DatagramTransport | None = None
         self.remote: tuple[str, int] | None = None
 
@@ -39,20 +42,26 @@ class _Datagram(asyncio.DatagramProtocol):
         self.transport = cast(asyncio.DatagramTransport, transport)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        if self._learn_peer:
-            self.remote = addr
-        self._on_data(data)
+        self._on_data(data, addr)
 
     def error_received(self, exc: Exception) -> None:
         log.debug("udp error: %s", exc)  # ICMP port unreachable while the peer is down
 
 
 class UdpTransport:
-    """udpin: bind and answer the last sender; udpout: send to a fixed address."""
+    """udpin: bind and answer the validated autopilot's address; udpout: a fixed address.
+
+    On udpin the reply address is only taken from datagrams the link has decoded as coming
+    from its autopilot, so garbage from another port cannot hijack the link.
+    """
 
     def __init__(self, proto: _Datagram, fixed_remote: tuple[str, int] | None) -> None:
         self._proto = proto
         self._fixed = fixed_remote
+
+    def accept_peer(self, source: object) -> None:
+        if self._fixed is None and isinstance(source, tuple):
+            self._proto.remote = (str(source[0]), int(source[1]))
 
     def send(self, data: bytes) -> None:
         remote = self._fixed or self._proto.remote
@@ -73,6 +82,9 @@ class StreamTransport:
         self._writer = writer
         self._name = name
 
+    def accept_peer(self, source: object) -> None:
+        pass
+
     def send(self, data: bytes) -> None:
         if not self._writer.is_closing():
             self._writer.write(data)
@@ -90,6 +102,9 @@ class SerialTransport:
         self._name = name
         self._pending = bytearray()
         self._loop = asyncio.get_running_loop()
+
+    def accept_peer(self, source: object) -> None:
+        pass
 
     def send(self, data: bytes) -> None:
         if self._pending:
@@ -129,7 +144,7 @@ async def open_transport(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transpo
     """Open the transport ``url`` names; bytes received go to ``on_data``."""
     loop = asyncio.get_running_loop()
     if url.scheme in ("udpin", "udpout"):
-        proto = _Datagram(on_data, learn_peer=url.scheme == "udpin")
+        proto = _Datagram(on_data)
         if url.scheme == "udpin":
             try:
                 dtr, _ = await loop.create_datagram_endpoint(
@@ -155,7 +170,7 @@ async def open_transport(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transpo
 
         async def pump() -> None:
             while chunk := await reader.read(65536):
-                on_data(chunk)
+                on_data(chunk, None)
             raise PeerError(f"{url}: the server closed the connection")
 
         async with asyncio.TaskGroup() as tg:
@@ -186,7 +201,7 @@ async def open_transport(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transpo
                 except BlockingIOError:
                     return
                 if chunk:
-                    on_data(chunk)
+                    on_data(chunk, None)
 
             loop.add_reader(fd, readable)
             try:

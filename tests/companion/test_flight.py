@@ -1,0 +1,205 @@
+"""End to end: `iapf run` = broker + real emulator subprocess + one companion process per vehicle.
+
+Real loopback UDP, real brokers (embedded amqtt, mosquitto), faults injected from outside:
+a companion killed mid-flight, the broker restarted mid-flight, garbage on both links.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import sys
+from pathlib import Path
+from typing import Any
+
+import aiomqtt
+
+from companion.fly.merge import read_events
+from companion.mavlink.codec import MavCodec
+from companion.mavlink.flavour import Flavour
+from companion.swarm.bus import parse_broker_url
+from companion.swarm.codec import decode_status
+from companion.swarm.topics import Topics
+from tests.companion.conftest import Mosquitto
+from tests.support import free_udp_port_range, wait_until
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "missions" / "demo.yaml"
+SPEEDUP = "8"
+
+
+async def start_run(out: Path, *extra: str) -> asyncio.subprocess.Process:
+    return await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "companion", "run", str(DEMO), "--speedup", SPEEDUP,
+        "--out", str(out), "--no-plots", *extra,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
+    )  # fmt: skip
+
+
+async def finish(proc: asyncio.subprocess.Process, timeout_s: float = 100.0) -> tuple[int, str]:
+    async with asyncio.timeout(timeout_s):
+        out, _ = await proc.communicate()
+    assert proc.returncode is not None
+    return proc.returncode, out.decode(errors="replace")
+
+
+def summary(out: Path) -> dict[str, Any]:
+    data: dict[str, Any] = json.loads((out / "summary.json").read_text())
+    return data
+
+
+def end_event(out: Path, vid: str) -> dict[str, Any]:
+    ends = [e for e in read_events(out / "vehicles" / vid) if e["event"] == "end"]
+    assert ends, f"{vid} wrote no end event"
+    return ends[-1]
+
+
+class Watch:
+    """A bus observer: every vehicle's latest status."""
+
+    def __init__(self, url: str) -> None:
+        self.url = parse_broker_url(url)
+        self.status: dict[str, Any] = {}
+        self.topics = Topics("demo")
+
+    async def run(self) -> None:
+        while True:
+            try:
+                async with aiomqtt.Client(self.url.host, self.url.port) as c:
+                    await c.subscribe(self.topics.all_status, qos=1)
+                    async for m in c.messages:
+                        parsed = self.topics.parse(str(m.topic))
+                        if parsed and isinstance(m.payload, bytes) and m.payload:
+                            self.status[parsed[0]] = decode_status(m.payload)
+            except aiomqtt.MqttError:
+                await asyncio.sleep(0.2)
+
+    def phase(self, vid: str) -> str | None:
+        s = self.status.get(vid)
+        return s.phase if s is not None else None
+
+
+def companion_pid(run_pid: int, vehicle: str) -> int:
+    kids = Path(f"/proc/{run_pid}/task/{run_pid}/children").read_text().split()
+    for pid in kids:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        if b"companion" in argv and vehicle.encode() in argv and b"--vehicle" in argv:
+            return int(pid)
+    raise AssertionError(f"no companion process for {vehicle} under {run_pid}")
+
+
+async def test_demo_flies_end_to_end_px4_embedded_broker(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    rc, text = await finish(await start_run(out))
+    assert rc == 0, text
+    s = summary(out)
+    assert s["reached"] is True and s["collisions"] == 0
+    assert s["final_tracking_error_m"] < 0.5
+    for key in ("time_to_goal_s", "path_length_m", "min_separation_m", "min_clearance_m",
+                "max_tracking_error_m", "escape_activations", "sim_time_s", "wall_time_s"):  # fmt: skip
+        assert key in s
+    for vid in ("L", "F1", "F2"):
+        end = end_event(out, vid)
+        assert end["outcome"] == "success"
+        assert end["counters"]["ticks"] > 100
+        assert (out / "vehicles" / vid / "samples.npz").exists()
+
+
+async def test_ardupilot_through_mosquitto_with_garbage_on_the_links(
+    tmp_path: Path, mosquitto: Mosquitto
+) -> None:
+    out = tmp_path / "run"
+    gcs = free_udp_port_range(1)
+    proc = await start_run(
+        out, "--broker", mosquitto.url, "--autopilot", "ardupilot", "--gcs-port", str(gcs)
+    )
+    watch = Watch(mosquitto.url)
+    async with asyncio.TaskGroup() as tg:
+        w = tg.create_task(watch.run())
+        await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
+        # garbage on the bus (the leader's state topic) and on every vehicle's MAVLink port
+        async with aiomqtt.Client("127.0.0.1", mosquitto.port) as raw:
+            for _ in range(20):
+                await raw.publish("iapf/demo/L/state", b"\xde\xad garbage", qos=0)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            base = _base_port(out)
+            for _ in range(50):
+                for i in range(3):
+                    s.sendto(os.urandom(40), ("127.0.0.1", base + i))
+        rc, text = await finish(proc)
+        w.cancel()
+    assert rc == 0, text
+    assert summary(out)["reached"] is True
+    for vid in ("F1", "F2"):
+        assert end_event(out, vid)["counters"]["bus"]["malformed"] >= 1, vid
+    bad = sum(end_event(out, v)["counters"]["mavlink"]["bad_frames"] for v in ("L", "F1", "F2"))
+    assert bad >= 50
+
+
+def _base_port(out: Path) -> int:
+    first = [e for e in read_events(out / "vehicles" / "L") if e["event"] == "start"][0]
+    return int(str(first["connect"]).rsplit(":", 1)[1])
+
+
+async def test_killed_companion_leaves_its_vehicle_in_failsafe_and_the_swarm_goes_on(
+    tmp_path: Path, mosquitto: Mosquitto
+) -> None:
+    out = tmp_path / "run"
+    gcs = free_udp_port_range(1)
+    modes: dict[int, str] = {}
+    codec = MavCodec(255, 190)
+    px4 = Flavour("px4")
+
+    class Gcs(asyncio.DatagramProtocol):
+        def datagram_received(self, data: bytes, addr: Any) -> None:
+            for m in codec.decode(data):
+                if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    modes[m.get_srcSystem()] = px4.mode_name(m.custom_mode)
+
+    loop = asyncio.get_running_loop()
+    tr, _ = await loop.create_datagram_endpoint(Gcs, local_addr=("127.0.0.1", gcs))
+    proc = await start_run(out, "--broker", mosquitto.url, "--gcs-port", str(gcs))
+    watch = Watch(mosquitto.url)
+    try:
+        async with asyncio.TaskGroup() as tg:
+            w = tg.create_task(watch.run())
+            await wait_until(lambda: watch.phase("F2") == "go", 60.0, "F2 in go")
+            assert modes.get(3) == "OFFBOARD"
+            os.kill(companion_pid(proc.pid, "F2"), signal.SIGKILL)
+            await wait_until(
+                lambda: (s := watch.status.get("F2")) is not None and not s.online,
+                20.0, "F2's last-will",
+            )  # fmt: skip
+            await wait_until(
+                lambda: modes.get(3) == "AUTO.LOITER", 20.0, "F2 vehicle failsafe hold"
+            )
+            rc, text = await finish(proc)
+            w.cancel()
+    finally:
+        tr.close()
+    assert rc == 1, "a killed companion makes the run fail"
+    assert watch.status["F2"].detail == "lost"
+    for vid in ("L", "F1"):
+        assert end_event(out, vid)["outcome"] == "success", text
+        lost = [e for e in read_events(out / "vehicles" / vid) if e["event"] == "vehicle_lost"]
+        assert lost and lost[0]["vehicle"] == "F2"
+
+
+async def test_broker_restart_mid_flight_is_rejoined(tmp_path: Path, mosquitto: Mosquitto) -> None:
+    out = tmp_path / "run"
+    proc = await start_run(out, "--broker", mosquitto.url)
+    watch = Watch(mosquitto.url)
+    async with asyncio.TaskGroup() as tg:
+        w = tg.create_task(watch.run())
+        await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
+        await asyncio.to_thread(mosquitto.stop)
+        await asyncio.to_thread(mosquitto.start)
+        rc, text = await finish(proc)
+        w.cancel()
+    assert rc == 0, text
+    for vid in ("L", "F1", "F2"):
+        bus = end_event(out, vid)["counters"]["bus"]
+        assert bus["connects"] >= 2 and bus["disconnects"] >= 1, (vid, bus)
