@@ -257,15 +257,18 @@ def swarm_mission(n: int, m: int, seed: int = 0, gnron: bool = False) -> Mission
 
 
 def _time(fn: Any, min_s: float, max_reps: int) -> float:
-    """Median seconds per call over repetitions taking at least ``min_s`` in total."""
+    """Seconds per call: the fastest of repeated calls taking at least ``min_s`` in total.
+
+    The minimum, not the mean: the machine is shared, and other processes only ever add time.
+    """
     fn()
     times = []
     start = time.perf_counter()
-    while len(times) < max_reps and (time.perf_counter() - start < min_s or len(times) < 3):
+    while len(times) < max_reps and (time.perf_counter() - start < min_s or len(times) < 5):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return float(np.min(times))
 
 
 def bench_steps(quick: bool) -> None:

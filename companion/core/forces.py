@@ -104,13 +104,16 @@ def repulsion(
     rows, cols = _candidate_pairs(
         q, centers, float(radii.max()) + vehicle_radius + p_o, sorted_axis
     )
-    diff = q[rows] - centers[cols]
+    # np.take: much faster than fancy indexing for row gathers
+    diff = np.take(q, rows, axis=0) - np.take(centers, cols, axis=0)
     dist = np.sqrt(np.einsum("kj,kj->k", diff, diff))
-    rho = dist - radii[cols] - vehicle_radius
+    rho = dist - np.take(radii, cols) - vehicle_radius
     keep = np.flatnonzero(rho <= p_o)
     if keep.size == 0:
         return force, pot, clearance
-    rows, diff, dist, rho = rows[keep], diff[keep], dist[keep], rho[keep]
+    if keep.size < rows.size:
+        rows, dist, rho = rows[keep], dist[keep], rho[keep]
+        diff = np.take(diff, keep, axis=0)
     rc = np.maximum(rho, rho_min)
     inv = 1.0 / rc - 1.0 / p_o
     f = k_r * inv / (rc * rc)
@@ -126,7 +129,7 @@ def repulsion(
         ur = np.add.reduceat(u, starts)
         if gn:
             assert goal is not None
-            e = q[who] - goal[who]
+            e = np.take(q, who, axis=0) - np.take(goal, who, axis=0)
             s = np.sqrt(np.einsum("nk,nk->n", e, e))
             sn, s0n = s**gnron_n, gnron_s0**gnron_n
             sigma = sn / (sn + s0n)
