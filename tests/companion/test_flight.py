@@ -203,3 +203,14 @@ async def test_broker_restart_mid_flight_is_rejoined(tmp_path: Path, mosquitto: 
     for vid in ("L", "F1", "F2"):
         bus = end_event(out, vid)["counters"]["bus"]
         assert bus["connects"] >= 2 and bus["disconnects"] >= 1, (vid, bus)
+
+
+async def test_link_mavsdk_flies_the_demo_on_px4(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    rc, text = await finish(await start_run(out, "--link", "mavsdk"))
+    assert rc == 0, text
+    assert summary(out)["reached"] is True
+    for vid in ("L", "F1", "F2"):
+        end = end_event(out, vid)
+        assert end["outcome"] == "success"
+        assert end["counters"]["mavlink"]["setpoints"] > 100

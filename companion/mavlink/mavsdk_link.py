@@ -1,0 +1,333 @@
+"""The `--link mavsdk` backend for PX4: the mavsdk native binding's telemetry, action and
+mavlink_direct plugins behind the same VehicleLink interface as the pymavlink backend."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from types import TracebackType
+from typing import Any, Self
+
+from companion.errors import CommandRejected, UsageError, WaitTimeout
+from companion.mavlink.flavour import Flavour
+from companion.mavlink.link import TYPE_MASK_VEL_ACC, _result_name
+from companion.mavlink.types import GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
+from companion.mavlink.url import LinkUrl
+
+log = logging.getLogger(__name__)
+
+_MODE_NAMES = {
+    "HOLD": "AUTO.LOITER",
+    "TAKEOFF": "AUTO.TAKEOFF",
+    "LAND": "AUTO.LAND",
+    "RETURN_TO_LAUNCH": "AUTO.RTL",
+    "MISSION": "AUTO.MISSION",
+    "READY": "AUTO.READY",
+    "OFFBOARD": "OFFBOARD",
+}
+
+
+def mavsdk_url(url: LinkUrl) -> str:
+    """Our URL in MAVSDK 2+ syntax (udpin://, udpout://, tcpout://, serial://)."""
+    return str(url)
+
+
+class MavsdkLink:
+    """PX4 through MAVSDK. Telemetry comes from the telemetry plugin (armed, flight mode,
+    health, landed state, home) and from raw LOCAL_POSITION_NED / GPS_GLOBAL_ORIGIN /
+    SYSTEM_TIME (mavlink_direct) for the vehicle clock; arm/takeoff/hold/land go through the
+    action plugin; OFFBOARD (DO_SET_MODE) and the vel+acc setpoint go through mavlink_direct,
+    since the offboard plugin has no vel+acc setpoint."""
+
+    def __init__(self, url: LinkUrl, *, name: str = "vehicle", telemetry_hz: float = 50.0) -> None:
+        self._url = url
+        self._name = name
+        self._hz = telemetry_hz
+        self._entered = False
+        self._tg: asyncio.TaskGroup | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._mavsdk: Any = None
+        self._system: Any = None
+        self._direct: Any = None
+        self._sysid = 0
+        self._kin: Kinematics | None = None
+        self._kin_returned = -1.0
+        self._kin_event = asyncio.Event()
+        self._mode_event = asyncio.Event()
+        self._origin: GeoPoint | None = None
+        self._home: GeoPoint | None = None
+        self._unix_minus_boot: float | None = None
+        self._armed = False
+        self._mode = ""
+        self._landed = 0
+        self._gps_ok = False
+        self._home_ok = False
+        self._armable = False
+        self._count = {"rx": 0, "bad_frames": 0, "tx": 0, "setpoints": 0}
+
+    async def __aenter__(self) -> Self:
+        if self._entered:
+            raise RuntimeError("MavsdkLink is not re-entrant")
+        self._entered = True
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        self._mavsdk = Mavsdk(cfg)
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+        return self
+
+    async def __aexit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        for t in self._tasks:
+            t.cancel()
+        assert self._tg is not None
+        try:
+            await self._tg.__aexit__(et, e, tb)
+        finally:
+            if self._direct is not None:
+                with contextlib.suppress(Exception):
+                    self._direct.destroy()
+            if self._mavsdk is not None:
+                self._mavsdk.destroy()
+
+    async def wait_connected(self, timeout_s: float) -> None:
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        await self._mavsdk.add_any_connection(mavsdk_url(self._url))
+        system = await self._mavsdk.first_autopilot(timeout_s=timeout_s)
+        if system is None:
+            raise WaitTimeout(f"no autopilot on {self._url} within {timeout_s:g} s (MAVSDK)")
+        self._system = system
+        self._sysid = await system.get_system_id()
+        from mavsdk.autopilot import Autopilot
+
+        ap = await system.autopilot_type()
+        if int(ap) != int(Autopilot.PX4):
+            raise UsageError(
+                f"--link mavsdk drives PX4 only; {self._url} is {Autopilot(int(ap)).name}"
+            )
+        self._telemetry = TelemetryAsync(system)
+        self._direct = MavlinkDirectAsync(system)
+        from mavsdk.asyncio.plugins.action import ActionAsync
+
+        self._action = ActionAsync(system)
+        assert self._tg is not None
+        subs: list[Callable[[], Awaitable[None]]] = [
+            self._sub_raw_local,
+            self._sub_raw_origin,
+            self._sub_raw_time,
+            self._sub_armed,
+            self._sub_mode,
+            self._sub_health,
+            self._sub_landed,
+            self._sub_home,
+        ]
+        for sub in subs:
+            self._tasks.append(self._tg.create_task(sub()))
+        for msg_id, hz in ((32, self._hz), (242, 1.0), (49, 1.0), (2, 1.0)):
+            with contextlib.suppress(CommandRejected, WaitTimeout):
+                await self._command(511, float(msg_id), 1e6 / hz)
+
+    # -- subscriptions ----------------------------------------------------------------------
+
+    async def _raw(self, name: str) -> AsyncIterator[dict[str, Any]]:
+        async for m in self._direct.subscribe_message(name):
+            if m.system_id != self._sysid:
+                continue
+            try:
+                fields = json.loads(m.fields_json)
+            except ValueError:
+                self._count["bad_frames"] += 1
+                continue
+            self._count["rx"] += 1
+            yield fields
+
+    async def _sub_raw_local(self) -> None:
+        async for f in self._raw("LOCAL_POSITION_NED"):
+            rx = time.perf_counter()
+            self._kin = Kinematics(
+                f["time_boot_ms"] / 1000.0,
+                (f["x"], f["y"], f["z"]),
+                (f["vx"], f["vy"], f["vz"]),
+                rx,
+            )
+            self._kin_event.set()
+
+    async def _sub_raw_origin(self) -> None:
+        async for f in self._raw("GPS_GLOBAL_ORIGIN"):
+            self._origin = GeoPoint(f["latitude"] / 1e7, f["longitude"] / 1e7, f["altitude"] / 1e3)
+
+    async def _sub_raw_time(self) -> None:
+        async for f in self._raw("SYSTEM_TIME"):
+            if f["time_unix_usec"] > 0:
+                self._unix_minus_boot = f["time_unix_usec"] / 1e6 - f["time_boot_ms"] / 1e3
+
+    async def _sub_armed(self) -> None:
+        async for armed in self._telemetry.subscribe_armed():
+            self._armed = bool(armed)
+
+    async def _sub_mode(self) -> None:
+        async for mode in self._telemetry.subscribe_flight_mode():
+            name = getattr(mode, "name", str(mode)).split(".")[-1]
+            self._mode = _MODE_NAMES.get(name, name)
+            self._mode_event.set()
+
+    async def _sub_health(self) -> None:
+        async for h in self._telemetry.subscribe_health():
+            self._gps_ok = bool(h.is_global_position_ok)
+            self._home_ok = bool(h.is_home_position_ok)
+            self._armable = bool(h.is_armable)
+
+    async def _sub_landed(self) -> None:
+        async for st in self._telemetry.subscribe_landed_state():
+            self._landed = int(getattr(st, "value", 0))
+
+    async def _sub_home(self) -> None:
+        async for h in self._telemetry.subscribe_home():
+            self._home = GeoPoint(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
+
+    # -- the interface ----------------------------------------------------------------------
+
+    @property
+    def flavour(self) -> Flavour:
+        return Flavour("px4")
+
+    @property
+    def peer(self) -> str:
+        return f"{self._url} sysid {self._sysid} (MAVSDK)"
+
+    @property
+    def sysid(self) -> int:
+        return self._sysid
+
+    def status(self) -> VehicleStatus | None:
+        if not self._mode:
+            return None
+        return VehicleStatus(
+            armed=self._armed,
+            mode=self._mode,
+            landed_state=self._landed,
+            gps_ok=self._gps_ok,
+            prearm_ok=self._armable or self._armed,
+            home_set=self._home_ok and self._home is not None,
+        )
+
+    def kinematics(self) -> Kinematics | None:
+        return self._kin
+
+    def global_fix(self) -> GlobalFix | None:
+        return None
+
+    def origin(self) -> GeoPoint | None:
+        return self._origin
+
+    def home(self) -> GeoPoint | None:
+        return self._home
+
+    def unix_minus_boot_s(self) -> float | None:
+        return self._unix_minus_boot
+
+    def counters(self) -> dict[str, int]:
+        return dict(self._count)
+
+    async def next_kinematics(self, timeout_s: float) -> Kinematics:
+        try:
+            async with asyncio.timeout(timeout_s):
+                while self._kin is None or self._kin.time_boot_s <= self._kin_returned:
+                    self._kin_event.clear()
+                    await self._kin_event.wait()
+        except TimeoutError:
+            raise WaitTimeout(
+                f"no LOCAL_POSITION_NED from {self.peer} in {timeout_s:g} s"
+            ) from None
+        self._kin_returned = self._kin.time_boot_s
+        return self._kin
+
+    async def _act(self, what: str, call: Callable[[], Awaitable[Any]]) -> None:
+        from mavsdk.asyncio.plugins.action import ActionError
+
+        try:
+            async with asyncio.timeout(10.0):
+                await call()
+        except TimeoutError:
+            raise WaitTimeout(f"MAVSDK action {what} on {self.peer}") from None
+        except ActionError as exc:
+            res = getattr(exc.result, "result", exc.result)
+            code = int(getattr(res, "value", -1))
+            raise CommandRejected(f"action {what}", code, str(res), self.peer) from None
+
+    async def arm(self) -> None:
+        await self._act("arm", self._action.arm)
+
+    async def takeoff(self, alt_rel_m: float) -> None:
+        await self._act(
+            "set_takeoff_altitude", lambda: self._action.set_takeoff_altitude(alt_rel_m)
+        )
+        await self.arm()
+        await self._act("takeoff", self._action.takeoff)
+
+    async def enter_offboard(self) -> None:
+        await self._command(176, 1.0, 6.0, 0.0)
+        await self._wait_mode("OFFBOARD")
+
+    async def hold(self) -> None:
+        await self._act("hold", self._action.hold)
+
+    async def land(self) -> None:
+        await self._act("land", self._action.land)
+
+    async def _wait_mode(self, mode: str) -> None:
+        try:
+            async with asyncio.timeout(5.0):
+                while self._mode != mode:
+                    self._mode_event.clear()
+                    await self._mode_event.wait()
+        except TimeoutError:
+            raise WaitTimeout(f"mode {mode} reported by {self.peer}") from None
+
+    async def _command(self, command: int, *params: float) -> None:
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
+
+        p = list(params) + [0.0] * (7 - len(params))
+        fields = {"target_system": self._sysid, "target_component": 1, "command": command,
+                  "confirmation": 0, **{f"param{k + 1}": p[k] for k in range(7)}}  # fmt: skip
+        msg = MavlinkMessage("COMMAND_LONG", 0, 0, self._sysid, 1, json.dumps(fields))
+        name = f"MAV_CMD {command}"
+        try:
+            async with asyncio.timeout(10.0):
+                ack = await self._direct.send_command(msg)
+        except TimeoutError:
+            raise WaitTimeout(f"COMMAND_ACK for {name} from {self.peer}") from None
+        except MavlinkDirectError as exc:
+            raise WaitTimeout(f"COMMAND_ACK for {name} from {self.peer}: {exc}") from None
+        result = int(json.loads(ack.fields_json).get("result", -1))
+        if result != 0:
+            raise CommandRejected(name, result, _result_name(result), self.peer)
+
+    def send_setpoint(self, vel_ned_m_s: Vec3, acc_ned_m_s2: Vec3) -> None:
+        if self._kin is None or self._direct is None:
+            return
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkMessage
+
+        fields = {
+            "time_boot_ms": int(self._kin.time_boot_s * 1000),
+            "target_system": self._sysid, "target_component": 1,
+            "coordinate_frame": 1, "type_mask": TYPE_MASK_VEL_ACC,
+            "x": 0.0, "y": 0.0, "z": 0.0,
+            "vx": vel_ned_m_s[0], "vy": vel_ned_m_s[1], "vz": vel_ned_m_s[2],
+            "afx": acc_ned_m_s2[0], "afy": acc_ned_m_s2[1], "afz": acc_ned_m_s2[2],
+            "yaw": 0.0, "yaw_rate": 0.0,
+        }  # fmt: skip
+        msg = MavlinkMessage(
+            "SET_POSITION_TARGET_LOCAL_NED", 0, 0, self._sysid, 1, json.dumps(fields)
+        )
+        self._direct._plugin.send_message(msg)  # non-blocking enqueue in the C library
+        self._count["setpoints"] += 1
+        self._count["tx"] += 1
