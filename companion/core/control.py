@@ -188,3 +188,47 @@ def tracking_errors(p: ControlParams, q: FloatArray) -> FloatArray:
     e[p.leader] = np.nan
     out: FloatArray = e
     return out
+
+
+def energy_series(p: ControlParams, q: FloatArray, v: FloatArray) -> FloatArray:
+    """(T,) eq. 18 along a sampled run: q, v (T, N, 3), every vehicle present, slots moving
+    with the leader (same value as ``energy`` at each sample, computed in one pass)."""
+    t, n, _ = q.shape
+    g = q[:, p.leader, None, :] + p.offsets_m[None, :, :]
+    g[:, p.leader] = p.target_m
+    flat_q = q.reshape(-1, 3)
+    flat_g = g.reshape(-1, 3)
+    u_a = attraction_potential(flat_q, flat_g, p.k_t, p.d_star_m).reshape(t, n)
+    _, u_r, _ = repulsion(
+        flat_q,
+        p.centers_m,
+        p.radii_m,
+        k_r=p.k_r,
+        p_o=p.p_o_m,
+        rho_min=p.rho_min_m,
+        vehicle_radius=p.vehicle_radius_m,
+        goal=flat_g,
+        gnron_n=p.gnron_n,
+        gnron_s0=p.gnron_s0_m,
+        sorted_axis=p.obstacle_axis,
+    )
+    out = (u_a + u_r.reshape(t, n)).sum(axis=1) + 0.5 * np.einsum("tik,tik->t", v, v)
+    chunk = max(1, 2_000_000 // max(1, n * n * 3))
+    d = p.d_des_m
+    for a in range(0, t, chunk):
+        qs = q[a : a + chunk]
+        diff = qs[:, :, None, :] - qs[:, None, :, :]
+        r = np.maximum(np.sqrt(np.einsum("tijk,tijk->tij", diff, diff)), 1e-3)
+        u_f = np.where(p.adjacency, p.k_a * (r + d * d / r - 2.0 * d), 0.0)
+        out[a : a + chunk] += 0.5 * u_f.sum(axis=(1, 2))
+    result: FloatArray = out
+    return result
+
+
+def tracking_error_series(p: ControlParams, q: FloatArray) -> FloatArray:
+    """(T, N) ||q_i - s_i|| [m] along a sampled run (NaN for the leader)."""
+    s = q[:, p.leader, None, :] + p.offsets_m[None, :, :]
+    e = np.sqrt(np.einsum("tik,tik->ti", q - s, q - s))
+    e[:, p.leader] = np.nan
+    out: FloatArray = e
+    return out

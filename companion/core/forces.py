@@ -66,6 +66,58 @@ def _candidate_pairs(
     return rows, cols
 
 
+_DENSE_MAX = 256  # up to this many vehicle-ball pairs, plain (N, M) arrays are cheapest
+
+
+def _gnron(
+    fr: FloatArray, ur: FloatArray, e: FloatArray, n: float, s0: float
+) -> tuple[FloatArray, FloatArray]:
+    """Apply sigma(s) = s^n/(s^n + s0^n) to (force, potential) rows; e = q - goal."""
+    s = np.maximum(np.sqrt(np.einsum("nk,nk->n", e, e)), _TINY)
+    sn, s0n = s**n, s0**n
+    sigma = sn / (sn + s0n)
+    dsigma = n * s ** (n - 1.0) * s0n / (sn + s0n) ** 2
+    return sigma[:, None] * fr - (ur * dsigma / s)[:, None] * e, sigma * ur
+
+
+def _repulsion_dense(
+    q: FloatArray,
+    centers: FloatArray,
+    radii: FloatArray,
+    k_r: float,
+    p_o: float,
+    rho_min: float,
+    vehicle_radius: float,
+    goal: FloatArray | None,
+    gnron_n: float,
+    gnron_s0: float,
+    with_potential: bool,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``repulsion`` on the full (N, M) pair arrays (small swarms and fields)."""
+    n = q.shape[0]
+    diff = q[:, None, :] - centers[None, :, :]
+    dist = np.sqrt(np.einsum("nmk,nmk->nm", diff, diff))
+    rho = dist - (radii + vehicle_radius)
+    inr = rho <= p_o
+    if not inr.any():
+        return np.zeros((n, 3)), np.zeros(n), np.full(n, np.inf)
+    rc = np.maximum(rho, rho_min)
+    inv = 1.0 / rc - 1.0 / p_o
+    f = k_r * inv / (rc * rc)
+    coef = np.where(inr, f / np.maximum(dist, _TINY), 0.0)
+    fr = np.einsum("nm,nmk->nk", coef, diff)
+    clearance = np.where(inr, rho, np.inf).min(axis=1)
+    gn = gnron_n > 0.0 and goal is not None
+    if not (with_potential or gn):
+        return fr, np.zeros(n), clearance
+    u = 0.5 * k_r * inv * inv + np.where(rho < rho_min, f * (rho_min - rho), 0.0)
+    ur = np.where(inr, u, 0.0).sum(axis=1)
+    if gn:
+        assert goal is not None
+        fr, ur = _gnron(fr, ur, q - goal, gnron_n, gnron_s0)
+    return fr, ur, clearance
+
+
 def repulsion(
     q: FloatArray,
     centers: FloatArray,
@@ -101,6 +153,20 @@ def repulsion(
     m = centers.shape[0]
     if m == 0 or n == 0:
         return force, pot, clearance
+    if n * m <= _DENSE_MAX:
+        return _repulsion_dense(
+            q,
+            centers,
+            radii,
+            k_r,
+            p_o,
+            rho_min,
+            vehicle_radius,
+            goal,
+            gnron_n,
+            gnron_s0,
+            with_potential,
+        )
     rows, cols = _candidate_pairs(
         q, centers, float(radii.max()) + vehicle_radius + p_o, sorted_axis
     )
@@ -130,12 +196,7 @@ def repulsion(
         if gn:
             assert goal is not None
             e = np.take(q, who, axis=0) - np.take(goal, who, axis=0)
-            s = np.sqrt(np.einsum("nk,nk->n", e, e))
-            sn, s0n = s**gnron_n, gnron_s0**gnron_n
-            sigma = sn / (sn + s0n)
-            dsigma = gnron_n * s ** (gnron_n - 1.0) * s0n / (sn + s0n) ** 2
-            fr = sigma[:, None] * fr - (ur * dsigma / np.maximum(s, _TINY))[:, None] * e
-            ur = sigma * ur
+            fr, ur = _gnron(fr, ur, e, gnron_n, gnron_s0)
         pot[who] = ur
     force[who] = fr
     return force, pot, clearance

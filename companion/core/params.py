@@ -54,6 +54,7 @@ def control_params(
         offsets_m=_frozen(off @ rot.T),
         adjacency=adj,
         d_des_m=_frozen(pair_distances(off)),
+        d_des_max_m=float(pair_distances(off).max()),
         centers_m=_frozen(centers),
         radii_m=_frozen(radii),
         obstacle_axis=axis,

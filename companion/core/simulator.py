@@ -14,7 +14,13 @@ from typing import Literal
 
 import numpy as np
 
-from companion.core.control import advance, arrived, control_step, energy, tracking_errors
+from companion.core.control import (
+    advance,
+    arrived,
+    control_step,
+    energy_series,
+    tracking_error_series,
+)
 from companion.core.params import control_params
 from companion.core.types import ControlOutput, ControlParams, EscapeState, FloatArray, IntArray
 from companion.mission.schema import Mission
@@ -27,8 +33,8 @@ StopReason = Literal["arrived", "t_max", "stalled"]
 class SimResult:
     """Outcome of one simulated mission.
 
-    trajectory:          sampled at ``sim.sample_hz`` (plus the first and last state)
-    reached:             the swarm arrived (see ``companion.core.control.arrived``)
+    trajectory:          sampled at ``sim.sample_hz`` (plus the final state)
+    reached:             the swarm arrived (see ``companion.core.control.arrived``) and stayed
     time_to_goal_s:      first time of the final arrived streak [s] (None if not reached)
     stop_reason:         "arrived", "t_max" or "stalled"
     sim_time_s:          simulated time at the stop [s]
@@ -36,6 +42,7 @@ class SimResult:
     escape_activations:  (N,) rotating-field activations per vehicle
     escape:              "none" or "rotating", the method simulated
     min_clearance_m:     smallest vehicle-obstacle surface clearance over every step [m]
+                         (inf if no vehicle ever came within P_o of an obstacle)
     min_separation_m:    smallest distance between graph neighbours over every step [m]
     """
 
@@ -51,75 +58,59 @@ class SimResult:
     min_separation_m: float
 
 
-def substeps(p: ControlParams, out: ControlOutput, dt_s: float, max_substeps: int) -> int:
+def substeps(
+    p: ControlParams, clearance_m: float, neighbour_m: float, dt_s: float, cap: int
+) -> int:
     """How many substeps keep h * sqrt(stiffness) <= 0.3 at the current state."""
-    rho = max(float(np.min(out.clearance_m)) if out.clearance_m.size else math.inf, p.rho_min_m)
     k = p.k_t
-    if rho <= p.p_o_m:
+    if clearance_m <= p.p_o_m:
+        rho = max(clearance_m, p.rho_min_m)
         k += 3.0 * p.k_r / rho**4
-    r = float(np.min(out.neighbour_m)) if out.neighbour_m.size else math.inf
-    if math.isfinite(r):
-        d = float(np.max(p.d_des_m))
-        r = max(r, 1e-3)
-        k += p.k_a * (1.0 + 3.0 * d * d / (r * r)) / r
+    if math.isfinite(neighbour_m):
+        r = max(neighbour_m, 1e-3)
+        k += p.k_a * (1.0 + 3.0 * p.d_des_max_m**2 / (r * r)) / r
     n = math.ceil(dt_s * math.sqrt(k) / 0.3)
-    return max(1, min(max_substeps, n))
+    return max(1, min(cap, n))
+
+
+_FIELDS = ("u", "f_attract", "f_repulse", "f_formation", "f_escape", "goal_m")
 
 
 class _Recorder:
     def __init__(self) -> None:
-        self.rows: dict[str, list[FloatArray]] = {
-            k: []
-            for k in (
-                "t_s",
-                "q_m",
-                "v_m_s",
-                "u_m_s2",
-                "f_attract",
-                "f_repulse",
-                "f_formation",
-                "f_escape",
-                "escape_active",
-                "goal_m",
-                "tracking_error_m",
-                "energy",
-            )
-        }
+        self.t: list[float] = []
+        self.q: list[FloatArray] = []
+        self.v: list[FloatArray] = []
+        self.active: list[FloatArray] = []
+        self.f: dict[str, list[FloatArray]] = {k: [] for k in _FIELDS}
 
-    def add(
-        self, p: ControlParams, t: float, q: FloatArray, v: FloatArray, out: ControlOutput
-    ) -> None:
-        r = self.rows
-        r["t_s"].append(np.asarray(t))
-        r["q_m"].append(q.copy())
-        r["v_m_s"].append(v.copy())
-        r["u_m_s2"].append(out.u)
-        r["f_attract"].append(out.f_attract)
-        r["f_repulse"].append(out.f_repulse)
-        r["f_formation"].append(out.f_formation)
-        r["f_escape"].append(out.f_escape)
-        r["escape_active"].append(out.escape.active.copy())
-        r["goal_m"].append(out.goal_m)
-        r["tracking_error_m"].append(tracking_errors(p, q))
-        r["energy"].append(np.asarray(energy(p, q, v)))
+    def add(self, t: float, q: FloatArray, v: FloatArray, out: ControlOutput) -> None:
+        self.t.append(t)
+        self.q.append(q)
+        self.v.append(v)
+        self.active.append(out.escape.active)
+        for k in _FIELDS:
+            self.f[k].append(getattr(out, k))
 
-    def trajectory(self, ids: tuple[str, ...], leader: int) -> Trajectory:
-        s = {k: np.stack(v) for k, v in self.rows.items()}
+    def trajectory(self, p: ControlParams, ids: tuple[str, ...]) -> Trajectory:
+        q = np.stack(self.q)
+        v = np.stack(self.v)
+        f = {k: np.stack(x) for k, x in self.f.items()}
         return Trajectory(
             vehicle_ids=ids,
-            leader=leader,
-            t_s=s["t_s"].astype(float),
-            q_m=s["q_m"],
-            v_m_s=s["v_m_s"],
-            u_m_s2=s["u_m_s2"],
-            f_attract=s["f_attract"],
-            f_repulse=s["f_repulse"],
-            f_formation=s["f_formation"],
-            f_escape=s["f_escape"],
-            escape_active=s["escape_active"].astype(bool),
-            goal_m=s["goal_m"],
-            tracking_error_m=s["tracking_error_m"],
-            energy=s["energy"].astype(float),
+            leader=p.leader,
+            t_s=np.asarray(self.t, dtype=float),
+            q_m=q,
+            v_m_s=v,
+            u_m_s2=f["u"],
+            f_attract=f["f_attract"],
+            f_repulse=f["f_repulse"],
+            f_formation=f["f_formation"],
+            f_escape=f["f_escape"],
+            escape_active=np.stack(self.active).astype(bool),
+            goal_m=f["goal_m"],
+            tracking_error_m=tracking_error_series(p, q),
+            energy=energy_series(p, q, v),
         )
 
 
@@ -127,29 +118,36 @@ def simulate(mission: Mission, *, escape: Literal["none", "rotating"] | None = N
     """Simulate ``mission`` (escape method from the file unless ``escape`` is given)."""
     p = control_params(mission, escape=escape)
     sim = mission.sim
+    lead = p.leader
+    target = p.target_m
     q: FloatArray = np.array([v.start_m for v in mission.vehicles], dtype=float)
     v: FloatArray = np.zeros_like(q)
-    esc = EscapeState.initial(p.n)
     t = 0.0
-    steps = 0
+    steps = 1
     rec = _Recorder()
     period = 1.0 / sim.sample_hz
     next_sample = 0.0
     arrived_since: float | None = None
-    best = float(np.linalg.norm(q[p.leader] - p.target_m))
+    goal_r2 = p.goal_radius_m**2
+    best = float(np.linalg.norm(q[lead] - target))
     best_t = 0.0
+    progress_min = mission.escape.progress_min_m
     stop: StopReason = "t_max"
     min_clear = math.inf
     min_sep = math.inf
     eps = 1e-9
-    out = control_step(p, q, v, t, esc)
+    out = control_step(p, q, v, t, EscapeState.initial(p.n))
     while True:
         if t >= next_sample - eps:
-            rec.add(p, t, q, v, out)
+            rec.add(t, q, v, out)
             next_sample += period
-        min_clear = min(min_clear, float(np.min(out.clearance_m)))
-        min_sep = min(min_sep, float(np.min(out.neighbour_m)))
-        if arrived(p, q, v):
+        clear = float(out.clearance_m.min())
+        sep = float(out.neighbour_m.min()) if p.n > 1 else math.inf
+        min_clear = min(min_clear, clear)
+        min_sep = min(min_sep, sep)
+        d = q[lead] - target
+        dist2 = float(d @ d)
+        if dist2 <= goal_r2 and arrived(p, q, v):
             if arrived_since is None:
                 arrived_since = t
             if t - arrived_since >= sim.settle_s - eps:
@@ -157,35 +155,34 @@ def simulate(mission: Mission, *, escape: Literal["none", "rotating"] | None = N
                 break
         else:
             arrived_since = None
-        dist = float(np.linalg.norm(q[p.leader] - p.target_m))
-        if dist < best - mission.escape.progress_min_m:
+        dist = math.sqrt(dist2)
+        if dist < best - progress_min:
             best, best_t = dist, t
-        no_escape_left = (not p.escape.enabled) or (
-            int(out.escape.activations[p.leader]) >= p.escape.max_activations
-            and not bool(out.escape.active[p.leader])
-        )
-        if no_escape_left and t - best_t >= sim.stall_stop_s:
-            stop = "stalled"
-            break
+        if t - best_t >= sim.stall_stop_s:
+            esc_left = p.escape.enabled and (
+                int(out.escape.activations[lead]) < p.escape.max_activations
+                or bool(out.escape.active[lead])
+            )
+            if not esc_left:
+                stop = "stalled"
+                break
         if t >= sim.t_max_s - eps:
             break
-        n_sub = substeps(p, out, sim.dt_s, sim.max_substeps)
+        n_sub = substeps(p, clear, sep, sim.dt_s, sim.max_substeps)
         h = sim.dt_s / n_sub
         for k in range(n_sub):
             if k:
-                out = control_step(p, q, v, t, esc)
+                out = control_step(p, q, v, t, out.escape)
                 steps += 1
             q, v = advance(p, q, v, out.u, h)
-            esc = out.escape
             t += h
-        out = control_step(p, q, v, t, esc)
-        esc = out.escape
+        out = control_step(p, q, v, t, out.escape)
         steps += 1
-    if rec.rows["t_s"] and float(rec.rows["t_s"][-1]) < t - eps:
-        rec.add(p, t, q, v, out)
+    if rec.t[-1] < t - eps:
+        rec.add(t, q, v, out)
     reached = stop == "arrived"
     return SimResult(
-        trajectory=rec.trajectory(mission.vehicle_ids, p.leader),
+        trajectory=rec.trajectory(p, mission.vehicle_ids),
         reached=reached,
         time_to_goal_s=arrived_since if reached else None,
         stop_reason=stop,

@@ -58,6 +58,7 @@ class ControlParams:
     offsets_m: FloatArray
     adjacency: BoolArray
     d_des_m: FloatArray
+    d_des_max_m: float  # largest desired pair distance [m]
     centers_m: FloatArray
     radii_m: FloatArray
     obstacle_axis: int

@@ -108,7 +108,7 @@ class Graph(_Model):
 class Gnron(_Model):
     """Bounded Ge-Cui goal factor sigma(s) = s^n / (s^n + s0^n), s = distance to goal."""
 
-    n: PosNum = 2.0
+    n: Annotated[float, Strict(), Field(ge=1)] = 2.0
     s0_m: PosNum = 5.0
 
 
