@@ -67,3 +67,14 @@ def test_energy_non_increasing_swarm_with_frozen_goals_absolute_damping() -> Non
     e = np.array(energies)
     assert np.max(np.diff(e)) <= 1e-3 * e[0]
     assert e[-1] < 0.5 * e[0]
+
+
+def test_energy_series_matches_pointwise_energy() -> None:
+    from companion.core.control import energy_series
+
+    m = make_mission(sim={"t_max_s": 8.0})
+    p = control_params(m)
+    tr = simulate(m).trajectory
+    pointwise = [energy(p, q, v) for q, v in zip(tr.q_m, tr.v_m_s, strict=True)]
+    np.testing.assert_allclose(energy_series(p, tr.q_m, tr.v_m_s), pointwise, rtol=1e-12)
+    np.testing.assert_allclose(tr.energy, pointwise, rtol=1e-12)
