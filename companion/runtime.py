@@ -129,9 +129,10 @@ class Companion:
         self._seq = 0
         self._lost: set[str] = set()
         self._seen_online: set[str] = set()
-        self._offline_since: dict[str, float] = {}
+        self._offline_since: dict[str, tuple[float, float]] = {}
         self._best_dist = float("inf")
         self._best_t = 0.0
+        self._t_wall0 = time.perf_counter()
         self.latencies_ms: list[float] = []
         self.overruns = 0
         self.ticks = 0
@@ -186,6 +187,8 @@ class Companion:
             "resyncs": self.controller.resyncs,
             "latency_ms_median": float(np.median(lat)),
             "latency_ms_p99": float(np.percentile(lat, 99)),
+            "cpu_s": time.process_time(),
+            "wall_s": time.perf_counter() - self._t_wall0,
         }
         if hasattr(self, "link"):
             out["mavlink"] = self.link.counters()
@@ -265,11 +268,14 @@ class Companion:
                         self.vlog.event(t, "vehicle_back", vehicle=vid)
             elif vid in self._seen_online and vid != self.id:
                 # A last-will can also come from a broker restart: lost only if it stays away.
-                since = self._offline_since.setdefault(vid, t)
+                # The grace runs on vehicle time and on the wall clock both: a broker
+                # restart takes wall time whatever the simulation speed-up.
+                since, since_wall = self._offline_since.setdefault(vid, (t, time.monotonic()))
                 fresh = bus.neighbours.get(vid)
                 if (
                     vid not in self._lost
                     and t - since >= self.cfg.lost_grace_s
+                    and time.monotonic() - since_wall >= self.cfg.lost_grace_s
                     and (fresh is None or now - fresh.t_s > self.cfg.neighbour_max_age_s)
                 ):
                     self.vlog.event(t, "vehicle_lost", vehicle=vid, detail=su.detail)
