@@ -557,10 +557,10 @@ class VehicleLink:
         return []
 
     def _masks(self, type_mask: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        if type_mask & TM_FORCE:
-            return None  # force setpoints are not supported (neither autopilot flies them)
         bits = np.array([(type_mask >> b) & 1 == 0 for b in range(9)])
         use_pos, use_vel, use_acc = bits[0:3], bits[3:6], bits[6:9]
+        if type_mask & TM_FORCE and use_acc.any():
+            return None  # force setpoints are not supported (neither autopilot flies them)
         if self.personality.flavour is Flavour.ARDUCOPTER:
             # ArduPilot: a group is used unless all of its bits are set; then all its axes.
             use_pos = np.full(3, bool(use_pos.any()))
