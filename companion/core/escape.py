@@ -96,18 +96,25 @@ def update_escape(
     win_ref = state.window_ref_m
     win_start = state.window_start_s
     no_progress = state.no_progress
-    done = present & (t_s - win_start >= ep.progress_window_s)
-    first = np.isnan(win_ref)
-    if done.any() or first.any():
+    if t_s - float(win_start.min()) >= ep.progress_window_s or np.isnan(win_ref.min()):
+        done = present & (t_s - win_start >= ep.progress_window_s)
+        first = np.isnan(win_ref)
         ref = np.where(first, dg, win_ref)
         no_progress = np.where(done, (ref - dg) < ep.progress_min_m, no_progress)
         win_ref = np.where(done | (first & present), dg, win_ref)
         win_start = np.where(done, t_s, win_start)
 
-    if not any_near and not state.active.any():
+    any_active = bool(state.active.any())
+    maybe = np.zeros(0, dtype=bool)
+    if any_near:
+        # cheap conditions first: only slow or stuck vehicles near an obstacle can trigger
+        fc = np.einsum("ik,ik->i", f_conservative, f_conservative)
+        vv = np.einsum("ik,ik->i", v, v)
+        stalled = (fc <= ep.eta * ep.eta) & (vv <= ep.stall_speed * ep.stall_speed)
+        maybe = near & (dg > trigger_min_m) & (stalled | no_progress)
+    if not any_active and not (any_near and maybe.any()):
         if not np.isnan(state.candidate_since_s).all():
-            cand_since = np.full(len(dg), np.nan)
-            cand_since[~present] = state.candidate_since_s[~present]
+            cand_since = np.where(present, np.nan, state.candidate_since_s)
         else:
             cand_since = state.candidate_since_s
         new = EscapeState(
@@ -126,13 +133,8 @@ def update_escape(
     n_hat = f_repulse / np.maximum(fr_n, _EPS)[:, None]
     g_hat = to_goal / np.maximum(dg, _EPS)[:, None]
     cosg = np.einsum("ik,ik->i", n_hat, g_hat)
-    cand = near & (cosg <= -ep.oppose_cos) & (dg > trigger_min_m)
+    cand = maybe & (cosg <= -ep.oppose_cos) if maybe.size else np.zeros(len(dg), dtype=bool)
     any_cand = bool(cand.any())
-    if any_cand:
-        fc = np.einsum("ik,ik->i", f_conservative, f_conservative)
-        vv = np.einsum("ik,ik->i", v, v)
-        cand &= ((fc <= ep.eta * ep.eta) & (vv <= ep.stall_speed * ep.stall_speed)) | no_progress
-        any_cand = bool(cand.any())
     prev = state.candidate_since_s
     if any_cand:
         cand_since = np.where(cand, np.where(np.isnan(prev), t_s, prev), np.nan)
