@@ -1,0 +1,148 @@
+"""Several vehicles in one process (own sysid, port, EKF origin), and one simulated clock."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pymap3d
+import pytest
+
+from tests.sim_bridge.mavclient import (
+    armed,
+    command,
+    connect,
+    emulator,
+    mavutil,
+    px4_mode,
+    recv,
+    setpoint_local,
+    wait_armable,
+    wait_mode,
+)
+
+M = mavutil.mavlink
+ORIGIN = (47.397742, 8.545594, 488.0)
+STARTS = [(0.0, 0.0), (-8.66, -5.0), (-8.66, 5.0)]
+LOITER = (4 << 16) | (3 << 24)
+
+
+def _mission(tmp_path: Path) -> Path:
+    path = tmp_path / "three.yaml"
+    lines = [
+        "schema_version: 1",
+        "name: three",
+        f"origin: {{lat_deg: {ORIGIN[0]}, lon_deg: {ORIGIN[1]}, alt_m: {ORIGIN[2]}}}",
+        "vehicles:",
+    ]
+    for k, (x, y) in enumerate(STARTS):
+        lines.append(f"  - {{id: {'LF'[min(k, 1)]}{k}, start_m: [{x}, {y}, 20]}}")
+    lines += ["leader: L0", "target_m: [200, 0, 20]"]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _enu(lat: float, lon: float, alt: float) -> np.ndarray:
+    return np.array(pymap3d.geodetic2enu(lat, lon, alt, *ORIGIN))
+
+
+def test_three_vehicles_own_sysids_ports_and_ekf_origins(tmp_path: Path) -> None:
+    with emulator(
+        "--mission", str(_mission(tmp_path)), "--speedup", "5", "--boot-s", "1", vehicles=3
+    ) as emu:
+        assert len(emu.lines) == 3
+        for i, line in enumerate(emu.lines):
+            assert re.search(rf"sysid {i + 1} .*127\.0\.0\.1:{emu.base_port + i}\b", line), line
+        conns = [connect(emu, i) for i in range(3)]
+        origins = []
+        for i, c in enumerate(conns):
+            hb = recv(c, "HEARTBEAT", 3)
+            assert hb.get_srcSystem() == i + 1
+            wait_armable(c)
+            o = recv(c, "GPS_GLOBAL_ORIGIN", 10)
+            origins.append((o.latitude / 1e7, o.longitude / 1e7, o.altitude / 1000.0))
+            home = recv(c, "HOME_POSITION", 10)
+            # HOME_POSITION's local x/y/z is the home's geodetic point seen from the EKF origin.
+            n, e, d = pymap3d.geodetic2ned(
+                home.latitude / 1e7, home.longitude / 1e7, home.altitude / 1000.0, *origins[-1]
+            )
+            assert (n, e, d) == pytest.approx((home.x, home.y, home.z), abs=0.03)
+            # The vehicle booted on the ground at its mission start (x, y, 0).
+            gp = recv(c, "GLOBAL_POSITION_INT", 3)
+            enu = _enu(gp.lat / 1e7, gp.lon / 1e7, gp.alt / 1000.0)
+            assert enu == pytest.approx([*STARTS[i], 0.0], abs=0.03)
+        # Every EKF origin differs from the others and from the mission origin.
+        pts = [_enu(*o) for o in origins]
+        for a in range(3):
+            assert np.linalg.norm(pts[a]) > 1.0
+            for b in range(a + 1, 3):
+                assert np.linalg.norm(pts[a] - pts[b]) > 1.0
+
+        # Fly vehicle 2 somewhere; its GLOBAL_POSITION_INT agrees with LOCAL_POSITION_NED + origin.
+        c = conns[2]
+        assert command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=3).result == 0
+        assert command(c, M.MAV_CMD_NAV_TAKEOFF, target=3).result == 0
+        recv(c, "GLOBAL_POSITION_INT", 10, lambda m: m.relative_alt > 2000)
+        local: dict[int, object] = {}
+        matched = 0
+        while matched < 5:
+            msg = recv(c, ["LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"], 3)
+            if msg.get_type() == "LOCAL_POSITION_NED":
+                local[msg.time_boot_ms] = msg
+                continue
+            lp = local.get(msg.time_boot_ms)
+            if lp is None:
+                continue
+            n, e, d = pymap3d.geodetic2ned(
+                msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0, *origins[2]
+            )
+            assert (n, e, d) == pytest.approx((lp.x, lp.y, lp.z), abs=0.03)
+            assert msg.vx / 100 == pytest.approx(lp.vx, abs=0.01)
+            matched += 1
+        # The other vehicles did not move.
+        for i in (0, 1):
+            hb = recv(conns[i], "HEARTBEAT", 3)
+            assert not armed(hb)
+            gp = recv(conns[i], "GLOBAL_POSITION_INT", 3)
+            assert abs(gp.relative_alt) < 20
+
+
+def _fly(speedup: float) -> tuple[float, float, float]:
+    """A fixed flight on the vehicle's clock; returns where it ends (local NED)."""
+    with emulator("--speedup", str(speedup), "--boot-s", "1") as emu:
+        c = connect(emu)
+        wait_armable(c)
+        assert command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+        assert command(c, M.MAV_CMD_NAV_TAKEOFF).result == 0
+        wait_mode(c, LOITER, 20)
+        lp = recv(c, "LOCAL_POSITION_NED", 3)
+        t0 = lp.time_boot_ms
+        offboard_at = None
+        while True:
+            lp = recv(c, "LOCAL_POSITION_NED", 3)
+            t = (lp.time_boot_ms - t0) / 1000.0
+            if offboard_at is None:
+                setpoint_local(c, lp.time_boot_ms, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+                if t >= 1.2:
+                    assert px4_mode(c, 6) == 0
+                    offboard_at = lp.time_boot_ms
+                continue
+            tau = (lp.time_boot_ms - offboard_at) / 1000.0
+            # Accelerate to (2, 1, -0.5) m/s over 2 s, cruise 2 s, stop.
+            if tau < 2.0:
+                vel, acc = (tau, 0.5 * tau, -0.25 * tau), (1.0, 0.5, -0.25)
+            elif tau < 4.0:
+                vel, acc = (2.0, 1.0, -0.5), (0.0, 0.0, 0.0)
+            else:
+                vel, acc = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+            setpoint_local(c, lp.time_boot_ms, vel, acc)
+            if tau > 4.0 and math.hypot(lp.vx, lp.vy, lp.vz) < 0.01:
+                return lp.x, lp.y, lp.z
+
+
+def test_speedup_1_and_10_end_in_the_same_place() -> None:
+    slow = _fly(1.0)
+    fast = _fly(10.0)
+    assert math.dist(slow, fast) < 0.15, f"speedup 1 ended at {slow}, speedup 10 at {fast}"
