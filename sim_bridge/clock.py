@@ -30,6 +30,11 @@ class SimClock:
         """Wall seconds until simulated time ``sim_time_s`` (<= 0 if already past)."""
         return (sim_time_s - self.target_s()) / self.speedup
 
+    def anchor(self, sim_s: float) -> None:
+        """Declare that simulated time is ``sim_s`` now (start of the run)."""
+        self._wall0 = self._wall()
+        self._sim0 = sim_s
+
     def slip(self, reached_s: float) -> None:
         """Re-anchor the clock at ``reached_s`` now (we fell behind); the lag is accumulated."""
         self.slipped_s += max(0.0, self.target_s() - reached_s)

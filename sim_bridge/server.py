@@ -11,6 +11,7 @@ import asyncio
 import heapq
 import logging
 import math
+import socket
 import time
 from dataclasses import dataclass, field
 from struct import error as struct_error
@@ -41,6 +42,8 @@ PEER_TIMEOUT_S = 10.0
 MIN_SLEEP_S = 0.002
 #: At most this much simulated time is stepped in one tick; beyond it the clock slips.
 MAX_CATCH_UP_S = 0.25
+#: Receive buffer asked for each vehicle socket (absorbs bursts of datagrams).
+RCVBUF_BYTES = 1 << 20
 
 
 @dataclass
@@ -157,6 +160,9 @@ class Emulator:
                     lambda i=i: _Endpoint(self, i), local_addr=(LOOPBACK, 0)
                 )
                 self._transports[i] = transport
+                sock = transport.get_extra_info("socket")
+                if sock is not None:  # room for bursts
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
         except OSError:
             self._close_transports()
             raise
@@ -344,6 +350,7 @@ class Emulator:
 
     async def _run(self) -> None:
         clock = self.clock
+        clock.anchor(self.phys.t_s)
         while not self._closed.is_set():
             target = clock.target_s()
             if target - self.phys.t_s > MAX_CATCH_UP_S:

@@ -109,11 +109,22 @@ def command(
     *params: float,
     target: int = 1,
     timeout: float = 3.0,
+    attempts: int = 1,
 ) -> Any:
-    """COMMAND_LONG with params (NaN for the rest); return its COMMAND_ACK."""
+    """COMMAND_LONG with params (NaN for the rest); return its COMMAND_ACK.
+
+    With ``attempts`` > 1 the command is resent (confirmation + 1) when no ack comes within
+    ``timeout``, as MAVSDK and QGroundControl do over lossy links.
+    """
     p = list(params) + [NAN] * (7 - len(params))
-    conn.mav.command_long_send(target, 1, cmd, 0, *p)
-    return recv(conn, "COMMAND_ACK", timeout, lambda m: m.command == cmd)
+    for confirmation in range(attempts):
+        conn.mav.command_long_send(target, 1, cmd, confirmation, *p)
+        try:
+            return recv(conn, "COMMAND_ACK", timeout, lambda m: m.command == cmd)
+        except AssertionError:
+            if confirmation == attempts - 1:
+                raise
+    raise AssertionError("unreachable")
 
 
 def px4_mode(conn: Any, main: int, sub: int = 0) -> int:
