@@ -70,6 +70,7 @@ def loop_step(
     active = [bool(x) for x in esc.active]
     axis = [list(map(float, a)) for a in esc.axis]
     since = [float(x) for x in esc.since_s]
+    start_dist = [float(x) for x in esc.start_dist_m]
     cooldown = [float(x) for x in esc.cooldown_until_s]
     acts = [int(x) for x in esc.activations]
     cand_since = [float(x) for x in esc.candidate_since_s]
@@ -150,7 +151,11 @@ def loop_step(
             cand_since[i] = t if math.isnan(cand_since[i]) else cand_since[i]
         else:
             cand_since[i] = math.nan
-        release = active[i] and (not near or cosg > -ep.release_cos or t - since[i] >= ep.timeout_s)
+        release = active[i] and (
+            not near
+            or (cosg > -ep.release_cos and dg < start_dist[i])
+            or t - since[i] >= ep.timeout_s
+        )
         if release:
             active[i] = False
             cooldown[i] = t + ep.cooldown_s
@@ -170,7 +175,12 @@ def loop_step(
                     break
                 t0 = _proj_off(fb, nh)
             ax = _cross(nh, t0)
-            axis[i] = _scale(ax, 1.0 / max(_norm(ax), 1e-9))
+            ax = _scale(ax, 1.0 / max(_norm(ax), 1e-9))
+            old = axis[i]
+            if _norm(_proj_off(gh, nh)) < 0.3 and _norm(old) > 0.5 and _norm(_cross(old, nh)) > 0.3:
+                ax = old
+            axis[i] = ax
+            start_dist[i] = dg
             active[i] = True
             since[i] = t
             acts[i] += 1
@@ -188,8 +198,10 @@ def loop_step(
             tan = _cross(eff, nh)
             tn = _norm(tan)
             if tn > 1e-6:
-                mag = min(ep.k_e + ep.magnitude_ratio * fr_n, ep.magnitude_cap)
-                f_esc[i] = _scale(tan, mag / max(tn, 1e-9))
+                th = _scale(tan, 1.0 / max(tn, 1e-9))
+                back = max(0.0, -_dot(_sub(f_total[i], fr), th))
+                mag = min(ep.k_e + ep.magnitude_ratio * fr_n + back, ep.magnitude_cap)
+                f_esc[i] = _scale(th, mag)
     for i in range(n):
         vref = [0.0, 0.0, 0.0] if i == lead else v[lead]
         fd = _scale(_sub(v[i], vref), -p.k_d)
@@ -201,6 +213,7 @@ def loop_step(
         active=np.array(active),
         axis=np.array(axis),
         since_s=np.array(since),
+        start_dist_m=np.array(start_dist),
         cooldown_until_s=np.array(cooldown),
         activations=np.array(acts, dtype=np.int64),
         candidate_since_s=np.array(cand_since),
@@ -295,17 +308,29 @@ def bench_steps(quick: bool) -> None:
             print(f"{n:>5} {m:>6} {vec * 1e6:>10.1f}us {loop * 1e6:>10.0f}us {loop / vec:>7.1f}x")
 
 
-def bench_missions() -> None:
-    print("\nideal simulator, six-UAV paper missions (escape: rotating)")
-    print(f"{'mission':<22} {'sim time':>9} {'wall':>8} {'x real time':>12} {'steps':>7}")
+def bench_missions(repeats: int) -> None:
+    print("\nideal simulator, six-UAV paper missions (escape: rotating), best of", repeats)
+    print("(CPU = this process's CPU time: what one core does when other processes compete)")
+    print(
+        f"{'mission':<22} {'dt':>6} {'sim time':>9} {'wall':>7} {'x wall':>7} {'CPU':>7} "
+        f"{'x CPU':>7} {'steps':>6}"
+    )
     for name in ("paper_local_minimum", "paper_complex", "paper_random"):
         m = load_mission(ROOT / "missions" / f"{name}.yaml")
-        t0 = time.perf_counter()
-        r = simulate(m, escape="rotating")
-        wall = time.perf_counter() - t0
-        print(
-            f"{name:<22} {r.sim_time_s:>8.1f}s {wall:>7.2f}s {r.sim_time_s / wall:>11.0f}x {r.steps:>7}"
-        )
+        for dt in sorted({m.sim.dt_s, 0.01}, reverse=True):
+            mm = m.model_copy(update={"sim": m.sim.model_copy(update={"dt_s": dt})})
+            mm._balls = m._balls
+            walls, cpus = [], []
+            for _ in range(repeats):
+                w0, c0 = time.perf_counter(), time.process_time()
+                r = simulate(mm, escape="rotating")
+                walls.append(time.perf_counter() - w0)
+                cpus.append(time.process_time() - c0)
+            w, c = min(walls), min(cpus)
+            print(
+                f"{name:<22} {dt:>6.3f} {r.sim_time_s:>8.1f}s {w:>6.2f}s {r.sim_time_s / w:>6.0f}x "
+                f"{c:>6.2f}s {r.sim_time_s / c:>6.0f}x {r.steps:>6}"
+            )
 
 
 def main() -> int:
@@ -315,7 +340,7 @@ def main() -> int:
     args = ap.parse_args()
     if not args.missions_only:
         bench_steps(args.quick)
-    bench_missions()
+    bench_missions(1 if args.quick else 3)
     return 0
 
 

@@ -8,9 +8,14 @@ Per vehicle, with N_hat the unit resultant repulsion and g_hat the unit goal dir
 - on activation the rotation axis k = N_hat x t0 is latched, t0 = g_hat projected on the plane
   perpendicular to N_hat (else the velocity's projection, else the formation's left, else up);
   a follower turns about the leader's axis when the leader has one;
-- while active F_e = min(k_e + ratio |F_r|, cap) * unit(k x N_hat): perpendicular to the
-  repulsion, circling the obstacle one way;
-- release: no obstacle in range, the goal no longer opposed (N_hat . g_hat > -release_cos),
+- while active F_e = min(k_e + ratio |F_r| + b, cap) * t_hat, t_hat = unit(k x N_hat):
+  perpendicular to the repulsion, circling the obstacle one way; b = max(0, -(F_a + F_f).t_hat)
+  cancels the part of the other forces that pulls back along the tangent (in a concave trap
+  the way out first leads away from the goal);
+- a vehicle that had an axis keeps it when the goal is again nearly straight behind the
+  obstacle (|t0| < 0.3): it goes on turning the same way (no dithering in concave traps);
+- release: no obstacle in range, or the goal no longer opposed (N_hat . g_hat > -release_cos)
+  AND closer to the goal than at activation (so a concave trap is left, not just its rim),
   or the timeout; then the cool-down starts.
 """
 
@@ -21,6 +26,7 @@ import numpy as np
 from companion.core.types import BoolArray, EscapeParams, EscapeState, FloatArray
 
 _EPS = 1e-9
+_REUSE_BELOW = 0.3  # |goal projection| under which a previous axis is kept
 
 
 def _norm(x: FloatArray) -> FloatArray:
@@ -121,6 +127,7 @@ def update_escape(
             active=state.active,
             axis=state.axis,
             since_s=state.since_s,
+            start_dist_m=state.start_dist_m,
             cooldown_until_s=state.cooldown_until_s,
             activations=state.activations,
             candidate_since_s=cand_since,
@@ -150,7 +157,11 @@ def update_escape(
         release = (
             active
             & present
-            & (~near | (cosg > -ep.release_cos) | (t_s - state.since_s >= ep.timeout_s))
+            & (
+                ~near
+                | ((cosg > -ep.release_cos) & (dg < state.start_dist_m))
+                | (t_s - state.since_s >= ep.timeout_s)
+            )
         )
         if release.any():
             active = active & ~release
@@ -158,6 +169,7 @@ def update_escape(
 
     axis = state.axis
     since = state.since_s
+    start_dist = state.start_dist_m
     activations = state.activations
     if not ep.enabled:
         active = np.zeros_like(active)
@@ -173,7 +185,13 @@ def update_escape(
         if start.any():
             idx = np.flatnonzero(start)
             axis = axis.copy()
-            axis[idx] = latch_axis(n_hat[idx], g_hat[idx], v[idx], preferred)
+            fresh = latch_axis(n_hat[idx], g_hat[idx], v[idx], preferred)
+            # goal nearly straight behind the obstacle: keep turning the way we turned before
+            old = axis[idx]
+            weak = _norm(_project_off(g_hat[idx], n_hat[idx])) < _REUSE_BELOW
+            usable = (_norm(old) > 0.5) & (_norm(_cross(old, n_hat[idx])) > 0.3)
+            axis[idx] = np.where((weak & usable)[:, None], old, fresh)
+            start_dist = np.where(start, dg, start_dist)
             active = active | start
             since = np.where(start, t_s, since)
             activations = activations + start
@@ -196,14 +214,19 @@ def update_escape(
             eff_axis = np.where(ok[:, None], lead_axis[None, :], axis)
         tangent = _cross(eff_axis, n_hat)
         tn = np.sqrt(np.einsum("ik,ik->i", tangent, tangent))
-        mag = np.minimum(ep.k_e + ep.magnitude_ratio * fr_n, ep.magnitude_cap)
+        t_hat = tangent / np.maximum(tn, _EPS)[:, None]
+        # whatever of F_a + F_f pulls back along the tangent is cancelled on top (in a concave
+        # trap the way out leads away from the goal for a while)
+        back = np.maximum(0.0, -np.einsum("ik,ik->i", f_conservative - f_repulse, t_hat))
+        mag = np.minimum(ep.k_e + ep.magnitude_ratio * fr_n + back, ep.magnitude_cap)
         on &= tn > 1e-6
-        f_e = np.where(on[:, None], (mag / np.maximum(tn, _EPS))[:, None] * tangent, 0.0)
+        f_e = np.where(on[:, None], mag[:, None] * t_hat, 0.0)
 
     new = EscapeState(
         active=active,
         axis=axis,
         since_s=since,
+        start_dist_m=start_dist,
         cooldown_until_s=cooldown,
         activations=activations,
         candidate_since_s=cand_since,

@@ -105,6 +105,7 @@ class EscapeState:
                         A follower's field turns about the LEADER's axis when it has one; a
                         companion injects the axis heard on the bus with ``with_leader_axis``.
     since_s:            activation time [s] (-inf when never active)
+    start_dist_m:       distance to the goal at the last activation [m] (inf before)
     cooldown_until_s:   no new activation before this time [s]
     activations:        number of activations so far (int)
     candidate_since_s:  since when the trigger condition holds [s] (NaN when it does not)
@@ -116,6 +117,7 @@ class EscapeState:
     active: BoolArray
     axis: FloatArray
     since_s: FloatArray
+    start_dist_m: FloatArray
     cooldown_until_s: FloatArray
     activations: IntArray
     candidate_since_s: FloatArray
@@ -129,6 +131,7 @@ class EscapeState:
             active=np.zeros(n, dtype=bool),
             axis=np.zeros((n, 3)),
             since_s=np.full(n, -np.inf),
+            start_dist_m=np.full(n, np.inf),
             cooldown_until_s=np.full(n, -np.inf),
             activations=np.zeros(n, dtype=np.int64),
             candidate_since_s=np.full(n, np.nan),

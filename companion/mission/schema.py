@@ -154,7 +154,7 @@ class Escape(_Model):
     cooldown_s: NonNegNum = 2.0
     max_activations: Count = 20
     magnitude_ratio: NonNegNum = 1.0
-    magnitude_cap_m_s2: PosNum = 6.0
+    magnitude_cap_m_s2: PosNum = 10.0
     follower_min_error_m: NonNegNum = 3.0  # a follower closer than this to its slot never triggers
 
 
