@@ -45,6 +45,9 @@ def _colours(tr: Trajectory) -> list[Any]:
 def _bounds(tr: Trajectory, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned box around the paths, the target and the balls near them [m]."""
     pts = tr.q_m.reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]  # merged logs may have gaps (NaN)
+    if pts.shape[0] == 0:
+        pts = scene.target_m[None, :]
     lo = np.minimum(pts.min(axis=0), scene.target_m)
     hi = np.maximum(pts.max(axis=0), scene.target_m)
     c, r = scene.obstacle_centres_m, scene.obstacle_radii_m
@@ -86,8 +89,11 @@ def plot_trajectories_3d(path: Path, tr: Trajectory, scene: Scene, *, title: str
             zorder=10 if lead else 5,
             label=f"{vid} (leader)" if lead else vid,
         )
-        ax.scatter(*q[0], color=colours[i], marker="o", s=22, depthshade=False, zorder=11)
-        ax.scatter(*q[-1], color=colours[i], marker="s", s=14, depthshade=False, zorder=11)
+        seen = np.flatnonzero(np.all(np.isfinite(q), axis=1))
+        if seen.size:
+            first, last = q[seen[0]], q[seen[-1]]
+            ax.scatter(*first, color=colours[i], marker="o", s=22, depthshade=False, zorder=11)
+            ax.scatter(*last, color=colours[i], marker="s", s=14, depthshade=False, zorder=11)
     ax.scatter(
         *scene.target_m,
         color="gold",
@@ -168,8 +174,10 @@ def plot_top_view(path: Path, tr: Trajectory, scene: Scene, *, title: str = "") 
         lead = i == tr.leader
         label = f"{vid} (leader)" if lead else vid
         ax.plot(q[:, 0], q[:, 1], color=colours[i], lw=2.2 if lead else 1.0, label=label)
-        ax.plot(*q[0, :2], "o", color=colours[i], ms=4)
-        ax.plot(*q[-1, :2], "s", color=colours[i], ms=3)
+        seen = np.flatnonzero(np.all(np.isfinite(q), axis=1))
+        if seen.size:
+            ax.plot(*q[seen[0], :2], "o", color=colours[i], ms=4)
+            ax.plot(*q[seen[-1], :2], "s", color=colours[i], ms=3)
     ax.plot(*scene.target_m[:2], "*", color="gold", mec="black", ms=15, label="target")
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])

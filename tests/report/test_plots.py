@@ -45,3 +45,13 @@ def test_no_escape_plot_without_escape_activity(tmp_path: Path) -> None:
     names = write_plots(tmp_path, make_trajectory(q), Scene(target_m=np.array([4.0, 0.0, 0.0])))
     assert "escape.png" not in names
     assert all((tmp_path / n).exists() for n in names)
+
+
+def test_plots_survive_gaps_in_a_merged_log(tmp_path: Path) -> None:
+    tr = detour_swarm(60)
+    tr.q_m[10:20, 3] = np.nan  # F3 silent for a second
+    tr.q_m[:, 5] = np.nan  # F5 never heard from
+    tr.tracking_error_m[10:20, 3] = np.nan
+    names = write_plots(tmp_path, tr, Scene(target_m=np.array([200.0, 0.0, 20.0])))
+    for name in names:
+        png_size(tmp_path / name)
