@@ -33,7 +33,7 @@ def mission(n: int) -> dict[str, object]:
         row, side = (k + 1) // 2, (1 if k % 2 else -1)
         off = [-6.0 * row, 6.0 * row * side, 0.0]
         vehicles.append({"id": f"F{k}", "start_m": [off[0], off[1], 15.0]})
-        slots.append({"vehicle": f"F{k}", "offset_m": [off[0], -off[1], 0.0]})
+        slots.append({"vehicle": f"F{k}", "offset_m": [off[0], off[1], 0.0]})
     base.update(name=f"bench{n}", vehicles=vehicles, target_m=[60.0, 0.0, 15.0])
     base["formation"] = {"heading": "start_to_target", "slots": slots}
     base["obstacles"] = {"balls": []}

@@ -315,39 +315,41 @@ class Supervisor:
         limit = opts.timeout_s
         if limit is None:
             limit = 120.0 + (self.mission.sim.t_max_s + 180.0) / opts.speedup
-        waits = {c.name: asyncio.ensure_future(c.wait()) for c in companions}
-        all_done = asyncio.gather(*waits.values())
-        stop_wait = asyncio.ensure_future(stop.wait())
+
+        async def wait_children() -> None:
+            for c in companions:
+                await c.wait()
+
         live: Live | None = None
         if self.console.is_terminal:
             live = Live(self.progress.table(0.0), console=self.console, refresh_per_second=4)
             live.start()
-        watcher = asyncio.ensure_future(self._watch(broker_url, live, t_start))
         try:
-            done, _ = await asyncio.wait(
-                {all_done, stop_wait}, timeout=limit, return_when=asyncio.FIRST_COMPLETED
-            )
-            if all_done not in done:
-                why = "interrupted" if stop.is_set() else f"timeout after {limit:.0f} s"
-                self.console.print(f"[yellow]{why}: holding every vehicle and stopping[/]")
-                if not stop.is_set():
-                    self.timed_out = True
+            async with asyncio.TaskGroup() as tg:
+                watcher = tg.create_task(self._watch(broker_url, live, t_start))
+                children = tg.create_task(wait_children())
+                stopped = tg.create_task(stop.wait())
+                done, _ = await asyncio.wait(
+                    {children, stopped}, timeout=limit, return_when=asyncio.FIRST_COMPLETED
+                )
+                if children not in done:
+                    if not stop.is_set():
+                        self.timed_out = True
+                    why = "interrupted" if stop.is_set() else f"timeout after {limit:.0f} s"
+                    self.console.print(f"[yellow]{why}: holding every vehicle and stopping[/]")
+                    for c in companions:
+                        c.signal(signal.SIGTERM)
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(20.0):
+                            await children
+                children.cancel()
+                stopped.cancel()
+                watcher.cancel()
         finally:
-            watcher.cancel()
-            stop_wait.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await watcher
             if live is not None:
                 live.update(self.progress.table(time.perf_counter() - t_start))
                 live.stop()
-        if not all_done.done():
-            for c in companions:
-                c.signal(signal.SIGTERM)
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(20.0):
-                    await all_done
-        all_done.cancel()
-        return {name: c.returncode for name, c in zip(waits, companions, strict=True)}
+        return {c.name: c.returncode for c in companions}
 
     async def _watch(self, broker_url: str, live: Live | None, t_start: float) -> None:
         b = parse_broker_url(broker_url)
