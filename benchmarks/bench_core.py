@@ -153,6 +153,7 @@ def loop_step(
             cand_since[i] = math.nan
         release = active[i] and (
             not near
+            or dg <= float(p.trigger_min_m[i])
             or (cosg > -ep.release_cos and dg < start_dist[i])
             or t - since[i] >= ep.timeout_s
         )

@@ -14,7 +14,8 @@ Per vehicle, with N_hat the unit resultant repulsion and g_hat the unit goal dir
   the way out first leads away from the goal);
 - a vehicle that had an axis keeps it when the goal is again nearly straight behind the
   obstacle (|t0| < 0.3): it goes on turning the same way (no dithering in concave traps);
-- release: no obstacle in range, or the goal no longer opposed (N_hat . g_hat > -release_cos)
+- release: no obstacle in range, back within the trigger distance of the goal, or the goal
+  no longer opposed (N_hat . g_hat > -release_cos)
   AND closer to the goal than at activation (so a concave trap is left, not just its rim),
   or the timeout; then the cool-down starts.
 """
@@ -159,6 +160,7 @@ def update_escape(
             & present
             & (
                 ~near
+                | (dg <= trigger_min_m)
                 | ((cosg > -ep.release_cos) & (dg < state.start_dist_m))
                 | (t_s - state.since_s >= ep.timeout_s)
             )

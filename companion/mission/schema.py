@@ -155,7 +155,7 @@ class Escape(_Model):
     max_activations: Count = 20
     magnitude_ratio: NonNegNum = 1.0
     magnitude_cap_m_s2: PosNum = 10.0
-    follower_min_error_m: NonNegNum = 3.0  # a follower closer than this to its slot never triggers
+    follower_min_error_m: NonNegNum = 6.0  # a follower closer than this to its slot never triggers
 
 
 class Tolerances(_Model):
