@@ -122,6 +122,7 @@ def loop_step(
         reps[i] = fr
         f_total[i] = [fa[k] + fr[k] + ff[k] for k in range(3)]
     order = [lead] + [i for i in range(n) if i != lead]  # the leader's axis first
+    lead_stuck = False
     f_esc: list[Vec] = [[0.0, 0.0, 0.0] for _ in range(n)]
     for i in order:
         fr = reps[i]
@@ -138,10 +139,15 @@ def loop_step(
             win_ref[i] = dg
         if done:
             win_start[i] = t
+        if i == lead:
+            lead_stuck = no_prog[i] and dg > float(p.trigger_min_m[i])
+        trig = float(p.trigger_min_m[i])
+        if i != lead and lead_stuck:
+            trig = ep.stuck_follower_min_m
         nh = _scale(fr, 1.0 / max(fr_n, 1e-9))
         gh = _scale(to_goal, 1.0 / max(dg, 1e-9))
         cosg = _dot(nh, gh)
-        cand = near and cosg <= -ep.oppose_cos and dg > float(p.trigger_min_m[i])
+        cand = near and cosg <= -ep.oppose_cos and dg > trig
         if cand:
             stalled = (
                 _dot(f_total[i], f_total[i]) <= ep.eta**2 and _dot(v[i], v[i]) <= ep.stall_speed**2
@@ -153,7 +159,7 @@ def loop_step(
             cand_since[i] = math.nan
         release = active[i] and (
             not near
-            or dg <= float(p.trigger_min_m[i])
+            or dg <= trig
             or (cosg > -ep.release_cos and dg < start_dist[i])
             or t - since[i] >= ep.timeout_s
         )

@@ -111,6 +111,13 @@ def update_escape(
         win_ref = np.where(done | (first & present), dg, win_ref)
         win_start = np.where(done, t_s, win_start)
 
+    # a stuck leader (no progress, not at the target) lets its followers escape as soon as
+    # they are off their slots: the whole formation may be held by one blocked follower
+    if bool(no_progress[leader]) and present[leader] and dg[leader] > trigger_min_m[leader]:
+        lead_row = trigger_min_m[leader]
+        trigger_min_m = np.full_like(trigger_min_m, ep.stuck_follower_min_m)
+        trigger_min_m[leader] = lead_row
+
     any_active = bool(state.active.any())
     maybe = np.zeros(0, dtype=bool)
     if any_near:

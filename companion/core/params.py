@@ -92,6 +92,7 @@ def control_params(
             timeout_s=esc.timeout_s,
             cooldown_s=esc.cooldown_s,
             max_activations=esc.max_activations,
+            stuck_follower_min_m=tol_.slot_tolerance_m,
         ),
         trigger_min_m=_frozen(tol),
         all_present=everyone,

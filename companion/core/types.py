@@ -34,6 +34,7 @@ class EscapeParams:
     timeout_s: float
     cooldown_s: float
     max_activations: int
+    stuck_follower_min_m: float  # follower trigger distance while the leader is stuck [m]
 
 
 @dataclass(frozen=True, slots=True)
