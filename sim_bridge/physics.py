@@ -80,6 +80,8 @@ class Physics:
     drag_per_s: float = 0.0
     k_int: float = 0.0
     _integ: F64 = field(init=False)
+    #: (N, 3) acceleration the rotors produce beyond hovering, wind not included [m/s^2]
+    thrust: F64 = field(init=False)
     #: (N,) the vehicle rests on the ground (set by ``step``)
     on_ground: Bool = field(init=False)
     t_s: float = 0.0
@@ -87,6 +89,7 @@ class Physics:
     def __post_init__(self) -> None:
         n = self.n
         self.pos, self.vel, self.acc = _zeros(n, 3), _zeros(n, 3), _zeros(n, 3)
+        self.thrust = _zeros(n, 3)
         self.yaw, self.yaw_rate, self.ground_d = _zeros(n), _zeros(n), _zeros(n)
         self.pos_sp, self.vel_sp = _full(n, np.nan, 3), _full(n, np.nan, 3)
         self.acc_sp = _zeros(n, 3)
@@ -125,6 +128,8 @@ class Physics:
             a += self.k_int * self._integ
         _clip_norm_xy(a, self.a_xy_max)
         np.clip(a[:, 2], -self.a_up_max, self.a_dn_max, out=a[:, 2])
+        # What the rotors produce (besides hovering); the attitude follows from it.
+        self.thrust = np.where(self.armed[:, None], a, 0.0)
         if self.drag_per_s > 0.0:
             a += self.drag_per_s * (self.wind - vel)
         # Disarmed: no thrust, the vehicle falls.
@@ -142,6 +147,7 @@ class Physics:
         self._integ[resting] = 0.0
         self.on_ground = below
         self.acc = a
+        self.thrust[resting] = 0.0
         self._step_yaw(dt)
         self.t_s += dt
 
@@ -155,9 +161,9 @@ class Physics:
         self.yaw_rate = rate
 
     def attitude(self) -> tuple[F64, F64]:
-        """(roll, pitch) [rad] of each vehicle, from the tilt its acceleration needs."""
+        """(roll, pitch) [rad] of each vehicle, from the tilt its thrust needs."""
         c, s = np.cos(self.yaw), np.sin(self.yaw)
-        a = self.acc
+        a = self.thrust
         fwd = c * a[:, 0] + s * a[:, 1]
         right = -s * a[:, 0] + c * a[:, 1]
         lift = np.maximum(GRAVITY_M_S2 - a[:, 2], 0.5)

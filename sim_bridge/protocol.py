@@ -11,7 +11,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
@@ -26,7 +26,7 @@ from .vehicle import Flavour, Mode, Result, Setpoint, Vehicle
 
 log = logging.getLogger(__name__)
 M = mav
-Msg = mav.MAVLink_message
+Msg: TypeAlias = mav.MAVLink_message
 
 # PX4 custom main modes / AUTO sub modes (px4_custom_mode.h).
 PX4_MANUAL, PX4_ALTCTL, PX4_POSCTL, PX4_AUTO, PX4_ACRO, PX4_OFFBOARD, PX4_STABILIZED = (

@@ -8,6 +8,7 @@ peer) and handed to ``protocol`` at once; its replies go out immediately.
 from __future__ import annotations
 
 import asyncio
+import functools
 import heapq
 import logging
 import math
@@ -157,7 +158,7 @@ class Emulator:
         try:
             for i in range(self.cfg.n):
                 transport, _ = await loop.create_datagram_endpoint(
-                    lambda i=i: _Endpoint(self, i), local_addr=(LOOPBACK, 0)
+                    functools.partial(_Endpoint, self, i), local_addr=(LOOPBACK, 0)
                 )
                 self._transports[i] = transport
                 sock = transport.get_extra_info("socket")
@@ -382,6 +383,11 @@ class Emulator:
                 st.tx_datagrams,
                 st.tx_errors,
                 link.counters.summary(),
+            )
+        f = self.faults
+        if f.cfg.loss > 0:
+            log.info(
+                "faults: dropped %d inbound, %d outbound datagrams", f.dropped_in, f.dropped_out
             )
         if self.clock.slipped_s > 0:
             log.warning("simulated clock fell behind real time by %.2f s", self.clock.slipped_s)

@@ -120,7 +120,8 @@ class Vehicle:
 
     @property
     def pos(self) -> F64:
-        return self.phys.pos[self.i]
+        row: F64 = self.phys.pos[self.i]
+        return row
 
     @property
     def on_ground(self) -> bool:
