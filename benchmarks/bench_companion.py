@@ -12,11 +12,14 @@ A size "flies in real time" at --speedup 1 when it succeeds with < 1 % missed ti
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import socket
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +48,7 @@ def mission(n: int) -> dict[str, object]:
     return base
 
 
-def run(n: int, speedup: float) -> None:
+def run(n: int, speedup: float, broker: str | None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         mfile = Path(tmp) / f"bench{n}.yaml"
         mfile.write_text(yaml.safe_dump(mission(n)))
@@ -53,7 +56,7 @@ def run(n: int, speedup: float) -> None:
         t0 = time.perf_counter()
         proc = subprocess.run(
             [sys.executable, "-m", "companion", "run", str(mfile), "--speedup", f"{speedup:g}",
-             "--out", str(out), "--no-plots"],
+             "--out", str(out), "--no-plots", *(["--broker", broker] if broker else [])],
             capture_output=True, text=True, cwd=ROOT,
         )  # fmt: skip
         wall = time.perf_counter() - t0
@@ -72,7 +75,7 @@ def run(n: int, speedup: float) -> None:
         sfile = out / "summary.json"
         summary = json.loads(sfile.read_text()) if sfile.exists() else {}
         print(
-            f"N={n:3d} speedup={speedup:g}: exit={proc.returncode} reached={summary.get('reached')} "
+            f"N={n:3d} speedup={speedup:g} broker={'mosquitto' if broker else 'amqtt'}: exit={proc.returncode} reached={summary.get('reached')} "
             f"latency median={np.median(all_lat):.2f} ms p99={np.percentile(all_lat, 99):.2f} ms; "
             f"ticks={ticks} missed={over} ({100.0 * over / max(ticks, 1):.1f} %); "
             f"CPU per companion={np.mean(cpu_pct):.1f} % of a core (incl. start-up); "
@@ -85,9 +88,31 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="3,6,12,20")
     ap.add_argument("--speedup", type=float, default=1.0)
+    ap.add_argument(
+        "--mosquitto", action="store_true", help="use a mosquitto on loopback, not embedded amqtt"
+    )
     args = ap.parse_args()
-    for n in (int(x) for x in args.sizes.split(",")):
-        run(n, args.speedup)
+    with contextlib.ExitStack() as stack:
+        broker = stack.enter_context(mosquitto()) if args.mosquitto else None
+        for n in (int(x) for x in args.sizes.split(",")):
+            run(n, args.speedup, broker)
+
+
+@contextlib.contextmanager
+def mosquitto() -> Iterator[str]:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        conf = Path(tmp) / "mosquitto.conf"
+        conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\n")
+        proc = subprocess.Popen(["mosquitto", "-c", str(conf)], stderr=subprocess.DEVNULL)
+        try:
+            time.sleep(0.5)  # benchmark script, not a test: a short start-up pause is fine
+            yield f"mqtt://127.0.0.1:{port}"
+        finally:
+            proc.terminate()
+            proc.wait()
 
 
 if __name__ == "__main__":

@@ -177,6 +177,8 @@ class Progress:
             elif kind == "status":
                 prev = self.statuses.get(vid)
                 st = decode_status(payload)
+                if not st.online and prev is not None and prev.detail.startswith("exited"):
+                    return None  # a last-will racing a clean exit
                 self.statuses[vid] = st
                 if prev is None or prev.phase != st.phase or prev.online != st.online:
                     return (vid, st.phase if st.online else f"offline ({st.detail})")
