@@ -183,12 +183,21 @@ def path_length_m(points: FloatArray) -> float:
     return float(np.nansum(np.linalg.norm(np.diff(points, axis=0), axis=-1)))
 
 
-def settled_index(mask: BoolArray) -> int | None:
-    """First index from which ``mask`` holds to the end, or None if it is false at the end."""
-    if mask.size == 0 or not bool(mask[-1]):
+def arrival_index(t_s: FloatArray, mask: BoolArray, hold_s: float = 0.0) -> int | None:
+    """Start of the first streak of ``mask`` that lasts ``hold_s`` or runs to the end; else None.
+
+    A streak from sample a to sample b (all true) lasts t[b] - t[a]. A streak still going at the
+    last sample counts whatever its length: the run ended arrived (the simulator stops so).
+    """
+    if mask.size == 0:
         return None
-    off = np.flatnonzero(~mask)
-    return 0 if off.size == 0 else int(off[-1]) + 1
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts = np.flatnonzero(edges == 1)
+    ends = np.flatnonzero(edges == -1) - 1
+    for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+        if b == mask.size - 1 or float(t_s[b] - t_s[a]) >= hold_s - 1e-9:
+            return int(a)
+    return None
 
 
 def _nan_to_none(x: float) -> float | None:
@@ -207,9 +216,16 @@ def _nanrms(x: FloatArray) -> float | None:
 
 
 def compute_summary(
-    trajectory: Trajectory, scene: Scene, *, arrived: BoolArray | None = None
+    trajectory: Trajectory,
+    scene: Scene,
+    *,
+    arrived: BoolArray | None = None,
+    hold_s: float = 0.0,
 ) -> dict[str, Any]:
     """The summary metrics; ``arrived`` (T,) is the mission's arrived test on every sample.
+
+    ``reached``: arrived for at least ``hold_s`` (or until the end of the run) at some point, so a
+    flight that lands after arriving still counts; ``time_to_goal_s`` is when that began.
 
     Without ``arrived`` the keys ``reached`` and ``time_to_goal_s`` are left out (the caller
     supplies them). See docs/simulate.md for every key's definition and unit.
@@ -223,7 +239,7 @@ def compute_summary(
     out: dict[str, Any] = {}
 
     if arrived is not None:
-        k = settled_index(np.asarray(arrived, dtype=bool))
+        k = arrival_index(t, np.asarray(arrived, dtype=bool), hold_s)
         out["reached"] = k is not None
         out["time_to_goal_s"] = None if k is None else float(t[k] - t[0])
 

@@ -75,7 +75,7 @@ def build_summary(
     mask = None
     if "reached" not in extra and arrived is not None:
         mask = arrived(trajectory, mission)
-    metrics = compute_summary(trajectory, scene, arrived=mask)
+    metrics = compute_summary(trajectory, scene, arrived=mask, hold_s=mission.sim.settle_s)
     summary: dict[str, Any] = {
         "summary_version": SUMMARY_VERSION,
         "mission": mission.name,

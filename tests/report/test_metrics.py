@@ -8,11 +8,11 @@ import pytest
 from companion.report.metrics import (
     Scene,
     active_duration_s,
+    arrival_index,
     compute_summary,
     path_length_m,
     rising_edges,
     segment_point_distance,
-    settled_index,
 )
 from tests.report.synthetic import detour_swarm, make_trajectory
 
@@ -160,18 +160,25 @@ def test_escape_activations_count_rising_edges_and_durations() -> None:
     assert s["escape_duration_leader_s"] == pytest.approx(1.5)
 
 
-def test_time_to_goal_is_when_arrival_starts_to_hold() -> None:
-    assert settled_index(np.array([0, 1, 0, 1, 1], dtype=bool)) == 3
-    assert settled_index(np.array([1, 1], dtype=bool)) == 0
-    assert settled_index(np.array([1, 0], dtype=bool)) is None
+def test_reached_means_arrived_long_enough_or_until_the_end() -> None:
+    t = np.arange(8, dtype=float)
+    mask = np.array([0, 1, 0, 1, 1, 1, 0, 0], dtype=bool)
+    assert arrival_index(t, mask, hold_s=0.0) == 1  # any arrival counts
+    assert arrival_index(t, mask, hold_s=2.0) == 3  # t 3..5 lasts 2 s
+    assert arrival_index(t, mask, hold_s=3.0) is None
+    ends_arrived = np.array([0, 0, 0, 0, 0, 0, 1, 1], dtype=bool)
+    assert arrival_index(t, ends_arrived, hold_s=30.0) == 6  # still arrived at the end
+    assert arrival_index(t, np.zeros(8, dtype=bool)) is None
+
+    # a flight that arrives at t=50 s, holds 9 s, then lands away from the target
     tr = detour_swarm(61)
     arrived = np.zeros(61, dtype=bool)
-    arrived[50:] = True
-    s = compute_summary(tr, _scene(target_m=np.array([200.0, 0.0, 20.0])), arrived=arrived)
+    arrived[50:60] = True
+    target = np.array([200.0, 0.0, 20.0])
+    s = compute_summary(tr, _scene(target_m=target), arrived=arrived, hold_s=2.0)
     assert s["reached"] is True
     assert s["time_to_goal_s"] == pytest.approx(50.0)
-    arrived[-1] = False
-    s = compute_summary(tr, _scene(target_m=np.array([200.0, 0.0, 20.0])), arrived=arrived)
+    s = compute_summary(tr, _scene(target_m=target), arrived=arrived, hold_s=10.0)
     assert s["reached"] is False
     assert s["time_to_goal_s"] is None
 
