@@ -294,15 +294,11 @@ class Companion:
             lead_status is not None and lead_status.detail.endswith("success")
         ) or leader_phase == "arrived"
         followers = [vid for vid in others if vid != lead_id and vid not in self._lost]
+        fstat = [statuses.get(vid) for vid in followers]
         followers_ready = all(
-            (su := statuses.get(vid)) is not None
-            and su.online
-            and (su.in_slot or su.phase == "ready")
-            for vid in followers
+            f is not None and f.online and (f.in_slot or f.phase == "ready") for f in fstat
         )
-        followers_in_slot = all(
-            (su := statuses.get(vid)) is not None and su.online and su.in_slot for vid in followers
-        )
+        followers_in_slot = all(f is not None and f.online and f.in_slot for f in fstat)
         p = self.params
         if self.is_leader:
             goal = self.params.target_m if m.phase is Phase.GO else self.start_m

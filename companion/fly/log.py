@@ -115,7 +115,9 @@ class VehicleLog:
             return
         path = self.folder / "samples.npz"
         tmp = self.folder / "samples.tmp.npz"
-        np.savez_compressed(tmp, vehicle_id=np.asarray(self.vehicle_id), **self.arrays())
+        arrays = self.arrays()
+        arrays["vehicle_id"] = np.asarray(self.vehicle_id)
+        np.savez_compressed(tmp, allow_pickle=False, **arrays)
         tmp.replace(path)
 
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from pymavlink.dialects.v20.ardupilotmega import MAVLink_message as MAVLinkMessage
 
-MAVLinkMessage = mavlink.MAVLink_message
+__all__ = ["CodecCounters", "MAVLinkMessage", "MavCodec"]
 
 
 @dataclass(slots=True)

@@ -8,7 +8,7 @@ import contextlib
 import json
 import logging
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
 from types import TracebackType
 from typing import Any, Self
 
@@ -119,7 +119,7 @@ class MavsdkLink:
 
         self._action = ActionAsync(system)
         assert self._tg is not None
-        subs: list[Callable[[], Awaitable[None]]] = [
+        subs: list[Callable[[], Coroutine[Any, Any, None]]] = [
             self._sub_raw_local,
             self._sub_raw_origin,
             self._sub_raw_time,

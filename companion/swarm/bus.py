@@ -273,8 +273,8 @@ class SwarmBus:
                 su = decode_status(bytes(payload))
                 if su.vehicle_id != vid:
                     raise MalformedMessage(f"status of {su.vehicle_id!r} on {topic}")
-                prev = self.statuses.get(vid)
-                if not su.online and prev is not None and prev.detail.startswith("exited"):
+                before = self.statuses.get(vid)
+                if not su.online and before is not None and before.detail.startswith("exited"):
                     return  # a last-will racing a clean exit (some brokers send both)
                 self.statuses[vid] = su
                 if not su.online:

@@ -82,6 +82,18 @@ class Watch:
         return s.phase if s is not None else None
 
 
+def children_of(pid: int) -> list[int]:
+    return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
+
+
 def companion_pid(run_pid: int, vehicle: str) -> int:
     kids = Path(f"/proc/{run_pid}/task/{run_pid}/children").read_text().split()
     for pid in kids:
@@ -214,3 +226,41 @@ async def test_link_mavsdk_flies_the_demo_on_px4(tmp_path: Path) -> None:
         end = end_event(out, vid)
         assert end["outcome"] == "success"
         assert end["counters"]["mavlink"]["setpoints"] > 100
+
+
+async def test_sigint_holds_every_vehicle_stops_children_and_flushes_logs(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    gcs = free_udp_port_range(1)
+    modes: dict[int, str] = {}
+    codec = MavCodec(255, 190)
+    px4 = Flavour("px4")
+
+    class Gcs(asyncio.DatagramProtocol):
+        def datagram_received(self, data: bytes, addr: Any) -> None:
+            for m in codec.decode(data):
+                if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    modes[m.get_srcSystem()] = px4.mode_name(m.custom_mode)
+
+    loop = asyncio.get_running_loop()
+    tr, _ = await loop.create_datagram_endpoint(Gcs, local_addr=("127.0.0.1", gcs))
+    try:
+        proc = await start_run(out, "--gcs-port", str(gcs))
+        await wait_until(
+            lambda: all(modes.get(s) == "OFFBOARD" for s in (1, 2, 3)), 60.0, "all in OFFBOARD"
+        )
+        kids = children_of(proc.pid)
+        proc.send_signal(signal.SIGINT)
+        rc, text = await finish(proc, 60.0)
+        await wait_until(
+            lambda: all(modes.get(s) == "AUTO.LOITER" for s in (1, 2, 3)), 10.0, "all holding"
+        )
+    finally:
+        tr.close()
+    assert rc == 130, text
+    assert len(kids) == 5  # broker, emulator, three companions
+    assert not any(alive(pid) for pid in kids), "every child process stopped"
+    for vid in ("L", "F1", "F2"):
+        events = read_events(out / "vehicles" / vid)
+        assert any(e["event"] == "safe_stop" for e in events), vid
+        assert events[-1]["event"] == "end"
+        assert (out / "vehicles" / vid / "samples.npz").stat().st_size > 0
