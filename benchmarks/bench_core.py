@@ -104,7 +104,7 @@ def loop_step(
                 ur += 0.5 * p.k_r * inv * inv + (
                     f * (p.rho_min_m - rho) if rho < p.rho_min_m else 0.0
                 )
-        if p.gnron_n > 0.0 and ur > 0.0:
+        if p.gnron_n > 0.0 and ur > 0.0 and i == lead:
             sn, s0n = s**p.gnron_n, p.gnron_s0_m**p.gnron_n
             sigma = sn / (sn + s0n)
             dsig = p.gnron_n * s ** (p.gnron_n - 1.0) * s0n / (sn + s0n) ** 2

@@ -76,6 +76,7 @@ def control_step(
         gnron_s0=p.gnron_s0_m,
         with_potential=False,
         sorted_axis=p.obstacle_axis,
+        gnron_rows=p.is_leader,
     )
     edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
     f_f, _, neighbour = formation(q, edges, p.d_des_m, p.k_a, with_potential=False)
@@ -156,6 +157,7 @@ def energy(
         gnron_n=p.gnron_n,
         gnron_s0=p.gnron_s0_m,
         sorted_axis=p.obstacle_axis,
+        gnron_rows=p.is_leader[pres],
     )
     edges = p.adjacency[np.ix_(pres, pres)]
     _, u_f, _ = formation(qs, edges, p.d_des_m[np.ix_(pres, pres)], p.k_a)
@@ -211,6 +213,7 @@ def energy_series(p: ControlParams, q: FloatArray, v: FloatArray) -> FloatArray:
         gnron_n=p.gnron_n,
         gnron_s0=p.gnron_s0_m,
         sorted_axis=p.obstacle_axis,
+        gnron_rows=np.tile(p.is_leader, t),
     )
     out = (u_a + u_r.reshape(t, n)).sum(axis=1) + 0.5 * np.einsum("tik,tik->t", v, v)
     chunk = max(1, 2_000_000 // max(1, n * n * 3))

@@ -70,13 +70,16 @@ _DENSE_MAX = 256  # up to this many vehicle-ball pairs, plain (N, M) arrays are 
 
 
 def _gnron(
-    fr: FloatArray, ur: FloatArray, e: FloatArray, n: float, s0: float
+    fr: FloatArray, ur: FloatArray, e: FloatArray, n: float, s0: float, rows: BoolArray | None
 ) -> tuple[FloatArray, FloatArray]:
     """Apply sigma(s) = s^n/(s^n + s0^n) to (force, potential) rows; e = q - goal."""
     s = np.maximum(np.sqrt(np.einsum("nk,nk->n", e, e)), _TINY)
     sn, s0n = s**n, s0**n
     sigma = sn / (sn + s0n)
     dsigma = n * s ** (n - 1.0) * s0n / (sn + s0n) ** 2
+    if rows is not None:
+        sigma = np.where(rows, sigma, 1.0)
+        dsigma = np.where(rows, dsigma, 0.0)
     return sigma[:, None] * fr - (ur * dsigma / s)[:, None] * e, sigma * ur
 
 
@@ -92,6 +95,7 @@ def _repulsion_dense(
     gnron_n: float,
     gnron_s0: float,
     with_potential: bool,
+    gnron_rows: BoolArray | None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """``repulsion`` on the full (N, M) pair arrays (small swarms and fields)."""
     n = q.shape[0]
@@ -114,7 +118,7 @@ def _repulsion_dense(
     ur = np.where(inr, u, 0.0).sum(axis=1)
     if gn:
         assert goal is not None
-        fr, ur = _gnron(fr, ur, q - goal, gnron_n, gnron_s0)
+        fr, ur = _gnron(fr, ur, q - goal, gnron_n, gnron_s0, gnron_rows)
     return fr, ur, clearance
 
 
@@ -132,12 +136,15 @@ def repulsion(
     gnron_s0: float = 1.0,
     with_potential: bool = True,
     sorted_axis: int | None = None,
+    gnron_rows: BoolArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Sum of ball repulsions on each vehicle.
 
     rho = ||q - c|| - R - r_vehicle (clamped >= rho_min); F = k_r (1/rho - 1/P_o)/rho^2 n_hat
     within P_o. With gnron_n > 0 the potential is multiplied by sigma(s) = s^n/(s^n + s0^n),
-    s = ||q - goal||, which adds a pull toward the goal of size U_r sigma'(s).
+    s = ||q - goal||, which adds a pull toward the goal of size U_r sigma'(s); ``gnron_rows``
+    (N,) bool limits it to some vehicles (the control law: the leader only, since a follower
+    sitting on its moving slot would otherwise lose its obstacle avoidance).
     Returns (force (N, 3), potential (N,) (zeros unless ``with_potential`` or GNRON),
     clearance (N,) = min rho (unclamped) over the balls within P_o, inf when there are none).
 
@@ -166,6 +173,7 @@ def repulsion(
             gnron_n,
             gnron_s0,
             with_potential,
+            gnron_rows,
         )
     rows, cols = _candidate_pairs(
         q, centers, float(radii.max()) + vehicle_radius + p_o, sorted_axis
@@ -196,7 +204,8 @@ def repulsion(
         if gn:
             assert goal is not None
             e = np.take(q, who, axis=0) - np.take(goal, who, axis=0)
-            fr, ur = _gnron(fr, ur, e, gnron_n, gnron_s0)
+            rows_w = None if gnron_rows is None else np.take(gnron_rows, who)
+            fr, ur = _gnron(fr, ur, e, gnron_n, gnron_s0, rows_w)
         pot[who] = ur
     force[who] = fr
     return force, pot, clearance

@@ -46,6 +46,9 @@ def control_params(
     tol[mission.leader_index] = tol_.goal_radius_m
     everyone = np.ones(n, dtype=bool)
     everyone.setflags(write=False)
+    lead_mask = np.zeros(n, dtype=bool)
+    lead_mask[mission.leader_index] = True
+    lead_mask.setflags(write=False)
     return ControlParams(
         n=n,
         leader=mission.leader_index,
@@ -96,4 +99,5 @@ def control_params(
         ),
         trigger_min_m=_frozen(tol),
         all_present=everyone,
+        leader_mask=lead_mask,
     )

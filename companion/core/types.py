@@ -85,6 +85,7 @@ class ControlParams:
     escape: EscapeParams
     trigger_min_m: FloatArray  # (N,) no escape trigger closer to the goal than this [m]
     all_present: BoolArray  # (N,) all True
+    leader_mask: BoolArray  # (N,) True for the leader only
 
     @property
     def m(self) -> int:
@@ -92,9 +93,8 @@ class ControlParams:
 
     @property
     def is_leader(self) -> BoolArray:
-        out = np.zeros(self.n, dtype=bool)
-        out[self.leader] = True
-        return out
+        """(N,) True for the leader only."""
+        return self.leader_mask
 
 
 @dataclass(frozen=True, slots=True)

@@ -122,7 +122,7 @@ class Gains(_Model):
     eta: NonNegNum = 0.3  # stall threshold on the resultant force (eq. 14) [m/s^2]
     d_star_m: PosNum = 5.0  # attraction turns conic beyond this distance [m]
     rho_min_m: PosNum = 0.05  # clearance clamp in the repulsion [m]
-    gnron: Gnron | None = None
+    gnron: Gnron | None = Gnron()
 
 
 class Box(_Model):
