@@ -219,3 +219,34 @@ def test_layout_gives_every_vehicle_its_own_origin_and_faults_are_seeded() -> No
     f1.advance(1.0)
     f2.advance(1.0)
     assert np.array_equal(f1.wind(), f2.wind())
+
+
+def test_the_emulator_core_is_identical_however_time_is_batched() -> None:
+    """What --speedup changes is only how much simulated time one tick covers."""
+    from sim_bridge.config import from_args, parser
+    from sim_bridge.server import Emulator
+
+    def flight(tick_s: float) -> np.ndarray:
+        cfg = from_args(parser().parse_args(["--vehicles", "2", "--boot-s", "1"]))
+        emu = Emulator(cfg)
+        veh = [link.vehicle for link in emu.links]
+        sp = Setpoint(np.full(3, np.nan), np.array([1.0, -0.5, 0.0]), np.zeros(3))
+        t = 0.0
+        while t < 20.0 - 1e-9:
+            t = round(t + tick_s, 9)
+            emu.advance(t)
+            emu.emit_telemetry()
+            now = emu.now_s
+            if abs(now - 2.0) < 1e-9:
+                for v in veh:
+                    assert v.arm(now) is Result.ACCEPTED
+                    assert v.takeoff(now, 3.0) is Result.ACCEPTED
+            if 8.0 <= now < 12.0 and abs(now / 0.04 - round(now / 0.04)) < 1e-6:
+                veh[1].external_setpoint(now, sp)  # 25 Hz, whatever the tick
+            if abs(now - 9.2) < 1e-9:
+                assert veh[1].set_mode(now, Mode.OFFBOARD) is Result.ACCEPTED
+        return emu.phys.pos.copy()
+
+    slow, fast = flight(0.004), flight(0.04)  # 1 step per tick vs 10 per tick
+    assert np.array_equal(slow, fast)
+    assert np.linalg.norm(slow[1, :2] - slow[0, :2]) > 3.0

@@ -109,6 +109,19 @@ def test_three_vehicles_own_sysids_ports_and_ekf_origins(tmp_path: Path) -> None
             assert abs(gp.relative_alt) < 20
 
 
+DURATION_S = 4.0
+
+
+def _newest(c: object) -> object:
+    """The newest LOCAL_POSITION_NED: a busy client must not act on a stale backlog."""
+    lp = recv(c, "LOCAL_POSITION_NED", 3)
+    while True:
+        nxt = c.recv_match(type="LOCAL_POSITION_NED", blocking=False)  # type: ignore[attr-defined]
+        if nxt is None:
+            return lp
+        lp = nxt
+
+
 def _fly(speedup: float) -> tuple[float, float, float]:
     """A fixed flight on the vehicle's clock; returns where it ends (local NED)."""
     with emulator("--speedup", str(speedup), "--boot-s", "1") as emu:
@@ -121,7 +134,7 @@ def _fly(speedup: float) -> tuple[float, float, float]:
         t0 = lp.time_boot_ms
         offboard_at = None
         while True:
-            lp = recv(c, "LOCAL_POSITION_NED", 3)
+            lp = _newest(c)
             t = (lp.time_boot_ms - t0) / 1000.0
             if offboard_at is None:
                 setpoint_local(c, lp.time_boot_ms, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
@@ -130,19 +143,22 @@ def _fly(speedup: float) -> tuple[float, float, float]:
                     offboard_at = lp.time_boot_ms
                 continue
             tau = (lp.time_boot_ms - offboard_at) / 1000.0
-            # Accelerate to (2, 1, -0.5) m/s over 2 s, cruise 2 s, stop.
-            if tau < 2.0:
-                vel, acc = (tau, 0.5 * tau, -0.25 * tau), (1.0, 0.5, -0.25)
-            elif tau < 4.0:
-                vel, acc = (2.0, 1.0, -0.5), (0.0, 0.0, 0.0)
+            # Smooth there-and-back profile: v = V sin(pi tau / T) for T s, then zero.
+            if tau < DURATION_S:
+                k = math.pi / DURATION_S
+                s, co = math.sin(k * tau), math.cos(k * tau)
+                vel = (2.0 * s, 1.0 * s, -0.5 * s)
+                acc = (2.0 * k * co, 1.0 * k * co, -0.5 * k * co)
             else:
                 vel, acc = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
             setpoint_local(c, lp.time_boot_ms, vel, acc)
-            if tau > 4.0 and math.hypot(lp.vx, lp.vy, lp.vz) < 0.01:
+            if tau > DURATION_S and math.hypot(lp.vx, lp.vy, lp.vz) < 0.01:
                 return lp.x, lp.y, lp.z
 
 
 def test_speedup_1_and_10_end_in_the_same_place() -> None:
     slow = _fly(1.0)
     fast = _fly(10.0)
-    assert math.dist(slow, fast) < 0.15, f"speedup 1 ended at {slow}, speedup 10 at {fast}"
+    # Identical in the emulator (see test_model); what is left is the client's own jitter.
+    assert math.dist(slow, fast) < 0.25, f"speedup 1 ended at {slow}, speedup 10 at {fast}"
+    assert math.hypot(slow[0], slow[1]) > 5.0  # it did fly somewhere

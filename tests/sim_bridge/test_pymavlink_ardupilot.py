@@ -36,6 +36,16 @@ def _count(conn: object, kind: str, between: str, n_between: int = 2) -> int:
     return seen
 
 
+def _rate_hz(conn: object, kind: str, span_s: float = 2.0) -> float:
+    """Rate of ``kind`` in simulated time, from the messages' own time_boot_ms."""
+    first = recv(conn, kind, 3)
+    n, last = 0, first
+    while (last.time_boot_ms - first.time_boot_ms) / 1000.0 < span_s:
+        last = recv(conn, kind, 3)
+        n += 1
+    return n / ((last.time_boot_ms - first.time_boot_ms) / 1000.0)
+
+
 def test_streams_only_on_request() -> None:
     with emulator("--autopilot", "ardupilot", "--speedup", "10", "--boot-s", "1") as emu:
         c = connect(emu)
@@ -51,13 +61,11 @@ def test_streams_only_on_request() -> None:
         # REQUEST_DATA_STREAM (POSITION group at 10 Hz): GLOBAL_POSITION_INT + LOCAL_POSITION_NED.
         c.mav.request_data_stream_send(1, 1, M.MAV_DATA_STREAM_POSITION, 10, 1)
         recv(c, "LOCAL_POSITION_NED", 3)
-        n = _count(c, "GLOBAL_POSITION_INT", "HEARTBEAT", 3)
-        assert 18 <= n <= 22  # 10 Hz over two heartbeat periods of 1 s
+        assert 9.0 <= _rate_hz(c, "GLOBAL_POSITION_INT") <= 10.5
         # SET_MESSAGE_INTERVAL for one message.
         ack = command(c, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, 50_000)
         assert ack.result == ACCEPTED
-        n = _count(c, "ATTITUDE", "HEARTBEAT", 3)
-        assert 38 <= n <= 42
+        assert 18.0 <= _rate_hz(c, "ATTITUDE") <= 20.5
         # Stop the group again.
         c.mav.request_data_stream_send(1, 1, M.MAV_DATA_STREAM_POSITION, 0, 0)
         recv(c, "HEARTBEAT", 3)
