@@ -90,6 +90,8 @@ class Companion:
                 f"--vehicle {cfg.vehicle_id!r}: not in mission {self.mission.name!r} "
                 f"(expected one of {', '.join(ids)})"
             )
+        parse_link_url(cfg.connect)  # bad URLs are usage errors before anything starts
+        parse_broker_url(cfg.broker)
         self.id = cfg.vehicle_id
         self.ids = ids
         self.index = ids.index(cfg.vehicle_id)
