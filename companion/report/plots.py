@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +72,17 @@ def _title(ax: Any, text: str) -> None:
         ax.set_title(text, fontsize=10)
 
 
-def plot_trajectories_3d(path: Path, tr: Trajectory, scene: Scene, *, title: str = "") -> None:
+Contact = tuple[float, float, float]  # where a collision event began, ENU [m]
+
+
+def plot_trajectories_3d(
+    path: Path,
+    tr: Trajectory,
+    scene: Scene,
+    *,
+    title: str = "",
+    contacts: Sequence[Contact] = (),
+) -> None:
     fig = plt.figure(figsize=(9.0, 6.0), dpi=DPI)
     ax: Any = fig.add_subplot(projection="3d")
     lo, hi = _bounds(tr, scene)
@@ -104,6 +115,19 @@ def plot_trajectories_3d(path: Path, tr: Trajectory, scene: Scene, *, title: str
         zorder=12,
         label="target",
     )
+    if contacts:
+        c = np.asarray(contacts, dtype=float)
+        ax.scatter(
+            c[:, 0],
+            c[:, 1],
+            c[:, 2],
+            color="red",
+            marker="x",
+            s=60,
+            depthshade=False,
+            zorder=13,
+            label="collision",
+        )
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])
@@ -149,7 +173,14 @@ def _draw_balls(ax: Any, scene: Scene, lo: np.ndarray, hi: np.ndarray) -> None:
         )
 
 
-def plot_top_view(path: Path, tr: Trajectory, scene: Scene, *, title: str = "") -> None:
+def plot_top_view(
+    path: Path,
+    tr: Trajectory,
+    scene: Scene,
+    *,
+    title: str = "",
+    contacts: Sequence[Contact] = (),
+) -> None:
     lo, hi = _bounds(tr, scene)
     span = hi - lo
     width = 8.0
@@ -179,6 +210,9 @@ def plot_top_view(path: Path, tr: Trajectory, scene: Scene, *, title: str = "") 
             ax.plot(*q[seen[0], :2], "o", color=colours[i], ms=4)
             ax.plot(*q[seen[-1], :2], "s", color=colours[i], ms=3)
     ax.plot(*scene.target_m[:2], "*", color="gold", mec="black", ms=15, label="target")
+    if contacts:
+        c = np.asarray(contacts, dtype=float)
+        ax.plot(c[:, 0], c[:, 1], "x", color="red", ms=9, mew=2, label="collision")
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
@@ -251,11 +285,21 @@ def plot_escape(path: Path, tr: Trajectory, *, title: str = "") -> None:
     plt.close(fig)
 
 
-def write_plots(out_dir: Path, tr: Trajectory, scene: Scene, *, title: str = "") -> list[str]:
-    """Write every plot into ``out_dir``; returns the file names written."""
+def write_plots(
+    out_dir: Path,
+    tr: Trajectory,
+    scene: Scene,
+    *,
+    title: str = "",
+    contacts: Sequence[Contact] = (),
+) -> list[str]:
+    """Write every plot into ``out_dir``; returns the file names written.
+
+    ``contacts``: positions where collision events began, marked with a red x.
+    """
     names = ["trajectories_3d.png", "top_view.png", "tracking_errors.png"]
-    plot_trajectories_3d(out_dir / names[0], tr, scene, title=title)
-    plot_top_view(out_dir / names[1], tr, scene, title=title)
+    plot_trajectories_3d(out_dir / names[0], tr, scene, title=title, contacts=contacts)
+    plot_top_view(out_dir / names[1], tr, scene, title=title, contacts=contacts)
     plot_tracking_errors(out_dir / names[2], tr, title=title)
     if tr.escape_active.any():
         names.append("escape.png")

@@ -127,12 +127,34 @@ def write_report(
         files.append("trajectory.csv")
     if plots and trajectory.n_samples > 0:
         title = _plot_title(summary)
-        files += write_plots(out_dir, trajectory, scene_from_mission(mission), title=title)
+        files += write_plots(
+            out_dir,
+            trajectory,
+            scene_from_mission(mission),
+            title=title,
+            contacts=contact_points(trajectory, summary["collision_events"]),
+        )
     summary["files"] = files
     for stale in REPORT_FILES - set(files):  # from an earlier run into the same folder
         (out_dir / stale).unlink(missing_ok=True)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def contact_points(
+    trajectory: Trajectory, events: list[dict[str, Any]]
+) -> list[tuple[float, float, float]]:
+    """Where each listed collision event began: the vehicle's sampled position at its start."""
+    ids = list(trajectory.vehicle_ids)
+    out: list[tuple[float, float, float]] = []
+    for e in events:
+        i = ids.index(e["vehicle"])
+        k = int(np.searchsorted(trajectory.t_s, e["start_s"] - 1e-9))
+        k = min(k + 1, trajectory.n_samples - 1)  # the interval [k, k+1) was in contact
+        q = trajectory.q_m[k, i]
+        if np.all(np.isfinite(q)):
+            out.append((float(q[0]), float(q[1]), float(q[2])))
+    return out
 
 
 def _plot_title(summary: dict[str, Any]) -> str:
