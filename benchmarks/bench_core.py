@@ -276,23 +276,31 @@ def swarm_mission(n: int, m: int, seed: int = 0, gnron: bool = False) -> Mission
     return parse_mission(data, source="<bench>")
 
 
-def _time(fn: Any, min_s: float, max_reps: int) -> float:
-    """Seconds per call: the fastest of repeated calls taking at least ``min_s`` in total.
+def _pair_times(vec: Any, loop: Any, rounds: int) -> tuple[float, float]:
+    """Seconds per call of ``vec`` and ``loop``, measured in alternation, best round each.
 
-    The minimum, not the mean: the machine is shared, and other processes only ever add time.
+    The best, not the mean: the machine is shared and other processes only ever add time;
+    alternating keeps both measured under the same conditions.
     """
-    fn()
-    times = []
-    start = time.perf_counter()
-    while len(times) < max_reps and (time.perf_counter() - start < min_s or len(times) < 5):
+    vec()
+    loop()
+    t0 = time.perf_counter()
+    vec()
+    k = max(1, int(0.02 / max(time.perf_counter() - t0, 1e-7)))  # ~20 ms batches
+    best_vec = best_loop = math.inf
+    for _ in range(rounds):
         t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.min(times))
+        for _ in range(k):
+            vec()
+        best_vec = min(best_vec, (time.perf_counter() - t0) / k)
+        t0 = time.perf_counter()
+        loop()
+        best_loop = min(best_loop, time.perf_counter() - t0)
+    return best_vec, best_loop
 
 
-def bench_steps(quick: bool) -> None:
-    print("control step: vectorised (numpy) vs per-pair Python loop, same law")
+def bench_steps(rounds: int) -> None:
+    print(f"control step: vectorised (numpy) vs per-pair Python loop, same law, best of {rounds}")
     print(f"{'N':>5} {'M':>6} {'vectorised':>12} {'loop':>12} {'ratio':>8}")
     for n in (6, 50, 200):
         for m in (10, 100, 1000):
@@ -302,15 +310,10 @@ def bench_steps(quick: bool) -> None:
             q = np.array([v.start_m for v in mis.vehicles]) + rng.normal(0.0, 0.5, (n, 3))
             v = rng.normal(0.0, 1.0, (n, 3))
             esc = EscapeState.initial(n)
-            vec = _time(
+            vec, loop = _pair_times(
                 lambda p=p, q=q, v=v, esc=esc: control_step(p, q, v, 1.0, esc),
-                0.3 if quick else 1.0,
-                2000,
-            )
-            loop = _time(
                 lambda p=p, q=q, v=v, esc=esc: loop_step(p, q, v, 1.0, esc),
-                0.3 if quick else 1.5,
-                50,
+                rounds,
             )
             print(f"{n:>5} {m:>6} {vec * 1e6:>10.1f}us {loop * 1e6:>10.0f}us {loop / vec:>7.1f}x")
 
@@ -346,7 +349,7 @@ def main() -> int:
     ap.add_argument("--missions-only", action="store_true")
     args = ap.parse_args()
     if not args.missions_only:
-        bench_steps(args.quick)
+        bench_steps(5 if args.quick else 15)
     bench_missions(1 if args.quick else 3)
     return 0
 

@@ -75,7 +75,7 @@ def control_step(
         gnron_n=p.gnron_n,
         gnron_s0=p.gnron_s0_m,
         with_potential=False,
-        sorted_axis=p.obstacle_axis,
+        grid=p.obstacle_grid,
         gnron_rows=p.is_leader,
     )
     edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
@@ -156,7 +156,7 @@ def energy(
         goal=gs,
         gnron_n=p.gnron_n,
         gnron_s0=p.gnron_s0_m,
-        sorted_axis=p.obstacle_axis,
+        grid=p.obstacle_grid,
         gnron_rows=p.is_leader[pres],
     )
     edges = p.adjacency[np.ix_(pres, pres)]
@@ -212,7 +212,7 @@ def energy_series(p: ControlParams, q: FloatArray, v: FloatArray) -> FloatArray:
         goal=flat_g,
         gnron_n=p.gnron_n,
         gnron_s0=p.gnron_s0_m,
-        sorted_axis=p.obstacle_axis,
+        grid=p.obstacle_grid,
         gnron_rows=np.tile(p.is_leader, t),
     )
     out = (u_a + u_r.reshape(t, n)).sum(axis=1) + 0.5 * np.einsum("tik,tik->t", v, v)

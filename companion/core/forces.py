@@ -8,8 +8,8 @@ differences). Inputs: q (N, 3) ENU positions [m]; outputs (N, 3) [m/s^2] or (N,)
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
+from companion.core.grid import ObstacleGrid, build_grid, candidate_pairs
 from companion.core.types import BoolArray, FloatArray
 
 _TINY = 1e-12
@@ -39,31 +39,6 @@ def attraction_potential(q: FloatArray, goal: FloatArray, k_t: float, d_star: fl
 
 
 # --- repulsion (eq. 12-13), Khatib on balls, optional bounded GNRON -----------------------
-
-
-def _candidate_pairs(
-    q: FloatArray, centers: FloatArray, reach: float, sorted_axis: int | None
-) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """(rows, cols) of vehicle-ball pairs within ``reach`` along one axis, rows sorted."""
-    n, m = q.shape[0], centers.shape[0]
-    if m <= 32:
-        return np.repeat(np.arange(n), m), np.tile(np.arange(m), n)
-    if sorted_axis is None:
-        axis = int(np.argmax(np.ptp(centers, axis=0)))
-        order: NDArray[np.intp] | None = np.argsort(centers[:, axis], kind="stable")
-        keys = centers[order, axis]
-    else:
-        axis, order, keys = sorted_axis, None, centers[:, sorted_axis]
-    x = q[:, axis]
-    lo = np.searchsorted(keys, x - reach, side="left")
-    counts = np.searchsorted(keys, x + reach, side="right") - lo
-    total = int(counts.sum())
-    rows = np.repeat(np.arange(n), counts)
-    offset = np.repeat(np.cumsum(counts) - counts - lo, counts)
-    cols = np.arange(total) - offset
-    if order is not None:
-        cols = order[cols]
-    return rows, cols
 
 
 _DENSE_MAX = 256  # up to this many vehicle-ball pairs, plain (N, M) arrays are cheapest
@@ -135,7 +110,7 @@ def repulsion(
     gnron_n: float = 0.0,
     gnron_s0: float = 1.0,
     with_potential: bool = True,
-    sorted_axis: int | None = None,
+    grid: ObstacleGrid | None = None,
     gnron_rows: BoolArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Sum of ball repulsions on each vehicle.
@@ -148,10 +123,10 @@ def repulsion(
     Returns (force (N, 3), potential (N,) (zeros unless ``with_potential`` or GNRON),
     clearance (N,) = min rho (unclamped) over the balls within P_o, inf when there are none).
 
-    Cost: candidate pairs come from a sweep along one axis (the balls sorted by that
-    coordinate, a binary search per vehicle), then exact work on the candidates only; the
-    result does not depend on the pruning. ``sorted_axis``: the balls are already sorted
-    along this axis (ControlParams stores them so); otherwise they are sorted here.
+    Cost: small problems use plain (N, M) arrays; larger ones take candidate pairs from a
+    cell index (companion/core/grid.py) and do exact work on those only; the result does not
+    depend on the pruning. ``grid``: an index built for these balls in this order with a cell
+    at least ``max(radii) + vehicle_radius + p_o`` (ControlParams holds one); else built here.
     """
     n = q.shape[0]
     force = np.zeros((n, 3))
@@ -175,9 +150,10 @@ def repulsion(
             with_potential,
             gnron_rows,
         )
-    rows, cols = _candidate_pairs(
-        q, centers, float(radii.max()) + vehicle_radius + p_o, sorted_axis
-    )
+    if grid is None:
+        grid, order = build_grid(centers, float(radii.max()) + vehicle_radius + p_o)
+        centers, radii = centers[order], radii[order]
+    rows, cols = candidate_pairs(grid, q)
     # np.take: much faster than fancy indexing for row gathers
     diff = np.take(q, rows, axis=0) - np.take(centers, cols, axis=0)
     dist = np.sqrt(np.einsum("kj,kj->k", diff, diff))

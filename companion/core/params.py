@@ -13,6 +13,7 @@ from companion.core.formation import (
     pair_distances,
     rotation_z,
 )
+from companion.core.grid import build_grid
 from companion.core.types import ControlParams, EscapeParams, FloatArray
 from companion.mission.schema import Mission
 
@@ -35,10 +36,11 @@ def control_params(
     balls = mission.balls
     centers = np.array([b.center_m for b in balls], dtype=float).reshape(-1, 3)
     radii = np.array([b.radius_m for b in balls], dtype=float).reshape(-1)
-    # balls sorted along the axis of largest spread: the repulsion sweeps along it
-    axis = int(np.argmax(np.ptp(centers, axis=0))) if len(balls) else 0
-    order = np.argsort(centers[:, axis], kind="stable")
-    centers, radii = centers[order], radii[order]
+    # balls in cell-index order: the repulsion only looks at neighbouring cells
+    grid = None
+    if len(balls):
+        grid, order = build_grid(centers, float(radii.max()) + lim.vehicle_radius_m + g.p_o_m)
+        centers, radii = centers[order], radii[order]
     adj = adjacency(mission)
     adj.setflags(write=False)
     n = len(mission.vehicles)
@@ -60,7 +62,7 @@ def control_params(
         d_des_max_m=float(pair_distances(off).max()),
         centers_m=_frozen(centers),
         radii_m=_frozen(radii),
-        obstacle_axis=axis,
+        obstacle_grid=grid,
         preferred_m=_frozen(rot @ np.array([0.0, 1.0, 0.0])),
         k_a=g.k_a,
         k_t=g.k_t,

@@ -7,9 +7,13 @@ N for the number of vehicles (mission order) and M for the number of ball obstac
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from companion.core.grid import ObstacleGrid
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -48,7 +52,7 @@ class ControlParams:
     adjacency:     (N, N) bool, symmetric, False diagonal: graph edges (eq. 2)
     d_des_m:       (N, N) desired pair distances ||o_i - o_j|| [m]
     centers_m:     (M, 3) obstacle centres [m]; radii_m (M,) obstacle radii [m], sorted along
-                   ``obstacle_axis`` (not in mission order)
+                   ``obstacle_grid`` (not in mission order)
     preferred_m:   (3,) unit ENU direction used to break exact symmetry (formation left)
     """
 
@@ -62,7 +66,7 @@ class ControlParams:
     d_des_max_m: float  # largest desired pair distance [m]
     centers_m: FloatArray
     radii_m: FloatArray
-    obstacle_axis: int
+    obstacle_grid: ObstacleGrid | None
     preferred_m: FloatArray
     k_a: float
     k_t: float
