@@ -31,7 +31,8 @@ _REUSE_BELOW = 0.3  # |goal projection| under which a previous axis is kept
 
 
 def _norm(x: FloatArray) -> FloatArray:
-    return np.sqrt(np.einsum("...k,...k->...", x, x))
+    out: FloatArray = np.sqrt(np.einsum("...k,...k->...", x, x))
+    return out
 
 
 def _unit(x: FloatArray) -> tuple[FloatArray, FloatArray]:

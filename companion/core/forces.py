@@ -16,7 +16,8 @@ _TINY = 1e-12
 
 
 def _norm(x: FloatArray) -> FloatArray:
-    return np.sqrt(np.einsum("...k,...k->...", x, x))
+    out: FloatArray = np.sqrt(np.einsum("...k,...k->...", x, x))
+    return out
 
 
 # --- attraction (eq. 10-11), conic beyond d* ---------------------------------------------

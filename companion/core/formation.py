@@ -73,7 +73,8 @@ def adjacency(mission: Mission) -> BoolArray:
 def pair_distances(offsets: FloatArray) -> FloatArray:
     """(N, N) desired distances d_ij = ||o_i - o_j|| [m] (same in any frame)."""
     diff = offsets[:, None, :] - offsets[None, :, :]
-    return np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+    out: FloatArray = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+    return out
 
 
 def slots(leader_pos_m: FloatArray, offsets_enu_m: FloatArray) -> FloatArray:

@@ -22,7 +22,14 @@ from companion.core.control import (
     tracking_error_series,
 )
 from companion.core.params import control_params
-from companion.core.types import ControlOutput, ControlParams, EscapeState, FloatArray, IntArray
+from companion.core.types import (
+    BoolArray,
+    ControlOutput,
+    ControlParams,
+    EscapeState,
+    FloatArray,
+    IntArray,
+)
 from companion.mission.schema import Mission
 from companion.report.trajectory import Trajectory
 
@@ -81,7 +88,7 @@ class _Recorder:
         self.t: list[float] = []
         self.q: list[FloatArray] = []
         self.v: list[FloatArray] = []
-        self.active: list[FloatArray] = []
+        self.active: list[BoolArray] = []
         self.f: dict[str, list[FloatArray]] = {k: [] for k in _FIELDS}
 
     def add(self, t: float, q: FloatArray, v: FloatArray, out: ControlOutput) -> None:

@@ -212,19 +212,19 @@ def cross_check(m: Mission) -> list[str]:
     # graph
     adj: dict[str, set[str]] = {vid: set() for vid in ids}
     if m.graph.kind == "explicit":
-        for k, (a, b) in enumerate(m.graph.edges):
-            for end, name in ((0, a), (1, b)):
+        for k, (ea, eb) in enumerate(m.graph.edges):
+            for end, name in ((0, ea), (1, eb)):
                 if name not in idset:
                     problems.append(
                         f"graph.edges[{k}][{end}]: expected a vehicle id (got {name!r})"
                     )
-            if a == b:
+            if ea == eb:
                 problems.append(
-                    f"graph.edges[{k}]: expected two different vehicles (got {a!r} twice)"
+                    f"graph.edges[{k}]: expected two different vehicles (got {ea!r} twice)"
                 )
-            if a in adj and b in adj:
-                adj[a].add(b)
-                adj[b].add(a)
+            if ea in adj and eb in adj:
+                adj[ea].add(eb)
+                adj[eb].add(ea)
         if m.leader in idset:
             for vid in followers:
                 if m.leader not in adj[vid]:
