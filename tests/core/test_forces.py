@@ -148,3 +148,23 @@ def test_repulsion_pruning_matches_all_pairs() -> None:
     assert near.any(axis=1).sum() > 10 and not near.all()
     np.testing.assert_allclose(clearance, np.where(near, rho, np.inf).min(axis=1))
     assert np.all((pot > 0) == near.any(axis=1))
+
+
+def test_cell_index_lists_every_ball_within_reach() -> None:
+    from companion.core.grid import build_grid, candidate_pairs
+
+    rng = np.random.default_rng(11)
+    centers = rng.uniform([-100, -20, 0], [100, 20, 60], size=(300, 3))
+    reach = 9.0
+    grid, order = build_grid(centers, reach)
+    c = centers[order]
+    q = rng.uniform([-130, -50, -10], [130, 50, 70], size=(80, 3))  # some outside the grid
+    rows, cols = candidate_pairs(grid, q)
+    assert np.all(np.diff(rows) >= 0)
+    listed = set(zip(rows.tolist(), cols.tolist(), strict=True))
+    assert len(listed) == rows.size  # no duplicates
+    a0, a1 = grid.axes
+    d2 = np.hypot(q[:, None, a0] - c[None, :, a0], q[:, None, a1] - c[None, :, a1])
+    needed = {(int(i), int(j)) for i, j in zip(*np.nonzero(d2 <= reach), strict=True)}
+    assert needed and needed <= listed
+    assert len(listed) < 0.5 * q.shape[0] * c.shape[0]  # and it does prune

@@ -285,3 +285,18 @@ def test_fixed_heading_and_elevation_rotate_slots() -> None:
         off[1], [0.0, -10 * np.cos(np.pi / 6), -5.0], atol=1e-9
     )  # behind = south, below
     np.testing.assert_allclose(off[2], [-6.0, 0.0, 0.0], atol=1e-9)  # left of north-facing = west
+
+
+def test_gnron_defaults_on_and_can_be_turned_off() -> None:
+    on = parse_mission(mission_dict())
+    off = parse_mission(mission_dict(gains={"gnron": None}))
+    assert on.gains.gnron is not None and on.gains.gnron.n == 2.0
+    assert off.gains.gnron is None
+    assert control_params(off).gnron_n == 0.0
+
+
+def test_with_escape_keeps_generated_obstacles() -> None:
+    m = load_mission(MISSIONS / "paper_random.yaml")
+    n = m.with_escape("none")
+    assert n.escape.method == "none" and m.escape.method == "rotating"
+    assert n.balls == m.balls and len(n.balls) == 24
