@@ -1,4 +1,5 @@
-# The paper's Fig. 4 case: a complex static field of balls of several sizes and heights.
+# The paper's Fig. 4 case: a complex static field of balls of several sizes and heights,
+# with a concave cluster on the way (plain APF stalls in it, IAPF gets out).
 schema_version: 1
 name: paper_complex
 description: Six UAVs through a complex static field of ball obstacles (paper Fig. 4).
@@ -28,8 +29,23 @@ obstacles:
     - {center_m: [88.0, 22.0, 26.0], radius_m: 8.0}
     - {center_m: [120.0, 8.0, 36.0], radius_m: 10.0}
     - {center_m: [150.0, 32.0, 30.0], radius_m: 7.0}
-    - {center_m: [160.0, -5.0, 40.0], radius_m: 6.0}
-    - {center_m: [185.0, 20.0, 34.0], radius_m: 6.0}
+    # a concave cluster (a cup of 15 balls facing the start) across the line at 70 %:
+    # plain APF is trapped inside it, the rotating field leads the formation out and round
+    - {center_m: [165.14, 11.12, 23.39], radius_m: 6.0}
+    - {center_m: [167.32, 8.90, 33.76], radius_m: 6.0}
+    - {center_m: [164.68, 11.06, 44.04], radius_m: 6.0}
+    - {center_m: [168.31, 16.66, 23.48], radius_m: 6.0}
+    - {center_m: [171.19, 15.67, 33.87], radius_m: 6.0}
+    - {center_m: [167.85, 16.60, 44.12], radius_m: 6.0}
+    - {center_m: [168.84, 23.02, 23.51], radius_m: 6.0}
+    - {center_m: [171.83, 23.43, 33.91], radius_m: 6.0}
+    - {center_m: [168.38, 22.96, 44.15], radius_m: 6.0}
+    - {center_m: [166.63, 29.01, 23.48], radius_m: 6.0}
+    - {center_m: [169.13, 30.74, 33.87], radius_m: 6.0}
+    - {center_m: [166.17, 28.95, 44.12], radius_m: 6.0}
+    - {center_m: [162.09, 33.50, 23.39], radius_m: 6.0}
+    - {center_m: [163.60, 36.23, 33.76], radius_m: 6.0}
+    - {center_m: [161.63, 33.44, 44.04], radius_m: 6.0}
 graph: {kind: complete}
 gains: {k_a: 10.0, k_t: 1.0, k_r: 500.0, k_e: 0.5, k_d: 1.5, p_o_m: 15.0, eta: 0.3, d_star_m: 6.0}
 limits:

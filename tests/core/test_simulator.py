@@ -24,8 +24,9 @@ def runs() -> dict[tuple[str, str], tuple[Mission, SimResult]]:
     for name in (*PAPER, "demo"):
         m = load_mission(MISSIONS / f"{name}.yaml")
         out[(name, "rotating")] = (m, simulate(m, escape="rotating"))
-    m = load_mission(MISSIONS / "paper_local_minimum.yaml")
-    out[("paper_local_minimum", "none")] = (m, simulate(m, escape="none"))
+    for name in ("paper_local_minimum", "paper_complex"):
+        m = load_mission(MISSIONS / f"{name}.yaml")
+        out[(name, "none")] = (m, simulate(m, escape="none"))
     return out
 
 
@@ -39,6 +40,14 @@ def test_plain_apf_stalls_in_front_of_the_collinear_obstacle(runs: dict) -> None
     assert abs(lead[1]) < 1e-6 and abs(lead[2] - ball.center_m[2]) < 1e-6  # still on the line
     assert np.linalg.norm(r.trajectory.v_m_s[-1]) < 0.05
     assert int(r.escape_activations.sum()) == 0
+
+
+def test_plain_apf_is_trapped_in_the_concave_cluster_of_the_complex_field(runs: dict) -> None:
+    m, r = runs[("paper_complex", "none")]
+    assert not r.reached and r.stop_reason == "stalled" and r.min_clearance_m > 0.0
+    lead = r.trajectory.q_m[-1, r.trajectory.leader]
+    cup = np.array([b.center_m for b in m.balls[5:]])
+    assert np.linalg.norm(lead - cup.mean(axis=0)) < 20.0  # stopped inside the cup
 
 
 @pytest.mark.parametrize("name", [*PAPER, "demo"])
