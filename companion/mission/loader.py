@@ -200,6 +200,10 @@ def cross_check(m: Mission) -> list[str]:
                 problems.append(
                     f"formation.slots: expected a slot for follower {vid!r} (none given)"
                 )
+    if m.formation.heading == "start_to_target" and m.formation.heading_deg is not None:
+        problems.append(
+            "formation.heading_deg: only used with heading: fixed (heading is start_to_target)"
+        )
     if m.formation.heading == "fixed" and m.formation.heading_deg is None:
         problems.append("formation.heading_deg: expected a heading [deg] when heading is 'fixed'")
     if m.formation.heading == "start_to_target" and m.leader in idset:
