@@ -245,6 +245,26 @@ def mission_dict(sc: Scenario, base: dict[str, Any]) -> dict[str, Any]:
 # ---------------------------------------------------------------- running
 
 
+def final_slot_clearance_m(mission: Any) -> float | None:
+    """Smallest obstacle clearance of a follower's slot once the leader is on the target [m].
+
+    Slots closer than P_o to a ball are pushed off by the repulsion, so the follower can settle
+    outside its slot tolerance: a property of the scenario, reported beside the verdict.
+    """
+    import numpy as np
+
+    from companion.core.formation import formation_offsets, heading_rad, rotation_z
+
+    if not mission.balls:
+        return None
+    offsets = (rotation_z(heading_rad(mission)) @ formation_offsets(mission).T).T
+    slots = np.delete(np.asarray(mission.target_m) + offsets, mission.leader_index, axis=0)
+    centres = np.array([b.center_m for b in mission.balls])
+    radii = np.array([b.radius_m for b in mission.balls])
+    gaps = np.linalg.norm(slots[:, None, :] - centres[None], axis=-1) - radii[None]
+    return float(gaps.min()) - mission.limits.vehicle_radius_m
+
+
 def run_one(job: tuple[Scenario, str, str | None, bool, list[str]]) -> dict[str, Any]:
     from companion.mission import parse_mission
     from companion.report.simrun import run_simulation
@@ -283,6 +303,7 @@ def run_one(job: tuple[Scenario, str, str | None, bool, list[str]]) -> dict[str,
         "method": method,
         "success": success,
         "n_obstacles": summary["n_obstacles"],
+        "final_slot_clearance_m": final_slot_clearance_m(mission),
         **{k: summary.get(k) for k in keys},
         "report": report_dir,
     }
@@ -403,10 +424,15 @@ def _progress(row: dict[str, Any]) -> None:
         f"reached={row['reached']!s:<5} coll={row['collisions']:<3} "
         f"t={'-' if t is None else f'{t:.1f}'} "
         f"dist={row['final_distance_to_target_m']:.1f} esc={row['escape_activations']} "
+        f"slot_clear={_fmt(row['final_slot_clearance_m'])} "
         f"wall={row['wall_time_s']:.2f}s",
         file=sys.stderr,
         flush=True,
     )
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.1f}"
 
 
 if __name__ == "__main__":
