@@ -31,9 +31,12 @@ from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
+
+if TYPE_CHECKING:
+    from companion.mission import Mission
 
 REPO = Path(__file__).resolve().parent.parent
 BASE_MISSION = REPO / "missions" / "paper_local_minimum.yaml"
@@ -212,7 +215,7 @@ def mission_dict(sc: Scenario, base: dict[str, Any]) -> dict[str, Any]:
     start = (0.0, 0.0, sc.start_z_m)
     psi = math.atan2(sc.target_m[1] - start[1], sc.target_m[0] - start[0])
     rot = rotation_z(psi)
-    vehicles = [{"id": "L", "start_m": list(start)}]
+    vehicles: list[dict[str, Any]] = [{"id": "L", "start_m": list(start)}]
     for slot in PAPER_SLOTS:
         off = rot @ slot_offset(Slot.model_validate(slot))
         vehicles.append(
@@ -245,7 +248,7 @@ def mission_dict(sc: Scenario, base: dict[str, Any]) -> dict[str, Any]:
 # ---------------------------------------------------------------- running
 
 
-def final_slot_clearance_m(mission: Any) -> float | None:
+def final_slot_clearance_m(mission: Mission) -> float | None:
     """Smallest obstacle clearance of a follower's slot once the leader is on the target [m].
 
     Slots closer than P_o to a ball are pushed off by the repulsion, so the follower can settle
@@ -262,7 +265,7 @@ def final_slot_clearance_m(mission: Any) -> float | None:
     centres = np.array([b.center_m for b in mission.balls])
     radii = np.array([b.radius_m for b in mission.balls])
     gaps = np.linalg.norm(slots[:, None, :] - centres[None], axis=-1) - radii[None]
-    return float(gaps.min()) - mission.limits.vehicle_radius_m
+    return float(gaps.min()) - float(mission.limits.vehicle_radius_m)
 
 
 def run_one(job: tuple[Scenario, str, str | None, bool, list[str]]) -> dict[str, Any]:
