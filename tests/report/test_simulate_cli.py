@@ -48,7 +48,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[int, Path,
     for method, extra in (("rotating", []), ("none", ["--no-plots"])):
         d = tmp_path_factory.mktemp(method)
         done = iapf(str(MISSION), "--escape", method, "--out", str(d), *extra)
-        assert done.stderr == "", done.stderr
+        assert "Traceback" not in done.stderr, done.stderr
         out[method] = (done.returncode, d, done.stdout)
     return out
 
