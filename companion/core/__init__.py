@@ -8,11 +8,25 @@ Public API:
     arrived(params, q, v, present=None) -> bool      the one success test
     tracking_errors(params, q) -> (N,)
     energy(params, q, v, goal=None, present=None) -> float   eq. 18
+    energy_series(params, q, v), tracking_error_series(params, q)   the same along (T, N, 3)
     EscapeState.initial(n), EscapeState.with_leader_axis(leader, axis, active)
     simulate(mission, *, escape=None) -> SimResult   (companion.core.simulator)
+
+A companion that knows only some vehicles passes ``present`` (absent rows are ignored, may be
+NaN) and injects the leader's latched axis heard on the bus with
+``escape.with_leader_axis(leader, axis, active)`` before each call.
 """
 
-from companion.core.control import advance, arrived, control_step, energy, goals, tracking_errors
+from companion.core.control import (
+    advance,
+    arrived,
+    control_step,
+    energy,
+    energy_series,
+    goals,
+    tracking_error_series,
+    tracking_errors,
+)
 from companion.core.params import control_params
 from companion.core.types import ControlOutput, ControlParams, EscapeParams, EscapeState
 
@@ -26,6 +40,8 @@ __all__ = [
     "control_params",
     "control_step",
     "energy",
+    "energy_series",
     "goals",
+    "tracking_error_series",
     "tracking_errors",
 ]
