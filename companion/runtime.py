@@ -58,6 +58,8 @@ class CompanionConfig:
     swarm_timeout_s: float = 60.0
     neighbour_max_age_s: float = 1.0
     connect_timeout_s: float = 30.0
+    assemble_tol_m: float = 0.05  # in place before "go": start (leader) / slot (followers)
+    assemble_speed_m_s: float = 0.05
     lost_grace_s: float = 2.0  # offline this long (vehicle time) before a vehicle counts as lost
 
 
@@ -298,23 +300,41 @@ class Companion:
         followers = [vid for vid in others if vid != lead_id and vid not in self._lost]
         fstat = [statuses.get(vid) for vid in followers]
         followers_ready = all(
-            f is not None and f.online and (f.in_slot or f.phase == "ready") for f in fstat
+            f is not None and f.online and f.phase in ("ready", "go") for f in fstat
         )
         followers_in_slot = all(f is not None and f.online and f.in_slot for f in fstat)
         p = self.params
-        if self.is_leader:
-            goal = self.params.target_m if m.phase is Phase.GO else self.start_m
-            at_goal = float(np.linalg.norm(q - goal)) <= p.goal_radius_m
-            self._in_slot = at_goal and float(np.linalg.norm(v)) <= p.goal_speed_m_s
+        speed = float(np.linalg.norm(v))
+        if m.phase is Phase.GO or m.phase is Phase.ARRIVED:
+            # the mission's own tolerances decide arrival
+            if self.is_leader:
+                at_goal = float(np.linalg.norm(q - p.target_m)) <= p.goal_radius_m
+                self._in_slot = at_goal and speed <= p.goal_speed_m_s
+            else:
+                err = self._tracking_error(q, now)
+                self._in_slot = err is not None and err <= p.slot_tolerance_m
         else:
-            err = self._tracking_error(q, now)
-            self._in_slot = err is not None and err <= p.slot_tolerance_m
+            # assembly is tighter: the ideal model starts exactly in place and at rest, and
+            # plain APF's trap in front of a ball on the start-target line is a knife edge
+            tol, slow = self.cfg.assemble_tol_m, self.cfg.assemble_speed_m_s
+            if self.is_leader:
+                err = float(np.linalg.norm(q - self.start_m))
+            else:
+                err_f = self._tracking_error(q, now)
+                err = float("inf") if err_f is None else err_f
+            self._in_slot = err <= tol and speed <= slow
         stalled = False
         if self.is_leader and m.phase is Phase.GO:
             d = float(np.linalg.norm(q - p.target_m))
             if d < self._best_dist - self.mission.escape.progress_min_m:
                 self._best_dist, self._best_t = d, t
-            stalled = t - self._best_t > self.mission.sim.stall_stop_s
+            esc = self.controller.escape
+            i = self.index
+            escape_left = p.escape.enabled and (
+                int(esc.activations[i]) < p.escape.max_activations or bool(esc.active[i])
+            )
+            # the simulator's rule: no progress for sim.stall_stop_s and no escape left to try
+            stalled = t - self._best_t >= self.mission.sim.stall_stop_s and not escape_left
         cmd = commands[-1].command if commands else None
         if commands:
             self.vlog.event(t, "command", command=cmd, sender=commands[-1].sender)
@@ -364,6 +384,11 @@ class Companion:
         )
         if new in (Phase.ASSEMBLE, Phase.GO):
             self.controller.reset_reference()
+        if new in (Phase.ARRIVED, Phase.HOLD, Phase.LAND):
+            self.controller.hold_point = None  # hold here until the autopilot mode is in
+        if new is Phase.OFFBOARD:
+            # hold at the mission start point (straight above the takeoff spot)
+            self.controller.hold_point = self.start_m.copy()
         if new is Phase.GO:
             self.controller.escape = self.controller.escape.__class__.initial(self.params.n, t)
             self._best_dist, self._best_t = float("inf"), t

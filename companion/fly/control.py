@@ -54,9 +54,12 @@ class World:
 class Controller:
     """The control law for vehicle ``index`` of the mission, with its reference model.
 
-    The reference is a double integrator v_ref' = u seeded from the measured velocity; it is
-    re-synced to the measurement when they differ by more than ``resync_m_s``. The setpoint is
-    (v_ref, dv_ref/dt), within v_max / climb / descent / a_max and braking before the geofence.
+    The reference (q_ref, v_ref) is the paper's ideal vehicle q'' = u: the core evaluates this
+    vehicle's forces at its reference state (neighbours at their measured, extrapolated states)
+    and the reference is integrated semi-implicitly on vehicle time. It is seeded from the
+    measured state and re-synced to it when they differ by more than ``resync_m`` or
+    ``resync_m_s``. The setpoint is v_ref + k_pos (q_ref - q) with dv_ref/dt as acceleration
+    feed-forward, within v_max / climb / descent / a_max and braking before the geofence.
     """
 
     def __init__(
@@ -67,6 +70,8 @@ class Controller:
         start_m: FloatArray,
         geofence: tuple[FloatArray, FloatArray] | None,
         resync_m_s: float = 1.5,
+        resync_m: float = 2.0,
+        position_gain: float = 1.0,
         hold_gain: float = 1.0,
     ) -> None:
         self.p = params
@@ -77,14 +82,19 @@ class Controller:
         )
         self._fence = geofence
         self._resync = resync_m_s
+        self._resync_pos = resync_m
+        self._k_pos = position_gain
         self._k_hold = hold_gain
         self.escape = EscapeState.initial(params.n)
         self._v_ref: FloatArray | None = None
+        self._q_ref: FloatArray | None = None
         self._t_prev: float | None = None
-        self.hold_point: FloatArray | None = None
+        self.hold_point: FloatArray | None = None  # None: hold where the vehicle is
+        self._brake_point: FloatArray | None = None
         self.resyncs = 0
 
     def reset_reference(self) -> None:
+        self._q_ref = None
         self._v_ref = None
         self._t_prev = None
 
@@ -96,7 +106,7 @@ class Controller:
     ) -> Setpoint:
         i, p = self.i, self.p
         q_i, v_i = world.q_m[i], world.v_m_s[i]
-        dt = 0.0 if self._t_prev is None else max(0.0, world.t_s - self._t_prev)
+        dt = 0.0 if self._t_prev is None else min(max(0.0, world.t_s - self._t_prev), 0.2)
         self._t_prev = world.t_s
         zero = np.zeros(3)
         leader_present = bool(world.present[p.leader])
@@ -104,21 +114,44 @@ class Controller:
         if not self.is_leader and leader_present:
             slot = world.q_m[p.leader] + p.offsets_m[i]
             err = float(np.linalg.norm(q_i - slot))
-        if mode == "hold_point" or (not self.is_leader and not leader_present):
-            if self.hold_point is None:
-                self.hold_point = q_i.copy()
+        # the reference: the ideal vehicle q'' = u, seeded from (and re-synced to) the measurement
+        resynced = False
+        if (
+            self._q_ref is None
+            or self._v_ref is None
+            or float(np.linalg.norm(self._q_ref - q_i)) > self._resync_pos
+            or float(np.linalg.norm(self._v_ref - v_i)) > self._resync
+        ):
+            resynced = self._q_ref is not None
+            self.resyncs += int(resynced)
+            self._q_ref, self._v_ref = q_i.copy(), v_i.copy()
+        q_r, v_r = self._q_ref, self._v_ref
+        leaderless = mode != "hold_point" and not self.is_leader and not leader_present
+        if not leaderless:
+            self._brake_point = None
+        if mode == "hold_point" or leaderless:
+            if leaderless:
+                # no slot without the leader: stop where we are and wait for it
+                if self._brake_point is None:
+                    self._brake_point = q_i.copy()
+                point = self._brake_point
+            else:
+                if self.hold_point is None:
+                    self.hold_point = q_i.copy()
+                point = self.hold_point
             k = self._k_hold
-            u = -k * (q_i - self.hold_point) - 2.0 * np.sqrt(k) * v_i
+            u = -k * (q_r - point) - 2.0 * np.sqrt(k) * v_r
             u = saturate(u[None, :], p.a_max_m_s2)[0]
-            f_a, f_r, f_f, f_e, goal = u, zero, zero, zero, self.hold_point
+            f_a, f_r, f_f, f_e, goal = u, zero, zero, zero, point
             esc_active, axis, clearance = False, None, float("inf")
         else:
-            self.hold_point = None
             params = self._assemble_params if mode == "assemble" else p
             esc = self.escape
             if leader_axis is not None and not self.is_leader:
                 esc = esc.with_leader_axis(p.leader, leader_axis[0], leader_axis[1])
-            out = control_step(params, world.q_m, world.v_m_s, world.t_s, esc, world.present)
+            qs, vs = world.q_m.copy(), world.v_m_s.copy()
+            qs[i], vs[i] = q_r, v_r
+            out = control_step(params, qs, vs, world.t_s, esc, world.present)
             if mode == "go":
                 self.escape = out.escape
             u = out.u[i]
@@ -132,17 +165,17 @@ class Controller:
             esc_active = bool(out.escape.active[i]) and mode == "go"
             axis = out.escape.axis[i].copy() if esc_active else None
             clearance = float(out.clearance_m[i])
-        resynced = False
-        if self._v_ref is None or float(np.linalg.norm(self._v_ref - v_i)) > self._resync:
-            resynced = self._v_ref is not None
-            self.resyncs += int(resynced)
-            self._v_ref = v_i.copy()
-        v_new = self._limit(self._v_ref + u * dt, q_i)
-        acc = (v_new - self._v_ref) / dt if dt > 0 else u.copy()
+        # semi-implicit Euler of the reference, within the limits and the geofence
+        v_new = self._limit(v_r + u * dt, q_r)
+        acc = (v_new - v_r) / dt if dt > 0 else u.copy()
         acc = saturate(acc[None, :], p.a_max_m_s2)[0]
+        self._q_ref = q_r + v_new * dt
         self._v_ref = v_new
+        # what the autopilot tracks: the reference velocity, corrected toward the reference
+        # position, plus the reference acceleration as feed-forward
+        v_sp = self._limit(v_new + self._k_pos * (q_r - q_i), q_i)
         return Setpoint(
-            vel_m_s=v_new,
+            vel_m_s=v_sp,
             acc_m_s2=acc,
             u_m_s2=u,
             f_attract=f_a,

@@ -87,7 +87,8 @@ class Child:
         self._log: IO[bytes] | None = None
         self._pump: asyncio.Task[None] | None = None
 
-    async def start(self, *, wait_ready_s: float | None) -> None:
+    async def start(self, pumps: asyncio.TaskGroup, *, wait_ready_s: float | None) -> None:
+        """Start the process; its stdout goes on being copied to the log in ``pumps``."""
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = self.log_path.open("wb")
         self.proc = await asyncio.create_subprocess_exec(
@@ -117,7 +118,7 @@ class Child:
                     f"{self.name} did not print READY within {wait_ready_s:g} s "
                     f"(see {self.log_path})"
                 ) from None
-        self._pump = asyncio.get_running_loop().create_task(self._drain())
+        self._pump = pumps.create_task(self._drain())
 
     async def _drain(self) -> None:
         assert self.proc is not None and self.proc.stdout is not None and self._log is not None
@@ -149,8 +150,7 @@ class Child:
             self.signal(signal.SIGKILL)
             await self.proc.wait()
         if self._pump is not None:
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._pump
+            await self._pump  # ends at EOF: the process is gone
         if self._log is not None:
             self._log.close()
         return self.proc.returncode
@@ -240,8 +240,6 @@ class Supervisor:
         opts, mission = self.opts, self.mission
         out = opts.out_dir
         out.mkdir(parents=True, exist_ok=True)
-        py = sys.executable
-        n = len(mission.vehicles)
         t_start = time.perf_counter()
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
@@ -255,6 +253,32 @@ class Supervisor:
         children: list[Child] = []
         companions: list[Child] = []
         try:
+            async with asyncio.TaskGroup() as pumps:
+                rcs = await self._start_and_supervise(pumps, children, companions, stop, t_start)
+        except BaseExceptionGroup as eg:
+            if len(eg.exceptions) == 1:
+                raise eg.exceptions[0] from None  # e.g. UsageError: a child never became ready
+            raise
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
+        wall = time.perf_counter() - t_start
+        vdirs = {vid: out / "vehicles" / vid for vid in mission.vehicle_ids}
+        return self._report(vdirs, rcs, wall)
+
+    async def _start_and_supervise(
+        self,
+        pumps: asyncio.TaskGroup,
+        children: list[Child],
+        companions: list[Child],
+        stop: asyncio.Event,
+        t_start: float,
+    ) -> dict[str, int | None]:
+        opts, mission = self.opts, self.mission
+        out = opts.out_dir
+        py = sys.executable
+        n = len(mission.vehicles)
+        try:
             if opts.broker is None:
                 port = free_tcp_port()
                 broker_url = f"mqtt://127.0.0.1:{port}"
@@ -263,7 +287,7 @@ class Supervisor:
                     [py, "-m", "companion.swarm.broker", "--port", str(port)],
                     out / "broker.log",
                 )
-                await broker.start(wait_ready_s=opts.ready_timeout_s)
+                await broker.start(pumps, wait_ready_s=opts.ready_timeout_s)
                 children.append(broker)
             else:
                 broker_url = opts.broker
@@ -280,7 +304,7 @@ class Supervisor:
                 ],
                 out / "emulator.log",
             )  # fmt: skip
-            await emu.start(wait_ready_s=opts.ready_timeout_s)
+            await emu.start(pumps, wait_ready_s=opts.ready_timeout_s)
             children.append(emu)
             vdirs = {vid: out / "vehicles" / vid for vid in mission.vehicle_ids}
             for i, vid in enumerate(mission.vehicle_ids):
@@ -296,19 +320,15 @@ class Supervisor:
                     "--escape", opts.escape,
                 ]  # fmt: skip
                 c = Child(vid, argv, vdirs[vid] / "companion.log")
-                await c.start(wait_ready_s=None)
+                await c.start(pumps, wait_ready_s=None)
                 companions.append(c)
-            rcs = await self._supervise(companions, broker_url, stop, t_start)
+            return await self._supervise(companions, broker_url, stop, t_start)
         finally:
             for c in companions:
                 c.signal(signal.SIGTERM)
             await asyncio.gather(*(c.stop(15.0) for c in companions))
             for c in reversed(children):
                 await c.stop(5.0)
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.remove_signal_handler(sig)
-        wall = time.perf_counter() - t_start
-        return self._report(vdirs, rcs, wall)
 
     async def _supervise(
         self, companions: list[Child], broker_url: str, stop: asyncio.Event, t_start: float
