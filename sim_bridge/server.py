@@ -298,10 +298,12 @@ class Emulator:
                 self._sendto(d.index, d.data, d.addr)
 
     # ------------------------------------------------------------ the tick
-    def snapshot(self) -> Snapshot:
-        """Telemetry view of the fleet now (cached per physics step)."""
+    def snapshot(self, geodetic: bool = True) -> Snapshot:
+        """Telemetry view of the fleet now (cached per physics step; geodetic when asked)."""
         snap = self._snap
         if snap is not None and snap.t_s == self.phys.t_s:
+            if geodetic and snap.lat is None:
+                snap.lat, snap.lon, snap.alt = ned_to_geodetic(self.layout, snap.pos)
             return snap
         ph = self.phys
         roll, pitch = ph.attitude()
@@ -316,7 +318,8 @@ class Emulator:
             ph.yaw.copy(),
             ph.yaw_rate.copy(),
         )
-        snap.lat, snap.lon, snap.alt = ned_to_geodetic(self.layout, pos)
+        if geodetic:
+            snap.lat, snap.lon, snap.alt = ned_to_geodetic(self.layout, pos)
         self._snap = snap
         return snap
 
@@ -341,7 +344,7 @@ class Emulator:
         rows, cols = self.schedule.due(self.phys.t_s)
         if rows.size == 0:
             return
-        snap = self.snapshot()
+        snap = self.snapshot(geodetic=self.schedule.needs_geodetic(cols))
         links, encs = self.links, self.encoders
         for i, j in zip(rows.tolist(), cols.tolist(), strict=True):
             msg = tm.BUILDERS[tm.STREAM_IDS[j]](links[i], snap)
@@ -366,7 +369,8 @@ class Emulator:
                 self.phys.t_s + self._dt * self._ctrl_every,
                 self._delayed[0].due_s if self._delayed else math.inf,
             )
-            await asyncio.sleep(max(clock.wall_delay_s(nxt), MIN_SLEEP_S))
+            # State changes only at physics steps: never wake more often than one step.
+            await asyncio.sleep(max(clock.wall_delay_s(nxt), MIN_SLEEP_S, self._dt / clock.speedup))
 
     async def _report_stats(self) -> None:
         while not self._closed.is_set():

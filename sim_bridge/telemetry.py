@@ -373,6 +373,7 @@ NEEDS_GEODETIC = frozenset(
 #: Stream columns of the schedule table, in a fixed order.
 STREAM_IDS: tuple[int, ...] = tuple(k for k in BUILDERS if k != M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
 STREAM_COLUMN: dict[int, int] = {m: j for j, m in enumerate(STREAM_IDS)}
+GEODETIC_COLUMNS = np.array([STREAM_COLUMN[m] for m in NEEDS_GEODETIC])
 
 
 class Schedule:
@@ -389,7 +390,8 @@ class Schedule:
         self.next_due = np.full((n, len(STREAM_IDS)), np.inf)
         for msg_id, hz in defaults_hz.items():
             for i in range(n):
-                self.set_rate(i, msg_id, hz, now_s=0.0, phase=(i + 0.5) / n)
+                # Same phase for every vehicle: one wake-up and one snapshot serve them all.
+                self.set_rate(i, msg_id, hz, now_s=0.0, phase=0.0)
 
     def set_rate(self, i: int, msg_id: int, hz: float, now_s: float, phase: float = 0.0) -> None:
         j = STREAM_COLUMN[msg_id]
@@ -418,6 +420,9 @@ class Schedule:
             nxt[late] = now_s + self.interval[rows[late], cols[late]]
             self.next_due[rows, cols] = nxt
         return rows, cols
+
+    def needs_geodetic(self, cols: np.ndarray) -> bool:
+        return bool(np.isin(cols, GEODETIC_COLUMNS).any())
 
     def next_deadline(self) -> float:
         return float(self.next_due.min()) if self.next_due.size else math.inf

@@ -10,6 +10,7 @@ import math
 import os
 import select
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -84,6 +85,8 @@ def connect(emu: Proc, index: int = 0, sysid: int = 255, compid: int = 190) -> A
         dialect="ardupilotmega",
     )
     emu.conns.append(conn)
+    # Room for a few seconds of telemetry if this (test) process is descheduled for a while.
+    conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     hb = conn.wait_heartbeat(timeout=10)
     assert hb is not None, f"no heartbeat on port {port}"
     return conn

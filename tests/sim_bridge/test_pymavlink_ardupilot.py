@@ -61,11 +61,13 @@ def test_streams_only_on_request() -> None:
         # REQUEST_DATA_STREAM (POSITION group at 10 Hz): GLOBAL_POSITION_INT + LOCAL_POSITION_NED.
         c.mav.request_data_stream_send(1, 1, M.MAV_DATA_STREAM_POSITION, 10, 1)
         recv(c, "LOCAL_POSITION_NED", 3)
-        assert 9.0 <= _rate_hz(c, "GLOBAL_POSITION_INT") <= 10.5
+        rate = _rate_hz(c, "GLOBAL_POSITION_INT")
+        assert 9.0 <= rate <= 10.5, rate
         # SET_MESSAGE_INTERVAL for one message.
         ack = command(c, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, 50_000)
         assert ack.result == ACCEPTED
-        assert 18.0 <= _rate_hz(c, "ATTITUDE") <= 20.5
+        rate = _rate_hz(c, "ATTITUDE")
+        assert 18.0 <= rate <= 20.5, rate
         # Stop the group again.
         c.mav.request_data_stream_send(1, 1, M.MAV_DATA_STREAM_POSITION, 0, 0)
         recv(c, "HEARTBEAT", 3)
