@@ -148,6 +148,26 @@ def _inside(p: Sequence[float], lo: Sequence[float], hi: Sequence[float]) -> boo
     return all(a <= x <= b for x, a, b in zip(p, lo, hi, strict=True))
 
 
+def _slot_spacing(m: Mission) -> list[str]:
+    """Slots (the leader's at the origin) must be at least min_separation_m apart."""
+    from companion.core.formation import slot_offset
+
+    pts: list[tuple[str, list[float], str]] = [(m.leader, [0.0, 0.0, 0.0], "leader")]
+    for k, s in enumerate(m.formation.slots):
+        pts.append((s.vehicle, [float(x) for x in slot_offset(s)], f"formation.slots[{k}]"))
+    out = []
+    sep = m.limits.min_separation_m
+    for a in range(len(pts)):
+        for b in range(a + 1, len(pts)):
+            d = math.dist(pts[a][1], pts[b][1])
+            if d < max(sep, 1e-6):
+                out.append(
+                    f"{pts[b][2]}: expected slots at least limits.min_separation_m = {sep} m "
+                    f"apart ({pts[a][0]} and {pts[b][0]} are {d:.2f} m apart)"
+                )
+    return out
+
+
 def cross_check(m: Mission) -> list[str]:
     """Checks that span several fields; each problem names the field it is about."""
     problems: list[str] = []
@@ -200,6 +220,10 @@ def cross_check(m: Mission) -> list[str]:
                 problems.append(
                     f"formation.slots: expected a slot for follower {vid!r} (none given)"
                 )
+    if m.target_m[2] <= 0:
+        problems.append(f"target_m: expected a target altitude z > 0 [m] (got {m.target_m[2]})")
+    if m.leader in idset and not problems:
+        problems += _slot_spacing(m)
     if m.formation.heading == "start_to_target" and m.formation.heading_deg is not None:
         problems.append(
             "formation.heading_deg: only used with heading: fixed (heading is start_to_target)"

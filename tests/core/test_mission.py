@@ -142,6 +142,28 @@ CASES: list[tuple[str, Any, str]] = [
         "formation.slots[0]: give either offset_m or distance_m + bearing_deg, not both",
     ),
     (
+        "stray heading",
+        lambda d: d["formation"].update(heading_deg=10.0),
+        "formation.heading_deg: only used with heading: fixed",
+    ),
+    (
+        "coinciding slots",
+        lambda d: d["formation"]["slots"][1].update(bearing_deg=30.0),
+        "formation.slots[1]: expected slots at least limits.min_separation_m = 2.0 m apart "
+        "(F1 and F2 are 0.00 m apart)",
+    ),
+    (
+        "slot on the leader",
+        lambda d: d["formation"]["slots"][0].update(distance_m=1.0),
+        "formation.slots[0]: expected slots at least limits.min_separation_m = 2.0 m apart "
+        "(L and F1 are 1.00 m apart)",
+    ),
+    (
+        "underground target",
+        lambda d: d.update(target_m=[100.0, 0.0, -1.0]),
+        "target_m: expected a target altitude z > 0 [m] (got -1.0)",
+    ),
+    (
         "bad name",
         lambda d: d.update(name="my mission"),
         "name: expected a string matching '^[A-Za-z0-9_-]+$' (got 'my mission')",
