@@ -12,6 +12,9 @@ Families (leader starts at the origin of the horizontal plane, flies east 200 m)
   goal_near   the target a few metres from a ball surface (behind, beside, below it)
   narrow_gap  two balls with a gap narrower / wider than the formation, centred or offset
   random      seeded random fields of three densities, several seeds each
+  wall        a flat wall of overlapping balls across the line (3x3, 5x3, 7x2 balls)
+  heading     the collinear trap flown north, north-west, south-west and climbing north-east
+  sequence    two or three traps in a row on the line; a ball 6 m in front of the start
 
     python benchmarks/planner_families.py [--jobs N] [--json FILE] [--reports DIR] [--only F]
 
@@ -171,12 +174,64 @@ def _random() -> Iterator[Scenario]:
             )
 
 
+def _wall() -> Iterator[Scenario]:
+    """A flat wall of overlapping balls across the line at x = 100, centred on the line."""
+    for name, n_y, n_z in (("wall_3x3", 3, 3), ("wall_5x3", 5, 3), ("wall_7x2", 7, 2)):
+        z0 = CRUISE_Z + 10.0  # high enough for the bottom row to clear the ground
+        balls = []
+        for iy in range(n_y):
+            for iz in range(n_z):
+                y = (iy - (n_y - 1) / 2) * 10.0
+                z = z0 + (iz - (n_z - 1) / 2) * 10.0
+                balls.append(((100.0, y, z), 6.0))
+        yield Scenario("wall", name, (TARGET_X, 0.0, z0), tuple(balls), start_z_m=z0)
+
+
+def _heading() -> Iterator[Scenario]:
+    """The collinear trap flown in other directions (formation frame rotated, climbing)."""
+    for bearing, dz in ((90.0, 0.0), (135.0, 0.0), (-120.0, 0.0), (45.0, 20.0)):
+        b = math.radians(bearing)
+        target = (TARGET_X * math.cos(b), TARGET_X * math.sin(b), CRUISE_Z + dz)
+        centre = (target[0] / 2.0, target[1] / 2.0, CRUISE_Z + dz / 2.0)
+        yield Scenario(
+            "heading",
+            f"bearing{bearing:g}" + (f"_climb{dz:g}" if dz else ""),
+            tuple(round(c, 3) for c in target),  # type: ignore[arg-type]
+            ((tuple(round(c, 3) for c in centre), 10.0),),  # type: ignore[arg-type]
+        )
+
+
+def _sequence() -> Iterator[Scenario]:
+    """Several traps in a row: balls on the line one after the other, and near the start."""
+    t = (TARGET_X, 0.0, CRUISE_Z)
+    yield Scenario(
+        "sequence",
+        "two_on_line",
+        t,
+        (((70.0, 0.0, CRUISE_Z), 10.0), ((140.0, 0.0, CRUISE_Z), 10.0)),
+    )
+    yield Scenario(
+        "sequence",
+        "three_staggered",
+        t,
+        (
+            ((60.0, 0.0, CRUISE_Z), 8.0),
+            ((105.0, 3.0, CRUISE_Z), 10.0),
+            ((150.0, -2.0, CRUISE_Z), 8.0),
+        ),
+    )
+    yield Scenario("sequence", "start_near_r8", t, (((14.0, 0.0, CRUISE_Z), 8.0),))
+
+
 FAMILIES = {
     "collinear": _collinear,
     "concave": _concave,
     "goal_near": _goal_near,
     "narrow_gap": _narrow_gap,
     "random": _random,
+    "wall": _wall,
+    "heading": _heading,
+    "sequence": _sequence,
 }
 
 
