@@ -95,3 +95,17 @@ def test_collision_is_counted_and_located(tmp_path: Path) -> None:
     assert event["depth_m"] == pytest.approx(5.0 - 4.0 + 0.5)  # centre 4 m away, r 5, r_v 0.5
     (point,) = contact_points(tr, s["collision_events"])
     assert point == pytest.approx((25.0, 0.0, 26.0))
+
+
+def test_every_summary_key_is_documented(tmp_path: Path) -> None:
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "simulate.md").read_text()
+    section = doc.split("## summary.json", 1)[1].split("\n## ", 1)[0]
+    documented: set[str] = set()
+    for line in section.splitlines():
+        if line.startswith("| `"):
+            first_cell = line.split("|")[1]
+            documented |= {part.strip("` ") for part in first_cell.split(",")}
+    s = write_report(tmp_path, two_vehicle_mission(), straight_flight(), wall_time_s=1.0)
+    simulator_only = {"stop_reason", "sim_steps"}  # added by `iapf simulate` from SimResult
+    assert set(s) - documented == set()
+    assert documented - set(s) == simulator_only
