@@ -277,22 +277,20 @@ def swarm_mission(n: int, m: int, seed: int = 0, gnron: bool = False) -> Mission
 
 
 def _pair_times(vec: Any, loop: Any, rounds: int) -> tuple[float, float]:
-    """Seconds per call of ``vec`` and ``loop``, measured in alternation, best round each.
+    """Seconds per call of ``vec`` and ``loop``: the fastest single call of each, measured in
+    alternation (20 vectorised calls, then one loop call, per round).
 
-    The best, not the mean: the machine is shared and other processes only ever add time;
-    alternating keeps both measured under the same conditions.
+    The fastest, not the mean: the machine is shared, other processes only ever add time,
+    and a single short call is the most likely to run between two preemptions.
     """
     vec()
     loop()
-    t0 = time.perf_counter()
-    vec()
-    k = max(1, int(0.02 / max(time.perf_counter() - t0, 1e-7)))  # ~20 ms batches
     best_vec = best_loop = math.inf
     for _ in range(rounds):
-        t0 = time.perf_counter()
-        for _ in range(k):
+        for _ in range(20):
+            t0 = time.perf_counter()
             vec()
-        best_vec = min(best_vec, (time.perf_counter() - t0) / k)
+            best_vec = min(best_vec, time.perf_counter() - t0)
         t0 = time.perf_counter()
         loop()
         best_loop = min(best_loop, time.perf_counter() - t0)
