@@ -58,5 +58,6 @@ limits:
   geofence: {min_m: [-100.0, -100.0, 2.0], max_m: [320.0, 150.0, 120.0]}
 escape: {method: rotating}
 tolerances: {goal_radius_m: 1.0, goal_speed_m_s: 0.5, slot_tolerance_m: 0.5}
-# dt 0.025 s: same verdicts and metrics as 0.01 s (substeps still refine near obstacles), 2.5x faster
-sim: {dt_s: 0.025, t_max_s: 300.0}
+# dt 0.05 s (20 Hz, the companion's own control rate): same verdicts and metrics as 0.01 s
+# (tests/core/test_simulator.py checks it); the step is still split near obstacles
+sim: {dt_s: 0.05, t_max_s: 300.0}

@@ -103,3 +103,32 @@ def test_simulation_is_deterministic(runs: dict) -> None:
     again = simulate(m, escape="rotating")
     np.testing.assert_array_equal(first.trajectory.q_m, again.trajectory.q_m)
     assert first.time_to_goal_s == again.time_to_goal_s
+
+
+@pytest.mark.parametrize(
+    ("name", "method"),
+    [
+        ("paper_local_minimum", "none"),
+        ("paper_local_minimum", "rotating"),
+        ("paper_complex", "rotating"),
+        ("paper_complex", "none"),
+    ],
+)
+def test_file_step_gives_the_same_run_as_a_10_ms_step(runs: dict, name: str, method: str) -> None:
+    """The paper files integrate at 20 Hz (split near obstacles); 100 Hz changes nothing."""
+    m, coarse = runs[(name, method)]
+    assert m.sim.dt_s > 0.01
+    fine_m = m.model_copy(update={"sim": m.sim.model_copy(update={"dt_s": 0.01})})
+    fine_m._balls = m._balls
+    fine = simulate(fine_m, escape=method)
+    assert fine.reached == coarse.reached and fine.stop_reason == coarse.stop_reason
+    if fine.reached:
+        assert coarse.time_to_goal_s == pytest.approx(fine.time_to_goal_s, abs=1.0)
+    assert coarse.min_clearance_m == pytest.approx(fine.min_clearance_m, abs=0.15)
+    assert coarse.min_separation_m == pytest.approx(fine.min_separation_m, abs=0.3)
+    for r in (fine, coarse):
+        assert np.nanmax(r.trajectory.tracking_error_m[-1]) < 0.5 or not r.reached
+    lead = coarse.trajectory.leader
+    np.testing.assert_allclose(
+        coarse.trajectory.q_m[-1, lead], fine.trajectory.q_m[-1, lead], atol=1.5
+    )
