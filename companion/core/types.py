@@ -51,8 +51,8 @@ class ControlParams:
     offsets_m:     (N, 3) slot offsets from the leader rotated into ENU [m] (leader row = 0)
     adjacency:     (N, N) bool, symmetric, False diagonal: graph edges (eq. 2)
     d_des_m:       (N, N) desired pair distances ||o_i - o_j|| [m]
-    centers_m:     (M, 3) obstacle centres [m]; radii_m (M,) obstacle radii [m], sorted along
-                   ``obstacle_grid`` (not in mission order)
+    centers_m:     (M, 3) obstacle centres [m]; radii_m (M,) obstacle radii [m], in the cell
+                   order of ``obstacle_grid`` (not in mission order)
     preferred_m:   (3,) unit ENU direction used to break exact symmetry (formation left)
     """
 
