@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,47 @@ def load_mission(path: str | Path) -> Mission:
         raise MissionError(source, [f"{where}YAML syntax error: {what}"]) from None
     except yaml.YAMLError as exc:
         raise MissionError(source, [f"YAML error: {exc}"]) from None
-    return parse_mission(data, source=source)
+    try:
+        return parse_mission(data, source=source)
+    except MissionError as exc:
+        raise MissionError(source, _with_lines(text, exc.problems)) from None
+
+
+_PATH_PART = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
+
+
+def _with_lines(text: str, problems: list[str]) -> list[str]:
+    """Append ' (line N)' to each problem whose field path is found in the YAML text."""
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError:
+        return problems
+    out = []
+    for problem in problems:
+        path = problem.split(": ", 1)[0]
+        line = _line_of(root, path) if " " not in path else None
+        out.append(f"{problem} (line {line})" if line is not None else problem)
+    return out
+
+
+def _line_of(node: yaml.Node | None, path: str) -> int | None:
+    """1-based line of the node at ``path`` ('vehicles[2].start_m'), or of its deepest parent."""
+    if node is None:
+        return None
+    found = node
+    for name, index in _PATH_PART.findall(path):
+        child: yaml.Node | None = None
+        if name and isinstance(found, yaml.MappingNode):
+            child = next((v for k, v in found.value if getattr(k, "value", None) == name), None)
+            if child is None:  # an unknown or missing key: point at the key itself if present
+                key = next((k for k, _ in found.value if getattr(k, "value", None) == name), None)
+                return int((key or found).start_mark.line) + 1
+        elif index and isinstance(found, yaml.SequenceNode) and int(index) < len(found.value):
+            child = found.value[int(index)]
+        if child is None:
+            break
+        found = child
+    return int(found.start_mark.line) + 1
 
 
 def parse_mission(data: Any, *, source: str = "<mission>") -> Mission:

@@ -322,3 +322,18 @@ def test_with_escape_keeps_generated_obstacles() -> None:
     n = m.with_escape("none")
     assert n.escape.method == "none" and m.escape.method == "rotating"
     assert n.balls == m.balls and len(n.balls) == 24
+
+
+def test_problems_carry_the_yaml_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    text = (MISSIONS / "demo.yaml").read_text()
+    text = text.replace(
+        "{id: F2, start_m: [-6.928203, 4.0, 15.0]}", "{id: F2, start_m: [-6.9, 4.0, low]}"
+    )
+    text = text.replace("on_arrival: hold", "on_arrival: hold\nspeed_m_s: 3")
+    lines = _check(tmp_path, capsys, text)
+    f2 = next(i for i, t in enumerate(text.splitlines(), 1) if "id: F2" in t)
+    extra = next(i for i, t in enumerate(text.splitlines(), 1) if t.startswith("speed_m_s"))
+    assert f"vehicles[2].start_m[2]: expected a valid number (got 'low') (line {f2})" in lines
+    assert any(
+        p.startswith("speed_m_s: unknown field") and p.endswith(f"(line {extra})") for p in lines
+    )
