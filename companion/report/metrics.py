@@ -127,17 +127,40 @@ def _event_depth(clearance: FloatArray, k: int) -> float:
 
 
 def _scan_obstacles(q: FloatArray, scene: Scene) -> _ContactScan:
+    """Clearances of every vehicle's segments to every ball, chunk by chunk over time.
+
+    Per chunk, a ball farther from a vehicle's bounding box (of that chunk) than both zero and
+    the best clearance found so far cannot be in contact nor give the minimum: its exact
+    segment distances are skipped (left +inf), which keeps large swarms among many balls cheap.
+    """
     n = q.shape[1]
     m = scene.obstacle_radii_m.shape[0]
     scan = _ContactScan(shape=(n, m))
     if m == 0:
         return scan
     p0, p1 = _segments(q)
-    c = scene.obstacle_centres_m[None, None, :, :]
-    surface = scene.obstacle_radii_m[None, None, :] + scene.vehicle_radius_m
+    centres = scene.obstacle_centres_m
+    surface = scene.obstacle_radii_m + scene.vehicle_radius_m
+    # an achieved clearance (first sample) bounds the minimum from above
+    first = np.linalg.norm(q[0][:, None, :] - centres[None], axis=-1) - surface[None]
+    finite = first[np.isfinite(first)]
+    bound = float(finite.min()) if finite.size else np.inf
     for sl in _interval_chunks(p0.shape[0], n * m):
-        dist = segment_point_distance(p0[sl, :, None, :], p1[sl, :, None, :], c)
-        scan.add(sl.start, dist - surface)
+        a, b = p0[sl], p1[sl]
+        with np.errstate(invalid="ignore"):
+            pts = np.concatenate([a, b], axis=0)
+            finite_rows = np.all(np.isfinite(pts), axis=-1)
+            lo = np.min(np.where(finite_rows[..., None], pts, np.inf), axis=0)
+            hi = np.max(np.where(finite_rows[..., None], pts, -np.inf), axis=0)
+            gap = np.maximum(np.maximum(lo[:, None, :] - centres, centres - hi[:, None, :]), 0.0)
+            lower = np.linalg.norm(gap, axis=-1) - surface[None]  # (N, M); inf if no data
+        need = lower < max(0.0, min(bound, scan.minimum))
+        clearance = np.full((a.shape[0], n, m), np.inf)
+        vi, oi = np.nonzero(need)
+        if vi.size:
+            d = segment_point_distance(a[:, vi], b[:, vi], centres[oi][None])
+            clearance[:, vi, oi] = d - surface[oi][None]
+        scan.add(sl.start, clearance)
     return scan
 
 
