@@ -214,3 +214,21 @@ def test_missing_samples_as_nan_are_skipped_not_propagated() -> None:
     assert s["max_tracking_error_m"] == pytest.approx(2.0)
     assert s["final_tracking_error_m"] is None
     assert s["collisions"] == 0
+
+
+def test_pruned_obstacle_scan_matches_brute_force() -> None:
+    # Random walks among random balls: the bounding-box pruning must not change any answer.
+    rng = np.random.default_rng(7)
+    q = np.cumsum(rng.normal(scale=1.5, size=(80, 5, 3)), axis=0)
+    centres = rng.uniform(-15.0, 15.0, size=(40, 3))
+    radii = rng.uniform(0.5, 2.5, size=40)
+    scene = _scene(obstacle_centres_m=centres, obstacle_radii_m=radii, vehicle_radius_m=0.3)
+    s = compute_summary(make_trajectory(q), scene)
+
+    p0, p1 = q[:-1, :, None, :], q[1:, :, None, :]
+    clear = segment_point_distance(p0, p1, centres[None, None]) - radii - 0.3  # (T-1, N, M)
+    contact = clear < 0.0
+    events = int(contact[0].sum() + (contact[1:] & ~contact[:-1]).sum())
+    assert events > 0  # the scene does exercise contacts
+    assert s["collisions_obstacle"] == events
+    assert s["min_clearance_m"] == pytest.approx(float(clear.min()))
