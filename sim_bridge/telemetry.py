@@ -16,7 +16,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from .physics import F64
-from .vehicle import LandedState, Mode
+from .vehicle import LandedState
 
 if TYPE_CHECKING:
     from .protocol import VehicleLink
@@ -59,7 +59,11 @@ ARDU_STREAM_GROUPS: dict[int, tuple[int, ...]] = {
     ),
     M.MAV_DATA_STREAM_EXTRA1: (M.MAVLINK_MSG_ID_ATTITUDE,),
     M.MAV_DATA_STREAM_EXTRA2: (M.MAVLINK_MSG_ID_VFR_HUD,),
-    M.MAV_DATA_STREAM_EXTRA3: (M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_BATTERY_STATUS),
+    M.MAV_DATA_STREAM_EXTRA3: (
+        M.MAVLINK_MSG_ID_SYSTEM_TIME,
+        M.MAVLINK_MSG_ID_BATTERY_STATUS,
+        M.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+    ),
 }
 
 SENSOR_GYRO = M.MAV_SYS_STATUS_SENSOR_3D_GYRO
@@ -326,6 +330,23 @@ def build_vfr_hud(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
     return mav.MAVLink_vfr_hud_message(gs, gs, hdg, thr, float(s.alt[i]), float(-q[2]))
 
 
+def build_ekf_status_report(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message:
+    """ArduPilot's EKF health: all estimates good once booted, nothing before."""
+    if not v.vehicle.ready(s.t_s):
+        return mav.MAVLink_ekf_status_report_message(M.EKF_ATTITUDE, 1.0, 1.0, 1.0, 0.1, 0.0, 0.0)
+    flags = (
+        M.EKF_ATTITUDE
+        | M.EKF_VELOCITY_HORIZ
+        | M.EKF_VELOCITY_VERT
+        | M.EKF_POS_HORIZ_REL
+        | M.EKF_POS_HORIZ_ABS
+        | M.EKF_POS_VERT_ABS
+        | M.EKF_PRED_POS_HORIZ_REL
+        | M.EKF_PRED_POS_HORIZ_ABS
+    )
+    return mav.MAVLink_ekf_status_report_message(flags, 0.02, 0.03, 0.02, 0.05, 0.0, 0.0)
+
+
 def build_autopilot_version(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message:
     p = v.personality
     return mav.MAVLink_autopilot_version_message(
@@ -358,6 +379,7 @@ BUILDERS: dict[int, Builder] = {
     M.MAVLINK_MSG_ID_SYSTEM_TIME: build_system_time,
     M.MAVLINK_MSG_ID_BATTERY_STATUS: build_battery_status,
     M.MAVLINK_MSG_ID_VFR_HUD: build_vfr_hud,
+    M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: build_ekf_status_report,
     M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: build_autopilot_version,
 }
 
@@ -426,10 +448,6 @@ class Schedule:
 
     def next_deadline(self) -> float:
         return float(self.next_due.min()) if self.next_due.size else math.inf
-
-
-def is_flying_mode(mode: Mode) -> bool:
-    return mode in (Mode.OFFBOARD, Mode.GUIDED)
 
 
 __all__ = [

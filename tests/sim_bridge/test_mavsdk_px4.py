@@ -198,3 +198,62 @@ async def _start_offboard(off: Any) -> None:
             if time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.1)
+
+
+@pytest.mark.timeout(90)
+async def test_mavsdk_flies_the_arducopter_personality_once_it_asks_for_streams() -> None:
+    """ArduCopter streams on request: MAVSDK's set_rate_* (SET_MESSAGE_INTERVAL) turns them on."""
+    async with (
+        run_emulator("--autopilot", "ardupilot", "--speedup", "4") as emu,
+        mavsdk_system(emu.base_port) as system,
+    ):
+        assert await system.autopilot_type() == Autopilot.ARDUPILOT
+        tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+        for name in (
+            "position",
+            "home",
+            "in_air",
+            "landed_state",
+            "velocity_ned",
+            "position_velocity_ned",
+            "gps_info",
+            "raw_gps",
+            "battery",
+            "health",  # SYS_STATUS: MAVSDK's is_armable
+            "attitude_euler",
+        ):
+            await getattr(tel, f"set_rate_{name}")(10.0)
+        latest = Latest()
+        async with asyncio.TaskGroup() as tg:
+            tasks = [
+                tg.create_task(latest.follow("pv", tel.subscribe_position_velocity_ned())),
+                tg.create_task(latest.follow("pos", tel.subscribe_position())),
+                tg.create_task(latest.follow("health", tel.subscribe_health())),
+                tg.create_task(latest.follow("armed", tel.subscribe_armed())),
+                tg.create_task(latest.follow("mode", tel.subscribe_flight_mode())),
+                tg.create_task(latest.follow_connection(system.is_connected_state())),
+            ]
+            try:
+                await wait_until(
+                    lambda: latest.has("health", lambda h: h.is_armable), 15, "armable"
+                )
+                await act.set_takeoff_altitude(5.0)
+                await act.arm()
+                await act.takeoff()  # MAVSDK switches to GUIDED and sends the altitude in param7
+                await wait_until(
+                    lambda: latest.has("pos", lambda p: p.relative_altitude_m > 4.7), 20, "takeoff"
+                )
+                await off.set_velocity_ned(VelocityNedYaw(0.0, 1.0, 0.0, 0.0))
+                await _start_offboard(off)  # GUIDED for ArduPilot
+                await wait_until(
+                    lambda: latest.has("pv", lambda pv: abs(pv.velocity.east_m_s - 1.0) < 0.05),
+                    10,
+                    "velocity tracked in GUIDED",
+                )
+                await off.stop()
+                await act.land()
+                await wait_until(lambda: latest.get("armed") is False, 40, "landed and disarmed")
+            finally:
+                for t in tasks:
+                    t.cancel()
+        assert False not in latest.connection
