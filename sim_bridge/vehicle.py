@@ -266,6 +266,8 @@ class Vehicle:
         if self.flavour is Flavour.ARDUCOPTER:
             if self.mode is not Mode.GUIDED or self._takeoff_active or not self.armed:
                 return False
+            if self.on_ground:
+                return False  # ArduCopter needs NAV_TAKEOFF to leave the ground in GUIDED
             self.guided_stopped = False
         self.setpoint = sp
         if self.mode in (Mode.OFFBOARD, Mode.GUIDED):
