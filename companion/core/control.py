@@ -57,7 +57,7 @@ def control_step(
     with -k_d v_L for the leader.
     """
     pres = _present(p, present)
-    all_in = bool(pres.all())
+    all_in = present is None or bool(pres.all())
     if not all_in:
         q = np.where(pres[:, None], q, 0.0)
         v = np.where(pres[:, None], v, 0.0)

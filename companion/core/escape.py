@@ -95,8 +95,8 @@ def update_escape(
     distance to the goal under which no trigger fires (leader: goal radius; followers: the
     larger of slot tolerance and escape.follower_min_error_m).
     """
-    dg = np.sqrt(np.einsum("ik,ik->i", to_goal, to_goal))
     fr_n = np.sqrt(np.einsum("ik,ik->i", f_repulse, f_repulse))
+    dg = np.sqrt(np.einsum("ik,ik->i", to_goal, to_goal))
     near = present & (fr_n > 1e-9)
     any_near = bool(near.any())
 

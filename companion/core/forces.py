@@ -27,8 +27,8 @@ def attraction(q: FloatArray, goal: FloatArray, k_t: float, d_star: float) -> Fl
     """-k_t (q - g) within d* of the goal, else -k_t d* (q - g)/||q - g|| (bounded)."""
     e = q - goal
     s = _norm(e)
-    scale = np.where(s <= d_star, 1.0, d_star / np.maximum(s, _TINY))
-    out: FloatArray = -k_t * scale[:, None] * e
+    scale = np.minimum(1.0, d_star / np.maximum(s, _TINY)) * -k_t
+    out: FloatArray = scale[:, None] * e
     return out
 
 
