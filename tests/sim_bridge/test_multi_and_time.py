@@ -162,3 +162,29 @@ def test_speedup_1_and_10_end_in_the_same_place() -> None:
     # Identical in the emulator (see test_model); what is left is the client's own jitter.
     assert math.dist(slow, fast) < 0.25, f"speedup 1 ended at {slow}, speedup 10 at {fast}"
     assert math.hypot(slow[0], slow[1]) > 5.0  # it did fly somewhere
+
+
+def test_gcs_port_gets_every_vehicle_and_can_command_them() -> None:
+    from tests.support import free_udp_port_range
+
+    gcs_port = free_udp_port_range(1)
+    with emulator(
+        "--gcs-port", str(gcs_port), "--speedup", "5", "--boot-s", "1", vehicles=2
+    ) as emu:
+        gcs = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{gcs_port}",
+            source_system=255,
+            source_component=190,
+            dialect="ardupilotmega",
+        )
+        emu.conns.append(gcs)
+        seen: dict[int, tuple[str, int]] = {}
+        while len(seen) < 2:
+            hb = recv(gcs, "HEARTBEAT", 5)
+            seen[hb.get_srcSystem()] = gcs.last_address
+        assert sorted(seen) == [1, 2]
+        # Each vehicle answers the GCS from its own socket, like QGroundControl expects.
+        for sysid, addr in seen.items():
+            gcs.last_address = addr
+            ack = command(gcs, M.MAV_CMD_GET_MESSAGE_INTERVAL, 32, target=sysid)
+            assert ack.get_srcSystem() == sysid and ack.target_system == 255
