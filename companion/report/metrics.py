@@ -126,6 +126,14 @@ def _event_depth(clearance: FloatArray, k: int) -> float:
     return float(-np.min(run)) if run.size else 0.0
 
 
+def _chunk_boxes(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(N, 3) lower/upper corners of each vehicle's points over a chunk (NaN rows ignored;
+    a vehicle with no data gets an empty box: lo = +inf, hi = -inf)."""
+    pts = np.concatenate([a, b], axis=0)
+    ok = np.all(np.isfinite(pts), axis=-1)[..., None]
+    return np.min(np.where(ok, pts, np.inf), axis=0), np.max(np.where(ok, pts, -np.inf), axis=0)
+
+
 def _scan_obstacles(q: FloatArray, scene: Scene) -> _ContactScan:
     """Clearances of every vehicle's segments to every ball, chunk by chunk over time.
 
@@ -148,10 +156,7 @@ def _scan_obstacles(q: FloatArray, scene: Scene) -> _ContactScan:
     for sl in _interval_chunks(p0.shape[0], n * m):
         a, b = p0[sl], p1[sl]
         with np.errstate(invalid="ignore"):
-            pts = np.concatenate([a, b], axis=0)
-            finite_rows = np.all(np.isfinite(pts), axis=-1)
-            lo = np.min(np.where(finite_rows[..., None], pts, np.inf), axis=0)
-            hi = np.max(np.where(finite_rows[..., None], pts, -np.inf), axis=0)
+            lo, hi = _chunk_boxes(a, b)
             gap = np.maximum(np.maximum(lo[:, None, :] - centres, centres - hi[:, None, :]), 0.0)
             lower = np.linalg.norm(gap, axis=-1) - surface[None]  # (N, M); inf if no data
         need = lower < max(0.0, min(bound, scan.minimum))
@@ -161,22 +166,41 @@ def _scan_obstacles(q: FloatArray, scene: Scene) -> _ContactScan:
             d = segment_point_distance(a[:, vi], b[:, vi], centres[oi][None])
             clearance[:, vi, oi] = d - surface[oi][None]
         scan.add(sl.start, clearance)
+    scan.minimum = min(scan.minimum, bound)  # the bound was achieved (pruned pairs may hold it)
     return scan
 
 
 def _scan_pairs(q: FloatArray, min_separation_m: float) -> tuple[_ContactScan, IntArray]:
-    """Pairwise distances minus the minimum separation; pairs (P, 2) with i < j."""
+    """Pairwise distances minus the minimum separation; pairs (P, 2) with i < j.
+
+    Per chunk, a pair whose bounding boxes are farther apart than both the separation and the
+    best distance found so far is skipped (left +inf), as in ``_scan_obstacles``.
+    """
     n = q.shape[1]
     pairs = np.array(np.triu_indices(n, k=1), dtype=np.int64).T
     scan = _ContactScan(shape=(pairs.shape[0],))
     if pairs.shape[0] == 0:
         return scan, pairs
-    rel = q[:, pairs[:, 0], :] - q[:, pairs[:, 1], :]
-    r0, r1 = _segments(rel)
+    i, j = pairs[:, 0], pairs[:, 1]
+    first = np.linalg.norm(q[0, i] - q[0, j], axis=-1) - min_separation_m
+    finite = first[np.isfinite(first)]
+    bound = float(finite.min()) if finite.size else np.inf
+    p0, p1 = _segments(q)
     origin = np.zeros(3)
-    for sl in _interval_chunks(r0.shape[0], pairs.shape[0]):
-        dist = segment_point_distance(r0[sl], r1[sl], origin)
-        scan.add(sl.start, dist - min_separation_m)
+    for sl in _interval_chunks(p0.shape[0], pairs.shape[0]):
+        a, b = p0[sl], p1[sl]
+        with np.errstate(invalid="ignore"):
+            lo, hi = _chunk_boxes(a, b)
+            gap = np.maximum(np.maximum(lo[i] - hi[j], lo[j] - hi[i]), 0.0)
+            lower = np.linalg.norm(gap, axis=-1) - min_separation_m  # (P,)
+        need = np.flatnonzero(lower < max(0.0, min(bound, scan.minimum)))
+        clearance = np.full((a.shape[0], pairs.shape[0]), np.inf)
+        if need.size:
+            pi, pj = i[need], j[need]
+            d = segment_point_distance(a[:, pi] - a[:, pj], b[:, pi] - b[:, pj], origin)
+            clearance[:, need] = d - min_separation_m
+        scan.add(sl.start, clearance)
+    scan.minimum = min(scan.minimum, bound)  # the bound was achieved (pruned pairs may hold it)
     return scan, pairs
 
 

@@ -232,3 +232,20 @@ def test_pruned_obstacle_scan_matches_brute_force() -> None:
     assert events > 0  # the scene does exercise contacts
     assert s["collisions_obstacle"] == events
     assert s["min_clearance_m"] == pytest.approx(float(clear.min()))
+
+
+def test_pruned_pair_scan_matches_brute_force() -> None:
+    rng = np.random.default_rng(11)
+    q = np.cumsum(rng.normal(scale=1.0, size=(60, 12, 3)), axis=0)
+    q += rng.uniform(-20.0, 20.0, size=(1, 12, 3))
+    q[20:25, 4] = np.nan  # a gap in one vehicle's log
+    s = compute_summary(make_trajectory(q), _scene(min_separation_m=3.0))
+
+    i, j = np.triu_indices(12, k=1)
+    rel = q[:, i] - q[:, j]
+    sep = segment_point_distance(rel[:-1], rel[1:], np.zeros(3))  # (T-1, P), NaN in the gap
+    contact = sep < 3.0
+    events = int(contact[0].sum() + (contact[1:] & ~contact[:-1]).sum())
+    assert events > 0
+    assert s["collisions_vehicle"] == events
+    assert s["min_separation_m"] == pytest.approx(float(np.nanmin(sep)))
