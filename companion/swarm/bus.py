@@ -48,13 +48,6 @@ def parse_broker_url(text: str) -> BrokerUrl:
     return BrokerUrl(m["host"], int(m["port"]))
 
 
-@dataclass(frozen=True, slots=True)
-class Neighbour:
-    """The latest accepted state of a neighbour and when (our swarm clock) it was accepted."""
-
-    state: StateMsg
-
-
 class SwarmBus:
     """One vehicle's view of the swarm bus.
 

@@ -264,3 +264,24 @@ async def test_sigint_holds_every_vehicle_stops_children_and_flushes_logs(tmp_pa
         assert any(e["event"] == "safe_stop" for e in events), vid
         assert events[-1]["event"] == "end"
         assert (out / "vehicles" / vid / "samples.npz").stat().st_size > 0
+
+
+async def test_swarm_land_command_lands_every_vehicle(tmp_path: Path, mosquitto: Mosquitto) -> None:
+    out = tmp_path / "run"
+    proc = await start_run(out, "--broker", mosquitto.url)
+    watch = Watch(mosquitto.url)
+    async with asyncio.TaskGroup() as tg:
+        w = tg.create_task(watch.run())
+        await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
+        async with aiomqtt.Client("127.0.0.1", mosquitto.port) as raw:
+            await raw.publish(
+                "iapf/demo/cmd", b'{"ver":1,"kind":"cmd","cmd":"land","from":"operator"}', qos=1
+            )
+        rc, text = await finish(proc)
+        w.cancel()
+    assert rc == 1, text  # the mission was not completed
+    for vid in ("L", "F1", "F2"):
+        events = read_events(out / "vehicles" / vid)
+        phases = [e["phase"] for e in events if e["event"] == "phase"]
+        assert "land" in phases and phases[-1] == "done", (vid, phases)
+        assert end_event(out, vid)["outcome"] == "swarm command land"
