@@ -15,6 +15,7 @@ Families (leader starts at the origin of the horizontal plane, flies east 200 m)
   wall        a flat wall of overlapping balls across the line (3x3, 5x3, 7x2 balls)
   heading     the collinear trap flown north, north-west, south-west and climbing north-east
   sequence    two or three traps in a row on the line; a ball 6 m in front of the start
+  swarm       other formations: 3 vehicles, 10 (lattice), 5 abreast, 3 stacked vertically
 
     python benchmarks/planner_families.py [--jobs N] [--json FILE] [--reports DIR] [--only F]
 
@@ -65,6 +66,7 @@ class Scenario:
     balls: tuple[tuple[tuple[float, float, float], float], ...] = ()
     random: dict[str, Any] | None = None
     start_z_m: float = CRUISE_Z
+    slots: tuple[dict[str, Any], ...] | None = None  # None: the paper's six-UAV formation
 
 
 # ---------------------------------------------------------------- scenario families
@@ -223,6 +225,52 @@ def _sequence() -> Iterator[Scenario]:
     yield Scenario("sequence", "start_near_r8", t, (((14.0, 0.0, CRUISE_Z), 8.0),))
 
 
+def _lattice(rows: int) -> tuple[dict[str, Any], ...]:
+    """Triangular lattice of side 10 behind the leader: row k holds k + 1 vehicles."""
+    out: list[dict[str, Any]] = []
+    for k in range(1, rows + 1):
+        for m in range(k + 1):
+            offset = [round(-k * 10.0 * math.sqrt(3.0) / 2.0, 4), (m - k / 2.0) * 10.0, 0.0]
+            out.append({"vehicle": f"F{len(out) + 1}", "offset_m": offset})
+    return tuple(out)
+
+
+def _swarm() -> Iterator[Scenario]:
+    """Other formations on the collinear trap and in a random field: 3, 10, abreast, stacked."""
+    t = (TARGET_X, 0.0, CRUISE_Z)
+    ball = (((100.0, 0.0, CRUISE_Z), 10.0),)
+    three = (
+        {"vehicle": "F1", "distance_m": 10.0, "bearing_deg": 30.0},
+        {"vehicle": "F2", "distance_m": 10.0, "bearing_deg": -30.0},
+    )
+    abreast = tuple(
+        {"vehicle": f"F{k + 1}", "offset_m": [0.0, y, 0.0]}
+        for k, y in enumerate((10.0, -10.0, 20.0, -20.0))
+    )
+    stacked = (
+        {"vehicle": "F1", "offset_m": [-10.0, 0.0, 6.0]},
+        {"vehicle": "F2", "offset_m": [-10.0, 0.0, -6.0]},
+    )
+    yield Scenario("swarm", "three_collinear", t, ball, slots=three)
+    yield Scenario("swarm", "ten_collinear", t, ball, slots=_lattice(3))
+    yield Scenario("swarm", "abreast5_collinear", t, ball, slots=abreast)
+    yield Scenario("swarm", "stacked3_collinear", t, ball, slots=stacked)
+    yield Scenario(
+        "swarm",
+        "ten_random_n40",
+        t,
+        random={
+            "count": 40,
+            "region_min_m": [30.0, -25.0, 8.0],
+            "region_max_m": [175.0, 25.0, 32.0],
+            "radius_range_m": [3.0, 8.0],
+            "seed": 5,
+            "min_gap_m": 6.0,
+        },
+        slots=_lattice(3),
+    )
+
+
 FAMILIES = {
     "collinear": _collinear,
     "concave": _concave,
@@ -232,6 +280,7 @@ FAMILIES = {
     "wall": _wall,
     "heading": _heading,
     "sequence": _sequence,
+    "swarm": _swarm,
 }
 
 
@@ -271,7 +320,8 @@ def mission_dict(sc: Scenario, base: dict[str, Any]) -> dict[str, Any]:
     psi = math.atan2(sc.target_m[1] - start[1], sc.target_m[0] - start[0])
     rot = rotation_z(psi)
     vehicles: list[dict[str, Any]] = [{"id": "L", "start_m": list(start)}]
-    for slot in PAPER_SLOTS:
+    slots = list(sc.slots) if sc.slots is not None else PAPER_SLOTS
+    for slot in slots:
         off = rot @ slot_offset(Slot.model_validate(slot))
         vehicles.append(
             {
@@ -287,7 +337,7 @@ def mission_dict(sc: Scenario, base: dict[str, Any]) -> dict[str, Any]:
             "vehicles": vehicles,
             "leader": "L",
             "target_m": list(sc.target_m),
-            "formation": {"heading": "start_to_target", "slots": PAPER_SLOTS},
+            "formation": {"heading": "start_to_target", "slots": slots},
             "obstacles": {
                 "balls": [{"center_m": list(c), "radius_m": r} for c, r in sc.balls],
                 **({"random": sc.random} if sc.random else {}),
