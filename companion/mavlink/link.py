@@ -51,13 +51,15 @@ class MavlinkLink:
         command_timeout_s: float = 1.0,
         command_retries: int = 3,
         name: str = "vehicle",
+        component_id: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
     ) -> None:
         self._url = url
         self._name = name
         self._telemetry_hz = telemetry_hz
         self._cmd_timeout_s = command_timeout_s
         self._cmd_retries = command_retries
-        self._codec = MavCodec(0, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
+        self._compid = component_id
+        self._codec = MavCodec(0, component_id)
         self._transport: Transport | None = None
         self._source: object = None
         self._stack: contextlib.AsyncExitStack | None = None
@@ -461,7 +463,7 @@ class MavlinkLink:
     def _on_ack(self, msg: Any, rx: float) -> None:
         if msg.target_system not in (0, self._codec.mav.srcSystem):
             return
-        if msg.target_component not in (0, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER):
+        if msg.target_component not in (0, self._compid):
             return
         fut = self._acks.get(msg.command)
         if fut is not None and not fut.done():

@@ -173,13 +173,18 @@ async def open_transport(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transpo
                 on_data(chunk, None)
             raise PeerError(f"{url}: the server closed the connection")
 
-        async with asyncio.TaskGroup() as tg:
-            task = tg.create_task(pump())
-            try:
-                yield StreamTransport(writer, str(url))
-            finally:
-                task.cancel()
-                writer.close()
+        try:
+            async with asyncio.TaskGroup() as tg:
+                task = tg.create_task(pump())
+                try:
+                    yield StreamTransport(writer, str(url))
+                finally:
+                    task.cancel()
+                    writer.close()
+        except BaseExceptionGroup as eg:
+            if len(eg.exceptions) == 1 and isinstance(eg.exceptions[0], PeerError):
+                raise eg.exceptions[0] from None  # the server went away
+            raise
     else:
         try:
             fd = os.open(url.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
