@@ -259,6 +259,20 @@ def _swarm() -> Iterator[Scenario]:
         "swarm",
         "ten_random_n40",
         t,
+        random={  # ends at x = 150: the lattice's final slots (x >= 174) stay clear
+            "count": 40,
+            "region_min_m": [30.0, -25.0, 8.0],
+            "region_max_m": [150.0, 25.0, 32.0],
+            "radius_range_m": [3.0, 8.0],
+            "seed": 5,
+            "min_gap_m": 6.0,
+        },
+        slots=_lattice(3),
+    )
+    yield Scenario(  # the field reaches the target area: final slots 4.1 m from a ball
+        "swarm",
+        "ten_random_n40_to_goal",
+        t,
         random={
             "count": 40,
             "region_min_m": [30.0, -25.0, 8.0],
