@@ -212,7 +212,7 @@ class Companion:
     async def _safe_stop(self, why: str) -> None:
         """Leave the vehicle in the autopilot's own hold (or land) when we stop mid-flight."""
         st = self.link.status() if hasattr(self, "link") else None
-        if st is None or not st.armed or self.machine.phase in (Phase.DONE, Phase.HOLD):
+        if st is None or not st.armed or self.machine.phase in (Phase.DONE, Phase.HOLD, Phase.LAND):
             return
         action = self.cfg.stop_action
         self.vlog.event(None, "safe_stop", why=why, action=action)
