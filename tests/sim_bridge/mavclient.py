@@ -106,6 +106,30 @@ def recv(
             return msg
 
 
+def recv_timed(
+    conn: Any, kind: str, timeout: float, pred: Callable[[Any], bool] | None = None
+) -> tuple[Any, float]:
+    """Like ``recv``, plus the vehicle time [s] at which the message was sent.
+
+    That is the time_boot_ms of the last timestamped message before it in the stream (the stream
+    keeps its order), so it does not depend on how far behind this client is.
+    """
+    deadline = time.monotonic() + timeout
+    t_ms = -1
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise AssertionError(f"no {kind} within {timeout} s")
+        msg = conn.recv_match(blocking=True, timeout=left)
+        if msg is None:
+            continue
+        stamp = getattr(msg, "time_boot_ms", None)
+        if stamp is not None:
+            t_ms = int(stamp)
+        if msg.get_type() == kind and (pred is None or pred(msg)) and t_ms >= 0:
+            return msg, t_ms / 1000.0
+
+
 def command(
     conn: Any,
     cmd: int,

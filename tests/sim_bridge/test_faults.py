@@ -25,15 +25,15 @@ LOITER = (4 << 16) | (3 << 24)
 
 def _round_trip_s(c: object) -> float:
     """Simulated time between the newest LOCAL_POSITION_NED we hold and the reply to a request."""
-    newest = recv(c, "LOCAL_POSITION_NED", 3)
+    newest = recv(c, "LOCAL_POSITION_NED", 1)
     while True:  # drain to the newest one
         msg = c.recv_match(type="LOCAL_POSITION_NED", blocking=False)  # type: ignore[attr-defined]
         if msg is None:
             break
         newest = msg
-    ack = command(c, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+    ack = command(c, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, timeout=1)
     assert ack.result == 0
-    reply = recv(c, "LOCAL_POSITION_NED", 3, lambda m: m.time_boot_ms > newest.time_boot_ms)
+    reply = recv(c, "LOCAL_POSITION_NED", 1, lambda m: m.time_boot_ms > newest.time_boot_ms)
     return (reply.time_boot_ms - newest.time_boot_ms) / 1000.0
 
 

@@ -21,7 +21,7 @@ from mavsdk.plugins.telemetry import FlightMode, LandedState
 from tests.sim_bridge.conftest import run_emulator
 from tests.support import wait_until
 
-SPEEDUP = 2.0
+SPEEDUP = 3.0
 
 
 class Latest:

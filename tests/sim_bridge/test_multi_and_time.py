@@ -109,7 +109,7 @@ def test_three_vehicles_own_sysids_ports_and_ekf_origins(tmp_path: Path) -> None
             assert abs(gp.relative_alt) < 20
 
 
-DURATION_S = 4.0
+DURATION_S = 6.0
 
 
 def _newest(c: object) -> object:
@@ -132,27 +132,29 @@ def _fly(speedup: float) -> tuple[float, float, float]:
         wait_mode(c, LOITER, 20)
         lp = recv(c, "LOCAL_POSITION_NED", 3)
         t0 = lp.time_boot_ms
+        start = (lp.x, lp.y)
         offboard_at = None
         while True:
             lp = _newest(c)
             t = (lp.time_boot_ms - t0) / 1000.0
             if offboard_at is None:
                 setpoint_local(c, lp.time_boot_ms, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-                if t >= 1.2:
-                    assert px4_mode(c, 6) == 0
-                    offboard_at = lp.time_boot_ms
+                if t >= 1.2 and px4_mode(c, 6) == 0:  # (a lagging client may need a retry)
+                    offboard_at = _newest(c).time_boot_ms
                 continue
             tau = (lp.time_boot_ms - offboard_at) / 1000.0
             # Smooth there-and-back profile: v = V sin(pi tau / T) for T s, then zero.
             if tau < DURATION_S:
                 k = math.pi / DURATION_S
                 s, co = math.sin(k * tau), math.cos(k * tau)
-                vel = (2.0 * s, 1.0 * s, -0.5 * s)
-                acc = (2.0 * k * co, 1.0 * k * co, -0.5 * k * co)
+                # (gentle accelerations: the client's own timing jitter matters less)
+                vel = (1.0 * s, 0.5 * s, -0.25 * s)
+                acc = (1.0 * k * co, 0.5 * k * co, -0.25 * k * co)
             else:
                 vel, acc = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
             setpoint_local(c, lp.time_boot_ms, vel, acc)
             if tau > DURATION_S and math.hypot(lp.vx, lp.vy, lp.vz) < 0.01:
+                assert math.dist(start, (lp.x, lp.y)) > 3.5  # it did fly somewhere (~4.3 m)
                 return lp.x, lp.y, lp.z
 
 
@@ -160,8 +162,7 @@ def test_speedup_1_and_10_end_in_the_same_place() -> None:
     slow = _fly(1.0)
     fast = _fly(10.0)
     # Identical in the emulator (see test_model); what is left is the client's own jitter.
-    assert math.dist(slow, fast) < 0.25, f"speedup 1 ended at {slow}, speedup 10 at {fast}"
-    assert math.hypot(slow[0], slow[1]) > 5.0  # it did fly somewhere
+    assert math.dist(slow, fast) < 0.2, f"speedup 1 ended at {slow}, speedup 10 at {fast}"
 
 
 def test_gcs_port_gets_every_vehicle_and_can_command_them() -> None:

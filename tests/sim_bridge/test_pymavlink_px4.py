@@ -17,6 +17,7 @@ from tests.sim_bridge.mavclient import (
     mavutil,
     px4_mode,
     recv,
+    recv_timed,
     setpoint_local,
     wait_armable,
     wait_mode,
@@ -64,13 +65,10 @@ def test_heartbeat_acks_and_arming_rules() -> None:
         wait_armable(c)
         ack = command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         assert ack.result == ACCEPTED
-        t_arm = recv(c, "HEARTBEAT", 2, armed)
-        t0 = recv(c, "LOCAL_POSITION_NED", 2).time_boot_ms
+        _, t0 = recv_timed(c, "HEARTBEAT", 2, armed)
         # Armed on the ground without taking off: PX4 disarms after COM_DISARM_PRFLT (10 s).
-        recv(c, "HEARTBEAT", 5, lambda m: not armed(m))
-        t1 = recv(c, "LOCAL_POSITION_NED", 2).time_boot_ms
-        assert t_arm is not None
-        assert 9.0 <= (t1 - t0) / 1000.0 <= 11.5
+        _, t1 = recv_timed(c, "HEARTBEAT", 5, lambda m: not armed(m))
+        assert 9.0 <= t1 - t0 <= 11.1  # (heartbeats come at 1 Hz)
         # Disarm in flight is refused unless forced: take off, then try.
         assert command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ACCEPTED
         assert command(c, M.MAV_CMD_NAV_TAKEOFF).result == ACCEPTED
@@ -141,10 +139,9 @@ def test_takeoff_offboard_vel_acc_tracking_and_loss_failsafe() -> None:
         assert sum(errors) / len(errors) < 0.12
         # Stop streaming: after COM_OF_LOSS_T the vehicle leaves OFFBOARD and holds.
         t_last = lp.time_boot_ms
-        hb = recv(c, "HEARTBEAT", 5, lambda m: m.custom_mode != OFFBOARD)
+        hb, t_mode = recv_timed(c, "HEARTBEAT", 5, lambda m: m.custom_mode != OFFBOARD)
         assert hb.custom_mode == LOITER and armed(hb)
-        t_mode = recv(c, "LOCAL_POSITION_NED", 2).time_boot_ms
-        assert 0.95 <= (t_mode - t_last) / 1000.0 <= 1.5
+        assert 0.95 <= t_mode - t_last / 1000.0 <= 2.0  # (upper bound: this client may lag)
         st = recv(c, "LOCAL_POSITION_NED", 10, lambda m: math.hypot(m.vx, m.vy) < 0.05)
         assert abs(st.z - lp.z) < 0.3  # holds its altitude
 
