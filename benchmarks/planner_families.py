@@ -18,6 +18,7 @@ Families (leader starts at the origin of the horizontal plane, flies east 200 m)
   swarm       other formations: 3 vehicles, 10 (lattice), 5 abreast, 3 stacked vertically
 
     python benchmarks/planner_families.py [--jobs N] [--json FILE] [--reports DIR] [--only F]
+        [--method M] [--max-per-family K] [--set KEY=YAML]
 
 Failing runs (and, with --all-reports, every run) get a full report folder with plots under
 --reports (default runs/planner_families/).
@@ -489,6 +490,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", action="append", choices=list(FAMILIES), help="run these families")
     ap.add_argument("--method", action="append", choices=METHODS, help="run these methods")
     ap.add_argument(
+        "--max-per-family", type=int, default=None, metavar="K", help="first K scenarios of each"
+    )
+    ap.add_argument(
         "--set",
         action="append",
         default=[],
@@ -499,7 +503,7 @@ def main(argv: list[str] | None = None) -> int:
 
     families = args.only or list(FAMILIES)
     methods = args.method or list(METHODS)
-    scenarios = [sc for fam in families for sc in FAMILIES[fam]()]
+    scenarios = [sc for fam in families for sc in list(FAMILIES[fam]())[: args.max_per_family]]
     jobs = [
         (sc, m, str(args.reports), args.all_reports, args.set) for sc in scenarios for m in methods
     ]
