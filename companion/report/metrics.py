@@ -121,7 +121,7 @@ class _ContactScan:
 def _event_depth(clearance: FloatArray, k: int) -> float:
     """Deepest penetration of the contact run that starts at interval k of a (K,) series."""
     run = clearance[k:]
-    ends = np.flatnonzero(run >= 0.0)
+    ends = np.flatnonzero(~(run < 0.0))  # the run ends where contact ends (or data is missing)
     run = run[: ends[0]] if ends.size else run
     return float(-np.min(run)) if run.size else 0.0
 
