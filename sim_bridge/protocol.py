@@ -158,10 +158,12 @@ class Px4(Personality):
         return None  # MANUAL / ACRO / STABILIZED need RC; MISSION needs a mission
 
     def takeoff_height_m(self, v: Vehicle, param7: float, home_alt_m: float) -> float:
-        # PX4: param7 is an AMSL altitude; NaN means MIS_TAKEOFF_ALT above home.
+        # PX4: param7 is an AMSL altitude; NaN means MIS_TAKEOFF_ALT above home, and an altitude
+        # below home + MIS_TAKEOFF_ALT is raised to it ("Using minimum takeoff altitude").
+        minimum = v.params["MIS_TAKEOFF_ALT"]
         if math.isfinite(param7):
-            return param7 - home_alt_m
-        return v.params["MIS_TAKEOFF_ALT"]
+            return max(param7 - home_alt_m, minimum)
+        return minimum
 
 
 class ArduCopter(Personality):

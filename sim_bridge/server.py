@@ -156,10 +156,18 @@ class Emulator:
         self._entered = True
         loop = asyncio.get_running_loop()
         try:
+            reserved = {self.cfg.base_port + k for k in range(self.cfg.n)}
+            if self.cfg.gcs_port is not None:
+                reserved.add(self.cfg.gcs_port)
             for i in range(self.cfg.n):
-                transport, _ = await loop.create_datagram_endpoint(
-                    functools.partial(_Endpoint, self, i), local_addr=(LOOPBACK, 0)
-                )
+                while True:
+                    transport, _ = await loop.create_datagram_endpoint(
+                        functools.partial(_Endpoint, self, i), local_addr=(LOOPBACK, 0)
+                    )
+                    # The kernel's ephemeral port must not be one the clients listen on.
+                    if transport.get_extra_info("sockname")[1] not in reserved:
+                        break
+                    transport.close()
                 self._transports[i] = transport
                 sock = transport.get_extra_info("socket")
                 if sock is not None:  # room for bursts

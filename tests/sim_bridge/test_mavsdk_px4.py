@@ -123,8 +123,8 @@ async def _fly(latest: Latest, act: Any, off: Any, par: Any) -> None:
     assert await act.get_takeoff_altitude() == pytest.approx(4.0)
     assert await par.get_param_float("MIS_TAKEOFF_ALT") == pytest.approx(4.0)
     # An INT32 parameter round-trips through MAVSDK's PX4 (bytewise) encoding.
-    await par.set_param_int("COM_OBL_RC_ACT", 0)
-    assert await par.get_param_int("COM_OBL_RC_ACT") == 0
+    await par.set_param_int("COM_RC_IN_MODE", 3)
+    assert await par.get_param_int("COM_RC_IN_MODE") == 3
     await par.set_param_float("MPC_XY_VEL_MAX", 8.0)
     assert await par.get_param_float("MPC_XY_VEL_MAX") == pytest.approx(8.0)
 
@@ -238,6 +238,12 @@ async def test_mavsdk_flies_the_arducopter_personality_once_it_asks_for_streams(
                     lambda: latest.has("health", lambda h: h.is_armable), 15, "armable"
                 )
                 await act.set_takeoff_altitude(5.0)
+                # ArduPilot parameters are C-cast encoded; MAVSDK knows that from the autopilot.
+                par = ParamAsync(system)
+                await par.set_param_int("DISARM_DELAY", 8)
+                assert await par.get_param_int("DISARM_DELAY") == 8
+                await par.set_param_float("GUID_TIMEOUT", 2.5)
+                assert await par.get_param_float("GUID_TIMEOUT") == pytest.approx(2.5)
                 await act.arm()
                 await act.takeoff()  # MAVSDK switches to GUIDED and sends the altitude in param7
                 await wait_until(

@@ -181,6 +181,12 @@ def test_modes_params_land_and_rtl() -> None:
         assert command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ACCEPTED
         # PX4 takeoff altitude in param7 is AMSL.
         home = recv(c, "HOME_POSITION", 5)
+        # Below home + MIS_TAKEOFF_ALT (e.g. a relative altitude by mistake) is raised to it.
+        assert command(c, M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, 8.0).result == ACCEPTED
+        recv(c, "GLOBAL_POSITION_INT", 20, lambda m: m.relative_alt > 2400)
+        wait_mode(c, LOITER, 5)
+        g = recv(c, "GLOBAL_POSITION_INT", 5)
+        assert g.relative_alt < 2700
         amsl = home.altitude / 1000.0 + 8.0
         assert command(c, M.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, amsl).result == ACCEPTED
         recv(c, "GLOBAL_POSITION_INT", 20, lambda m: m.relative_alt > 7850)
