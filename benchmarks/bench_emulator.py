@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 import selectors
 import signal
 import socket
@@ -85,7 +86,7 @@ def measure(n: int, window_s: float, setpoints_hz: float, extra: list[str]) -> d
             "--base-port",
             str(base),
             "--log-level",
-            "warning",
+            "info",
             "--boot-s",
             "0",
             *extra,
@@ -145,7 +146,8 @@ def measure(n: int, window_s: float, setpoints_hz: float, extra: list[str]) -> d
                             sim_last = (time.monotonic(), int(msg.time_boot_ms))
     cpu1 = _cpu_s(proc.pid)
     proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=20)
+    _, err = proc.communicate(timeout=20)
+    own = re.search(rb"simulated ([0-9.]+) s in ([0-9.]+) wall s", err)
     for s in socks:
         s.close()
     assert sim_first is not None and sim_last is not None and cpu0 is not None
@@ -154,7 +156,10 @@ def measure(n: int, window_s: float, setpoints_hz: float, extra: list[str]) -> d
     return {
         "vehicles": n,
         "cpu_percent": 100.0 * (cpu1 - cpu0) / window_s,
+        # As seen by the receiver (lower if the receiver itself cannot keep up) ...
         "realtime_factor": rtf,
+        # ... and by the emulator's own clock over its whole run (startup included).
+        "own_realtime_factor": float(own.group(1)) / float(own.group(2)) if own else float("nan"),
         "datagrams_per_s": received / window_s,
     }
 
@@ -241,14 +246,15 @@ def main() -> int:
         if args.mode == "core":
             return 0
     print("wire: a real emulator process and N listening peers on loopback")
-    print(f"{'vehicles':>8} {'cpu %':>7} {'realtime':>9} {'datagrams/s':>12}")
+    print(f"{'vehicles':>8} {'cpu %':>7} {'rt(rx)':>7} {'rt(own)':>7} {'datagrams/s':>12}")
     results = []
 
     def run(n: int) -> dict[str, float]:
         r = measure(n, args.window_s, args.setpoints_hz, extra)
         results.append(r)
         print(
-            f"{n:>8} {r['cpu_percent']:>7.1f} {r['realtime_factor']:>9.3f} {r['datagrams_per_s']:>12.0f}",
+            f"{n:>8} {r['cpu_percent']:>7.1f} {r['realtime_factor']:>7.3f} "
+            f"{r['own_realtime_factor']:>7.3f} {r['datagrams_per_s']:>12.0f}",
             flush=True,
         )
         return r
@@ -260,7 +266,7 @@ def main() -> int:
         best = 0
         while n <= 250:
             r = run(n)
-            if r["realtime_factor"] < 0.98 or r["cpu_percent"] > 95.0:
+            if r["own_realtime_factor"] < 0.98 or r["cpu_percent"] > 95.0:
                 break
             best = n
             n += 25

@@ -148,6 +148,7 @@ class Emulator:
         self._closed = asyncio.Event()
         self.ticks = 0
         self.messages_sent = 0
+        self._run_wall0: float | None = None
 
     # ------------------------------------------------------------ lifetime
     async def __aenter__(self) -> Emulator:
@@ -363,6 +364,7 @@ class Emulator:
     async def _run(self) -> None:
         clock = self.clock
         clock.anchor(self.phys.t_s)
+        self._run_wall0 = self._wall()
         while not self._closed.is_set():
             target = clock.target_s()
             if target - self.phys.t_s > MAX_CATCH_UP_S:
@@ -403,3 +405,13 @@ class Emulator:
             )
         if self.clock.slipped_s > 0:
             log.warning("simulated clock fell behind real time by %.2f s", self.clock.slipped_s)
+        if self._run_wall0 is not None:
+            wall = self._wall() - self._run_wall0
+            if wall > 0:
+                log.info(
+                    "simulated %.2f s in %.2f wall s: %.3f x real time (speedup %g)",
+                    self.phys.t_s,
+                    wall,
+                    self.phys.t_s / wall,
+                    self.cfg.speedup,
+                )
