@@ -80,6 +80,20 @@ async def open_link(cfg: CompanionConfig, name: str) -> AsyncIterator[VehicleLin
             yield plink
 
 
+def extrapolate(
+    st: StateMsg, now_s: float, max_age_s: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
+    """A neighbour's position and velocity at ``now_s`` from its last state (constant
+    commanded acceleration over the message's age, capped at ``max_age_s``)."""
+    age = min(max(now_s - st.t_s, 0.0), max_age_s)
+    q = np.asarray(st.q_m, dtype=float)
+    v = np.asarray(st.v_m_s, dtype=float)
+    if st.a_m_s2 is None:
+        return q + age * v, v
+    a = np.asarray(st.a_m_s2, dtype=float)
+    return q + age * v + 0.5 * age * age * a, v + age * a
+
+
 class Companion:
     """One vehicle of the swarm: run() flies the mission and returns the exit status."""
 
@@ -297,6 +311,15 @@ class Companion:
         leader_success = (
             lead_status is not None and lead_status.detail.endswith("success")
         ) or leader_phase == "arrived"
+        ended = ("hold", "land", "failed", "done")
+        if (
+            leader_phase in ended
+            and not leader_success
+            and (lead_status is None or lead_status.phase not in ended)
+        ):
+            # the retained status carries the leader's outcome: decide on it, not on a state
+            # message that may have overtaken it
+            leader_phase = None
         followers = [vid for vid in others if vid != lead_id and vid not in self._lost]
         fstat = [statuses.get(vid) for vid in followers]
         followers_ready = all(
@@ -372,8 +395,7 @@ class Companion:
         lead = self.bus.neighbours.get(self.ids[self.leader])
         if lead is None or now - lead.t_s > self.cfg.neighbour_max_age_s:
             return None
-        age = min(max(now - lead.t_s, 0.0), 0.5)
-        q_l = np.asarray(lead.q_m) + age * np.asarray(lead.v_m_s)
+        q_l, _ = extrapolate(lead, now)
         return float(np.linalg.norm(q - (q_l + self.params.offsets_m[self.index])))
 
     def _on_phase(self, prev: Phase, new: Phase, t: float) -> None:
@@ -428,7 +450,7 @@ class Companion:
             ph in (Phase.ARRIVED, Phase.HOLD, Phase.LAND)
             and st is not None
             and st.mode == self.link.flavour.offboard.name
-            and self.machine.pending is not None
+            and (self.machine.pending is not None or ph is Phase.ARRIVED)
         ):
             return "hold_point"  # keep the stream alive until the hold/land mode is in
         return None
@@ -484,6 +506,7 @@ class Companion:
                     healthy=True,
                     escape_active=sp.escape_active,
                     escape_axis=None if ax is None else (float(ax[0]), float(ax[1]), float(ax[2])),
+                    a_m_s2=(float(sp.acc_m_s2[0]), float(sp.acc_m_s2[1]), float(sp.acc_m_s2[2])),
                 )
             )
 
@@ -514,10 +537,7 @@ class Companion:
         lead_id = self.ids[self.leader]
         for vid, st in self.bus.fresh_neighbours(now, self.cfg.neighbour_max_age_s).items():
             j = self.ids.index(vid)
-            age = min(max(now - st.t_s, 0.0), 0.5)
-            vj = np.asarray(st.v_m_s)
-            qs[j] = np.asarray(st.q_m) + age * vj
-            vs[j] = vj
+            qs[j], vs[j] = extrapolate(st, now)
             present[j] = True
             if vid == lead_id:
                 ax = st.escape_axis

@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--no-arm", action="store_true", help="wait for a pilot to arm and take off")
     p.add_argument("--log", type=Path, default=None, help="folder for this vehicle's logs")
     p.add_argument("--rate", type=float, default=25.0, help="control rate [Hz of vehicle time]")
+    p.add_argument(
+        "--state-rate", type=float, default=10.0, help="state messages on the bus [Hz], >= 10"
+    )
     p.add_argument("--escape", choices=("none", "rotating"), default=None)
     p.add_argument(
         "--on-stop",
@@ -49,6 +52,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def run(args: argparse.Namespace) -> int:
     from companion.runtime import CompanionConfig
 
+    if not 10.0 <= args.state_rate <= args.rate:
+        print(f"iapf companion: --state-rate {args.state_rate:g}: expected 10..--rate Hz",
+              file=sys.stderr)  # fmt: skip
+        return 2
     if args.rate < 20.0 or args.rate > 100.0:
         print(f"iapf companion: --rate {args.rate:g}: expected 20..100 Hz", file=sys.stderr)
         return 2
@@ -61,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
         no_arm=args.no_arm,
         log_dir=args.log,
         rate_hz=args.rate,
+        state_hz=args.state_rate,
         escape=args.escape,
         stop_action=args.on_stop,
         swarm_timeout_s=args.swarm_timeout,

@@ -28,6 +28,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--escape", choices=("none", "rotating"), default=None)
     p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
     p.add_argument("--rate", type=float, default=25.0, help="companion control rate [Hz]")
+    p.add_argument("--state-rate", type=float, default=10.0, help="companion state messages [Hz]")
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder")
     p.add_argument("--base-port", type=int, default=None, help="first emulator UDP port")
     p.add_argument(
@@ -71,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
             escape=escape,
             link=args.link,
             rate_hz=args.rate,
+            state_hz=args.state_rate,
             base_port=args.base_port,
             plots=not args.no_plots,
             timeout_s=args.timeout,

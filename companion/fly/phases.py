@@ -52,6 +52,7 @@ class Timeouts:
     assemble_s: float = 60.0
     go_s: float = 300.0
     land_s: float = 120.0
+    arrived_linger_s: float = 1.0  # leader: publish "arrived" this long before hold/land
     offboard_stream_s: float = 1.2  # setpoints streamed before asking for OFFBOARD (PX4 wants ~1 s)
 
 
@@ -227,6 +228,8 @@ class PhaseMachine:
             elif age > t.go_s:
                 return self._fail(obs, "target not reached in time", True)
         elif p is Phase.ARRIVED:
+            if self.is_leader and age < t.arrived_linger_s:
+                return None  # let the followers hear "arrived" before the leader moves on
             if self.on_arrival == "land":
                 self._to(Phase.LAND, obs.t_s)
                 return self._act("land")

@@ -40,6 +40,7 @@ class RunOptions:
     escape: Literal["none", "rotating"] = "rotating"
     link: Literal["pymavlink", "mavsdk"] = "pymavlink"
     rate_hz: float = 25.0
+    state_hz: float = 10.0
     base_port: int | None = None
     plots: bool = True
     timeout_s: float | None = None
@@ -317,6 +318,7 @@ class Supervisor:
                     "--link", opts.link,
                     "--log", str(vdirs[vid]),
                     "--rate", f"{opts.rate_hz:g}",
+                    "--state-rate", f"{opts.state_hz:g}",
                     "--escape", opts.escape,
                 ]  # fmt: skip
                 c = Child(vid, argv, vdirs[vid] / "companion.log")

@@ -21,7 +21,8 @@ class StateMsg:
 
     t_s: sender's vehicle time on the swarm clock (UNIX seconds from SYSTEM_TIME when the
     autopilot has it) [s]; q_m / v_m_s: mission ENU [m], [m/s]; escape_axis: the latched
-    rotating-field axis (unit vector) while the sender's escape field is active, else None.
+    rotating-field axis (unit vector) while the sender's escape field is active, else None;
+    a_m_s2: the acceleration the sender commands, so receivers can extrapolate its state.
     """
 
     vehicle_id: str
@@ -33,6 +34,7 @@ class StateMsg:
     healthy: bool
     escape_active: bool
     escape_axis: Vec3 | None
+    a_m_s2: Vec3 | None = None  # the acceleration it is commanding (mission ENU) [m/s^2]
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,6 +76,7 @@ def encode_state(m: StateMsg) -> bytes:
             "healthy": m.healthy,
             "esc": m.escape_active,
             "axis": _vec(m.escape_axis),
+            "a": _vec(m.a_m_s2),
         },
         separators=(",", ":"),
     ).encode()
@@ -160,6 +163,7 @@ def decode_state(payload: bytes) -> StateMsg:
         healthy=_bool(obj, "healthy"),
         escape_active=_bool(obj, "esc"),
         escape_axis=_vec3(obj, "axis", optional=True),
+        a_m_s2=_vec3(obj, "a", optional=True),
     )
 
 

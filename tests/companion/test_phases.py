@@ -46,8 +46,9 @@ def test_leader_happy_path_ends_in_hold_success() -> None:
     assert m.phase is Phase.GO
     m.update(flying(30.0, arrived=True))
     assert m.phase is Phase.ARRIVED and m.success
-    assert m.update(flying(30.1)) == "hold"
-    m.update(flying(31.0, action_done="hold"))
+    assert m.update(flying(30.5)) is None, "lingers so the followers hear 'arrived'"
+    assert m.update(flying(31.1)) == "hold"
+    m.update(flying(32.0, action_done="hold"))
     assert m.phase is Phase.DONE and m.outcome == "success"
 
 

@@ -1,0 +1,105 @@
+"""The per-vehicle controller (pure): reference model, limits, geofence, re-sync, hold."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from companion.core.params import control_params
+from companion.fly.control import Controller, World
+from companion.mission import load_mission
+
+DEMO = Path(__file__).resolve().parents[2] / "missions" / "demo.yaml"
+
+
+def world(t: float, q: np.ndarray, v: np.ndarray, present: np.ndarray) -> World:
+    return World(t, q.copy(), v.copy(), present.copy())
+
+
+def setup(index: int, fence: tuple[np.ndarray, np.ndarray] | None = None) -> tuple:
+    m = load_mission(DEMO)
+    p = control_params(m)
+    q = np.array([v.start_m for v in m.vehicles], dtype=float)
+    c = Controller(p, index, start_m=q[p.leader], geofence=fence)
+    return m, p, q, c
+
+
+def test_leader_reference_follows_the_ideal_model_within_limits() -> None:
+    m, p, q, c = setup(0)
+    v = np.zeros_like(q)
+    present = np.array([True, False, False])  # alone: no formation forces holding it back
+    dt = 0.04
+    speeds, accs = [], []
+    for k in range(400):  # 16 s; the vehicle tracks the setpoint perfectly
+        sp = c.step(world(k * dt, q, v, present), "go")
+        speeds.append(np.linalg.norm(sp.vel_m_s))
+        accs.append(np.linalg.norm(sp.acc_m_s2))
+        v[0] = sp.vel_m_s
+        q[0] = q[0] + sp.vel_m_s * dt
+    assert max(speeds) <= p.v_max_m_s + 1e-9
+    assert max(accs) <= p.a_max_m_s2 + 1e-9
+    assert q[0, 0] > 30.0, "the leader heads for the target (east)"
+    assert c.resyncs == 0
+
+
+def test_reference_resyncs_when_the_vehicle_diverges() -> None:
+    m, p, q, c = setup(0)
+    v = np.zeros_like(q)
+    present = np.ones(p.n, dtype=bool)
+    c.step(world(0.0, q, v, present), "go")
+    c.step(world(0.04, q, v, present), "go")
+    q2 = q.copy()
+    q2[0] += np.array([0.0, 5.0, 0.0])  # e.g. a gust or a pilot moved it 5 m
+    sp = c.step(world(0.08, q2, v, present), "go")
+    assert sp.resynced and c.resyncs == 1
+
+
+def test_geofence_brakes_before_the_wall() -> None:
+    lo, hi = np.array([-50.0, -50.0, 2.0]), np.array([20.0, 50.0, 60.0])
+    m, p, q, c = setup(0, (lo, hi))
+    v = np.zeros_like(q)
+    present = np.array([True, False, False])
+    dt = 0.04
+    for k in range(500):
+        sp = c.step(world(k * dt, q, v, present), "go")
+        v[0] = sp.vel_m_s
+        q[0] = q[0] + sp.vel_m_s * dt
+    assert q[0, 0] <= hi[0] + 0.05, "never through the east wall (target is beyond it)"
+    assert q[0, 0] > hi[0] - 1.0
+
+
+def test_hold_point_converges_and_a_follower_without_leader_brakes() -> None:
+    m, p, q, c = setup(0)
+    v = np.zeros_like(q)
+    present = np.ones(p.n, dtype=bool)
+    c.hold_point = q[0] + np.array([0.0, 0.0, 1.0])
+    dt = 0.04
+    for k in range(500):
+        sp = c.step(world(k * dt, q, v, present), "hold_point")
+        v[0] = sp.vel_m_s
+        q[0] = q[0] + sp.vel_m_s * dt
+    assert np.linalg.norm(q[0] - c.hold_point) < 0.01
+    # follower F1 moving at 3 m/s east, the leader vanishes: it stops near where it was
+    m, p, q, c = setup(1)
+    v = np.zeros_like(q)
+    v[1] = (3.0, 0.0, 0.0)
+    present = np.array([False, True, False])
+    start = q[1].copy()
+    for k in range(300):
+        sp = c.step(world(k * dt, q, v, present), "go")
+        assert np.isnan(sp.tracking_error_m)
+        v[1] = sp.vel_m_s
+        q[1] = q[1] + sp.vel_m_s * dt
+    assert np.linalg.norm(v[1]) < 0.05
+    assert np.linalg.norm(q[1] - start) < 3.0
+
+
+def test_follower_uses_the_leader_axis_heard_on_the_bus() -> None:
+    m, p, q, c = setup(1)
+    v = np.zeros_like(q)
+    present = np.ones(p.n, dtype=bool)
+    axis = np.array([0.0, 0.0, 1.0])
+    sp = c.step(world(0.0, q, v, present), "go", leader_axis=(axis, True))
+    assert sp.tracking_error_m < 1e-6, "starts in its slot"
+    assert np.array_equal(c.escape.axis[0], axis), "the leader row carries the bus axis"
