@@ -142,6 +142,8 @@ class Companion:
         self._action_failed: tuple[Action, str] | None = None
         self._streaming_since: float | None = None
         self._next_tick: float | None = None
+        # a sample this close before the tick is taken for it (telemetry timestamps jitter)
+        self._tick_slack_s = 0.25 / cfg.rate_hz
         self._last_pub = -1e18
         self._status_t = -1e18
         self._seq = 0
@@ -242,6 +244,13 @@ class Companion:
         m = self.machine
         while not m.finished:
             kin = await self.link.next_kinematics(timeout_s=5.0)
+            if (
+                self._next_tick is not None
+                and kin.time_boot_s < self._next_tick - self._tick_slack_s
+                and self._action_done is None
+                and self._action_failed is None
+            ):
+                continue  # between control ticks: nothing to decide (telemetry is ~2x the rate)
             obs, q, v = self._observe(kin)
             prev = m.phase
             action = m.update(obs)
@@ -465,7 +474,7 @@ class Companion:
             return
         t = kin.time_boot_s
         period = 1.0 / self.cfg.rate_hz
-        if self._next_tick is not None and t < self._next_tick - 1e-6:
+        if self._next_tick is not None and t < self._next_tick - self._tick_slack_s:
             return
         if self._next_tick is None:
             self._next_tick = t + period
