@@ -333,10 +333,20 @@ class Emulator:
         return snap
 
     def advance(self, target_s: float) -> None:
-        """Step physics and autopilots in fixed steps up to ``target_s`` (simulated)."""
+        """Step physics and autopilots in fixed steps up to ``target_s`` (simulated).
+
+        Telemetry falling due and delayed datagrams are handled between the steps, at their own
+        simulated time, so a tick that covers many steps (high speed-up, a busy machine) still
+        streams at the right simulated rates and delivers at the right simulated latency.
+        """
         dt, ph = self._dt, self.phys
         ctrl_dt = dt * self._ctrl_every
+        schedule = self.schedule
         while ph.t_s + dt <= target_s + 1e-12:
+            if schedule.next_deadline() <= ph.t_s:
+                self.emit_telemetry()
+            if self._delayed and self._delayed[0].due_s <= ph.t_s:
+                self._deliver_delayed()
             if self._steps % self._ctrl_every == 0:
                 now = ph.t_s
                 for link in self.links:

@@ -408,6 +408,7 @@ class Schedule:
     def __init__(self, n: int, defaults_hz: dict[int, float]) -> None:
         self.n = n
         self.defaults_hz = defaults_hz
+        self._next: float | None = None
         self.interval = np.zeros((n, len(STREAM_IDS)))
         self.next_due = np.full((n, len(STREAM_IDS)), np.inf)
         for msg_id, hz in defaults_hz.items():
@@ -416,6 +417,7 @@ class Schedule:
                 self.set_rate(i, msg_id, hz, now_s=0.0, phase=0.0)
 
     def set_rate(self, i: int, msg_id: int, hz: float, now_s: float, phase: float = 0.0) -> None:
+        self._next = None
         j = STREAM_COLUMN[msg_id]
         if hz <= 0.0:
             self.interval[i, j] = 0.0
@@ -434,6 +436,9 @@ class Schedule:
 
     def due(self, now_s: float) -> tuple[np.ndarray, np.ndarray]:
         """(vehicle indices, columns) due at ``now_s``; their deadlines are advanced."""
+        if self.next_deadline() > now_s:
+            return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+        self._next = None
         rows, cols = np.nonzero(self.next_due <= now_s)
         if rows.size:
             nxt = self.next_due[rows, cols] + self.interval[rows, cols]
@@ -447,7 +452,10 @@ class Schedule:
         return bool(np.isin(cols, GEODETIC_COLUMNS).any())
 
     def next_deadline(self) -> float:
-        return float(self.next_due.min()) if self.next_due.size else math.inf
+        """Earliest deadline of any stream (cached until the table changes)."""
+        if self._next is None:
+            self._next = float(self.next_due.min()) if self.next_due.size else math.inf
+        return self._next
 
 
 __all__ = [

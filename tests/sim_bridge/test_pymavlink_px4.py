@@ -63,12 +63,15 @@ def test_heartbeat_acks_and_arming_rules() -> None:
         ):
             assert av.capabilities & cap
         wait_armable(c)
+        # Heartbeats at 20 Hz to time the auto-disarm (SET_MESSAGE_INTERVAL is honoured).
+        ack = command(c, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, 50_000)
+        assert ack.result == ACCEPTED
         ack = command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         assert ack.result == ACCEPTED
         _, t0 = recv_timed(c, "HEARTBEAT", 2, armed)
         # Armed on the ground without taking off: PX4 disarms after COM_DISARM_PRFLT (10 s).
         _, t1 = recv_timed(c, "HEARTBEAT", 5, lambda m: not armed(m))
-        assert 9.0 <= t1 - t0 <= 11.1  # (heartbeats come at 1 Hz)
+        assert 9.85 <= t1 - t0 <= 10.15
         # Disarm in flight is refused unless forced: take off, then try.
         assert command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ACCEPTED
         assert command(c, M.MAV_CMD_NAV_TAKEOFF).result == ACCEPTED
