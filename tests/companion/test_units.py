@@ -116,3 +116,32 @@ def test_topics_are_under_the_mission_prefix() -> None:
     assert t.parse("iapf/demo/cmd") == ("", "cmd")
     assert t.parse("iapf/other/F1/state") is None
     assert t.parse("iapf/demo/F1/state/extra") is None
+
+
+def test_run_progress_table_shows_phase_position_and_slot_error() -> None:
+    import io
+    from pathlib import Path
+
+    from rich.console import Console
+
+    from companion.fly.supervisor import Progress
+    from companion.mission import load_mission
+
+    mission = load_mission(Path(__file__).resolve().parents[2] / "missions" / "demo.yaml")
+    prog = Progress(mission)
+    t = Topics("demo")
+    lead = sc.StateMsg("L", 1, 10.0, (40.0, 0.0, 15.0), (2.0, 0.0, 0.0), "go", True, False, None)
+    fol = sc.StateMsg("F1", 1, 10.0, (33.07, -4.0, 15.0), (2.0, 0.0, 0.0), "go", True, False, None)
+    prog.on_message(t, t.state("L"), sc.encode_state(lead))
+    prog.on_message(t, t.state("F1"), sc.encode_state(fol))
+    change = prog.on_message(
+        t, t.status("F2"), sc.encode_status(sc.StatusMsg("F2", False, "go", None, "lost"))
+    )
+    assert change == ("F2", "offline (lost)")
+    assert prog.on_message(t, t.state("L"), b"garbage") is None
+    buf = io.StringIO()
+    Console(file=buf, width=120).print(prog.table(3.0))
+    text = buf.getvalue()
+    assert "leader to target:   40.0 m" in text
+    assert "offline (lost)" in text
+    assert "33.1" in text and "0.00" in text  # F1 sits in its slot
