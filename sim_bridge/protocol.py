@@ -630,12 +630,13 @@ class VehicleLink:
         tmask = int(msg.type_mask)
         yaw = float(msg.yaw) if not tmask & TM_YAW else math.nan
         yaw_rate = float(msg.yaw_rate) if not tmask & TM_YAW_RATE else math.nan
+        # Non-finite values count as "not given" (the autopilots check PX4_ISFINITE / isfinite).
         return Setpoint(
-            np.where(use_pos, pos, np.nan),
-            np.where(use_vel, vel, np.nan),
-            np.where(use_acc, np.nan_to_num(acc), 0.0),
-            yaw,
-            yaw_rate,
+            np.where(use_pos & np.isfinite(pos), pos, np.nan),
+            np.where(use_vel & np.isfinite(vel), vel, np.nan),
+            np.where(use_acc & np.isfinite(acc), acc, 0.0),
+            yaw if math.isfinite(yaw) else math.nan,
+            yaw_rate if math.isfinite(yaw_rate) else math.nan,
         )
 
     # ----------------------------------------------------------- parameters

@@ -253,7 +253,16 @@ class Emulator:
             return
         link, enc = self.links[i], self.encoders[i]
         for msg in msgs:
-            for reply in link.handle(msg, self.phys.t_s, self.snapshot):
+            try:
+                replies = link.handle(msg, self.phys.t_s, self.snapshot)
+            except (ValueError, OverflowError, TypeError, struct_error) as exc:
+                # Decodable but absurd field values from the peer: count, drop, keep serving.
+                link.counters.bad_data += 1
+                log.warning(
+                    "vehicle %d: dropped a %s from %s:%d (%s)", i, msg.get_type(), *addr, exc
+                )
+                continue
+            for reply in replies:
                 enc.send(reply)
                 self.messages_sent += 1
 

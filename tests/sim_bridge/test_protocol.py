@@ -145,3 +145,35 @@ def test_command_int_reposition_goes_to_the_geodetic_point() -> None:
     emu.advance(40.0)
     here = v.pos - v.home_ned
     assert here.tolist() == pytest.approx([10.0, -5.0, -8.0], abs=0.05)
+
+
+def test_non_finite_setpoint_fields_are_not_given_and_never_reach_the_physics() -> None:
+    emu = _emu()
+    link = emu.links[0]
+    inf = math.inf
+    _handle(
+        emu,
+        _sp(0xC00 & ~0xC00, pos=(inf, 1.0, -2.0), vel=(inf, -inf, 0.5), acc=(inf, 0, 0), yaw=inf),
+    )
+    sp = link.vehicle.setpoint
+    assert sp is not None
+    assert math.isnan(sp.pos[0]) and sp.pos[1] == 1.0
+    assert math.isnan(sp.vel[0]) and math.isnan(sp.vel[1]) and sp.vel[2] == 0.5
+    assert sp.acc.tolist() == [0.0, 0.0, 0.0] and math.isnan(sp.yaw)
+    v = link.vehicle
+    v.arm(0.1)
+    v.takeoff(0.1, 3.0)
+    emu.advance(8.0)
+    for k in range(7):  # a 1.2 s stream, then OFFBOARD
+        emu.advance(8.0 + 0.2 * k)
+        _handle(emu, _sp(3079, vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0)))
+    assert v.set_mode(emu.now_s, Mode.OFFBOARD).name == "ACCEPTED"
+    for _ in range(3):
+        _handle(
+            emu, _sp(0, pos=(1e30, -1e30, 1e30), vel=(1e30, 0, 0), acc=(1e30, 1e30, 1e30), yaw=1e30)
+        )
+    emu.advance(emu.now_s + 0.9)
+    emu.emit_telemetry()
+    assert v.mode is Mode.OFFBOARD
+    assert np.isfinite(emu.phys.pos).all() and np.isfinite(emu.phys.yaw).all()
+    assert np.hypot(*emu.phys.vel[0, :2]) <= 12.0 * 1.05  # limits hold
