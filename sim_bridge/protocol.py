@@ -448,6 +448,8 @@ class VehicleLink:
             alt = cur_alt
         elif frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
             alt = alt + self.home_alt_m()
+        if not _plausible(lat, lon, alt):
+            return Result.DENIED
         target = geodetic_to_ned(self.layout, self.index, lat, lon, alt)
         speed = p[0] if math.isfinite(p[0]) and p[0] > 0 else math.nan
         return v.goto(now_s, target, speed)
@@ -471,7 +473,7 @@ class VehicleLink:
         if p[0] >= 0.5:
             v.home_ned = v.pos.copy()
             return Result.ACCEPTED
-        if not (math.isfinite(p[4]) and math.isfinite(p[5]) and math.isfinite(p[6])):
+        if not _plausible(p[4], p[5], p[6]):
             return Result.DENIED
         v.home_ned = geodetic_to_ned(self.layout, self.index, p[4], p[5], p[6])
         return Result.ACCEPTED
@@ -530,7 +532,7 @@ class VehicleLink:
             if msg.req_stream_id == M.MAV_DATA_STREAM_ALL
             else [msg.req_stream_id]
         )
-        hz = float(msg.req_message_rate) if msg.start_stop else 0.0
+        hz = min(float(msg.req_message_rate), 250.0) if msg.start_stop else 0.0
         for g in groups:
             for msg_id in tm.ARDU_STREAM_GROUPS.get(g, ()):
                 self.schedule.set_rate(self.index, msg_id, hz, now_s)
@@ -578,9 +580,9 @@ class VehicleLink:
             return None
         use_pos, use_vel, use_acc = masks
         frame = int(msg.coordinate_frame)
-        pos = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-        acc = np.array([msg.afx, msg.afy, msg.afz], dtype=np.float64)
+        pos = _finite_or_nan([msg.x, msg.y, msg.z])
+        vel = _finite_or_nan([msg.vx, msg.vy, msg.vz])
+        acc = _finite_or_nan([msg.afx, msg.afy, msg.afz])
         here = self.vehicle.pos
         yaw = float(self.vehicle.phys.yaw[self.index])
         body = frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED, M.MAV_FRAME_BODY_FRD)
@@ -608,13 +610,14 @@ class VehicleLink:
         elif frame not in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
             return None
         if use_pos.any():
-            pos = geodetic_to_ned(
-                self.layout, self.index, msg.lat_int / 1e7, msg.lon_int / 1e7, alt
-            )
+            lat, lon = msg.lat_int / 1e7, msg.lon_int / 1e7
+            if not _plausible(lat, lon, alt):
+                return None
+            pos = geodetic_to_ned(self.layout, self.index, lat, lon, alt)
         else:
             pos = np.full(3, np.nan)
-        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-        acc = np.array([msg.afx, msg.afy, msg.afz], dtype=np.float64)
+        vel = _finite_or_nan([msg.vx, msg.vy, msg.vz])
+        acc = _finite_or_nan([msg.afx, msg.afy, msg.afz])
         return self._make_setpoint(pos, vel, acc, use_pos, use_vel, use_acc, msg)
 
     @staticmethod
@@ -746,6 +749,24 @@ def _param_name(raw: str | bytes) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", errors="replace")
     return raw.split("\x00", 1)[0]
+
+
+def _plausible(lat: float, lon: float, alt: float) -> bool:
+    """A geodetic point worth converting: on the globe, within 100 km of sea level."""
+    return (
+        math.isfinite(lat)
+        and math.isfinite(lon)
+        and math.isfinite(alt)
+        and -90.0 <= lat <= 90.0
+        and -180.0 <= lon <= 180.0
+        and abs(alt) < 1e5
+    )
+
+
+def _finite_or_nan(values: list[float]) -> F64:
+    a = np.array(values, dtype=np.float64)
+    a[~np.isfinite(a)] = np.nan
+    return a
 
 
 def _rot_yaw(v: F64, yaw: float) -> F64:

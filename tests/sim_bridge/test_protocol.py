@@ -177,3 +177,67 @@ def test_non_finite_setpoint_fields_are_not_given_and_never_reach_the_physics() 
     assert v.mode is Mode.OFFBOARD
     assert np.isfinite(emu.phys.pos).all() and np.isfinite(emu.phys.yaw).all()
     assert np.hypot(*emu.phys.vel[0, :2]) <= 12.0 * 1.05  # limits hold
+
+
+def test_fuzzed_fields_of_handled_messages_never_raise() -> None:
+    import random
+
+    rng = random.Random(11)
+    specials = [math.nan, math.inf, -math.inf, 1e30, -1e30, 0.0, 1.0, -1.0, 129.0, 21196.0]
+
+    def f() -> float:
+        return rng.choice(specials) if rng.random() < 0.5 else rng.uniform(-1e4, 1e4)
+
+    commands = [400, 22, 21, 20, 176, 17, 192, 178, 179, 511, 510, 512, 520, 31000]
+    for autopilot in ("px4", "ardupilot"):
+        emu = _emu(autopilot)
+        link = emu.links[0]
+        for k in range(600):
+            kind = k % 6
+            if kind == 0:
+                msg = ENC.command_long_encode(
+                    1, 1, rng.choice(commands), 0, *[f() for _ in range(7)]
+                )
+            elif kind == 1:
+                msg = ENC.command_int_encode(
+                    1,
+                    1,
+                    rng.choice([0, 1, 3, 5, 6, 7]),
+                    rng.choice(commands),
+                    0,
+                    0,
+                    *[f() for _ in range(4)],
+                    rng.randint(-(2**31), 2**31 - 1),
+                    rng.randint(-(2**31), 2**31 - 1),
+                    f(),
+                )
+            elif kind == 2:
+                msg = ENC.set_position_target_local_ned_encode(
+                    0,
+                    1,
+                    1,
+                    rng.choice([0, 1, 7, 8, 9, 12, 21]),
+                    rng.randrange(1 << 16),
+                    *[f() for _ in range(11)],
+                )
+            elif kind == 3:
+                msg = ENC.set_position_target_global_int_encode(
+                    0,
+                    1,
+                    1,
+                    rng.choice([0, 3, 5, 6, 11]),
+                    rng.randrange(1 << 16),
+                    rng.randint(-(2**31), 2**31 - 1),
+                    rng.randint(-(2**31), 2**31 - 1),
+                    *[f() for _ in range(9)],
+                )
+            elif kind == 4:
+                name = rng.choice([s.name for s in link.vehicle.params.specs] + ["NOPE"])
+                msg = ENC.param_set_encode(1, 1, name.encode(), f(), rng.choice([1, 2, 6, 9, 42]))
+            else:
+                msg = ENC.set_mode_encode(1, rng.randrange(256), rng.randrange(1 << 32))
+            _handle(emu, msg)
+            if k % 50 == 0:
+                emu.advance(emu.now_s + 0.5)
+                emu.emit_telemetry()
+        assert np.isfinite(emu.phys.pos).all()
