@@ -36,7 +36,7 @@ class Config:
     control_hz: float = 50.0
     lag_s: float = 0.25
     boot_s: float = 3.0
-    offboard_warmup_s: float = 1.0
+    offboard_warmup_s: float = 0.0
     origin_offset_m: float = 4.0
     stats_s: float = 0.0
 
@@ -215,8 +215,9 @@ def parser() -> argparse.ArgumentParser:
     m.add_argument(
         "--offboard-warmup-s",
         type=float,
-        default=1.0,
-        help="PX4: setpoint stream needed before OFFBOARD is accepted (default 1 s)",
+        default=0.0,
+        help="PX4: age of the setpoint stream needed before OFFBOARD is accepted "
+        "(default 0: a recent setpoint suffices, as in PX4's commander; 1 = the PX4 docs' rule)",
     )
     m.add_argument(
         "--origin-offset-m",

@@ -76,7 +76,9 @@ class Timing:
     """Autopilot timings that are not parameters [s of simulated time]."""
 
     boot_s: float = 3.0  # until GPS fix, EKF origin and home: armable afterwards
-    offboard_warmup_s: float = 1.0  # setpoint stream needed before OFFBOARD is accepted
+    # Setpoint stream age needed before OFFBOARD is accepted. PX4's commander accepts as soon as
+    # the last setpoint is recent (offboard_control_mode within its timeout), so 0 by default.
+    offboard_warmup_s: float = 0.0
     ardu_land_disarm_s: float = 1.0  # ArduCopter disarms this long after touching down
 
 

@@ -142,9 +142,10 @@ async def _fly(latest: Latest, act: Any, off: Any, par: Any) -> None:
     await act.hold()
     assert latest.get("mode") == FlightMode.HOLD
 
-    # Offboard: a velocity setpoint is streamed by MAVSDK; PX4 wants ~1 s of it before switching.
+    # Offboard the way MAVSDK's own example does it: one setpoint (MAVSDK keeps streaming it),
+    # then start at once. PX4 accepts because the last setpoint is recent.
     await off.set_velocity_ned(VelocityNedYaw(1.5, -0.5, 0.0, 0.0))
-    await _start_offboard(off)
+    await off.start()
     await wait_until(lambda: latest.get("mode") == FlightMode.OFFBOARD, 5, "offboard mode")
     assert await off.is_active()
     await wait_until(

@@ -102,14 +102,16 @@ def test_steps_are_deterministic_and_vectorised() -> None:
     assert a.vel[2, 0] == pytest.approx(1.0, abs=1e-9)  # acceleration-only axis
 
 
-def _vehicle(flavour: Flavour = Flavour.PX4) -> Vehicle:
+def _vehicle(flavour: Flavour = Flavour.PX4, warmup_s: float = 1.0) -> Vehicle:
     from sim_bridge.params import ARDUCOPTER_PARAMS
 
     ph = Physics(1)
     ph.place(0, np.array([1.0, 2.0, 0.5]))
     specs = PX4_PARAMS if flavour is Flavour.PX4 else ARDUCOPTER_PARAMS
     enc = Encoding.BYTEWISE if flavour is Flavour.PX4 else Encoding.CAST
-    return Vehicle(0, flavour, ParamStore(specs, enc), ph, Timing(boot_s=2.0))
+    return Vehicle(
+        0, flavour, ParamStore(specs, enc), ph, Timing(boot_s=2.0, offboard_warmup_s=warmup_s)
+    )
 
 
 def _fly(v: Vehicle, t0: float, seconds: float, on_tick: object = None) -> float:
@@ -150,6 +152,21 @@ def test_px4_arming_takeoff_offboard_warmup_and_loss() -> None:
     v.land(t)
     t = _fly(v, t, 12.0)
     assert not v.armed and v.on_ground  # disarmed COM_DISARM_LAND after touchdown
+
+
+def test_px4_default_offboard_needs_only_a_recent_setpoint() -> None:
+    """PX4's commander accepts OFFBOARD once the last setpoint is recent (MAVSDK's usual flow)."""
+    v = _vehicle(warmup_s=Timing().offboard_warmup_s)
+    assert v.arm(2.0) is Result.ACCEPTED
+    assert v.takeoff(2.0, v.params["MIS_TAKEOFF_ALT"]) is Result.ACCEPTED
+    t = _fly(v, 2.0, 6.0)
+    assert v.set_mode(t, Mode.OFFBOARD) is Result.TEMPORARILY_REJECTED  # no stream at all
+    sp = Setpoint(np.full(3, np.nan), np.array([1.0, 0.0, 0.0]), np.zeros(3))
+    v.external_setpoint(t, sp)
+    assert v.set_mode(t + 0.01, Mode.OFFBOARD) is Result.ACCEPTED
+    t = _fly(v, t, 2.0)  # the stream stops: offboard loss after COM_OF_LOSS_T
+    assert v.mode is Mode.HOLD
+    assert v.set_mode(t, Mode.OFFBOARD) is Result.TEMPORARILY_REJECTED  # stale stream
 
 
 def test_ardupilot_guided_timeout_stops_but_stays_guided() -> None:
