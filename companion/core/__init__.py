@@ -6,6 +6,8 @@ Public API:
     advance(params, q, v, u, dt_s) -> (q, v)          semi-implicit Euler with velocity limits
     goals(params, q, present=None) -> (N, 3)         target (leader) / slots (followers)
     arrived(params, q, v, present=None) -> bool      the one success test
+    leader_arrived(params, q, v, present=None) -> bool   its leader half
+    slot_status(params, q, v, present=None) -> (in_slot (N,), obstructed (N,))   its follower half
     tracking_errors(params, q) -> (N,)
     energy(params, q, v, goal=None, present=None) -> float   eq. 18
     energy_series(params, q, v), tracking_error_series(params, q)   the same along (T, N, 3)
@@ -24,6 +26,8 @@ from companion.core.control import (
     energy,
     energy_series,
     goals,
+    leader_arrived,
+    slot_status,
     tracking_error_series,
     tracking_errors,
 )
@@ -42,6 +46,8 @@ __all__ = [
     "energy",
     "energy_series",
     "goals",
+    "leader_arrived",
+    "slot_status",
     "tracking_error_series",
     "tracking_errors",
 ]

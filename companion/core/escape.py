@@ -14,6 +14,8 @@ Per vehicle, with N_hat the unit resultant repulsion and g_hat the unit goal dir
   the way out first leads away from the goal);
 - a vehicle that had an axis keeps it when the goal is again nearly straight behind the
   obstacle (|t0| < 0.3): it goes on turning the same way (no dithering in concave traps);
+- once the leader has arrived (within the goal radius and slower than goal speed) no
+  follower field triggers and an active one is released: there is nowhere better to go;
 - release: no obstacle in range, back within the trigger distance of the goal, or the goal
   no longer opposed (N_hat . g_hat > -release_cos)
   AND closer to the goal than at activation (so a concave trap is left, not just its rim),
@@ -99,6 +101,13 @@ def update_escape(
     dg = np.sqrt(np.einsum("ik,ik->i", to_goal, to_goal))
     near = present & (fr_n > 1e-9)
     any_near = bool(near.any())
+    # the leader has arrived (at the target and slow): there is no better place for a follower
+    # to escape to, so no follower field (re)triggers and an active one is released
+    lead_done = (
+        bool(present[leader])
+        and float(dg[leader]) <= ep.goal_radius_m
+        and float(v[leader] @ v[leader]) <= ep.goal_speed_m_s**2
+    )
 
     # no-progress windows (kept running everywhere, cheap)
     win_ref = state.window_ref_m
@@ -112,9 +121,16 @@ def update_escape(
         win_ref = np.where(done | (first & present), dg, win_ref)
         win_start = np.where(done, t_s, win_start)
 
-    # a stuck leader (no progress, not at the target) lets its followers escape as soon as
-    # they are off their slots: the whole formation may be held by one blocked follower
-    if bool(no_progress[leader]) and present[leader] and dg[leader] > trigger_min_m[leader]:
+    # a stuck leader (no progress, itself near an obstacle, farther than d* from the target)
+    # lets its followers escape as soon as they are off their slots: the whole formation may be
+    # held by one blocked follower (narrow gap). A leader held only by its followers, or one
+    # near the target (an obstructed slot displaces the equilibrium), does not: letting every
+    # follower escape there tangles them among the balls
+    if (
+        bool(no_progress[leader])
+        and bool(near[leader])
+        and dg[leader] > max(trigger_min_m[leader], ep.relax_beyond_m)
+    ):
         lead_row = trigger_min_m[leader]
         trigger_min_m = np.full_like(trigger_min_m, ep.stuck_follower_min_m)
         trigger_min_m[leader] = lead_row
@@ -127,6 +143,8 @@ def update_escape(
         vv = np.einsum("ik,ik->i", v, v)
         stalled = (fc <= ep.eta * ep.eta) & (vv <= ep.stall_speed * ep.stall_speed)
         maybe = near & (dg > trigger_min_m) & (stalled | no_progress)
+        if lead_done:
+            maybe[np.arange(len(maybe)) != leader] = False
     if not any_active and not (any_near and maybe.any()):
         if not np.isnan(state.candidate_since_s).all():
             cand_since = np.where(present, np.nan, state.candidate_since_s)
@@ -171,6 +189,7 @@ def update_escape(
                 | (dg <= trigger_min_m)
                 | ((cosg > -ep.release_cos) & (dg < state.start_dist_m))
                 | (t_s - state.since_s >= ep.timeout_s)
+                | (lead_done & (np.arange(len(dg)) != leader))
             )
         )
         if release.any():

@@ -82,6 +82,7 @@ def control_params(
         goal_radius_m=tol_.goal_radius_m,
         goal_speed_m_s=tol_.goal_speed_m_s,
         slot_tolerance_m=tol_.slot_tolerance_m,
+        settled_force_m_s2=tol_.settled_force_m_s2,
         escape=EscapeParams(
             enabled=method == "rotating",
             k_e=g.k_e,
@@ -98,6 +99,9 @@ def control_params(
             cooldown_s=esc.cooldown_s,
             max_activations=esc.max_activations,
             stuck_follower_min_m=tol_.slot_tolerance_m,
+            goal_radius_m=tol_.goal_radius_m,
+            goal_speed_m_s=tol_.goal_speed_m_s,
+            relax_beyond_m=g.d_star_m,
         ),
         trigger_min_m=_frozen(tol),
         all_present=everyone,

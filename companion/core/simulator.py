@@ -135,7 +135,8 @@ def simulate(mission: Mission, *, escape: Literal["none", "rotating"] | None = N
     period = 1.0 / sim.sample_hz
     next_sample = 0.0
     arrived_since: float | None = None
-    goal_r2 = p.goal_radius_m**2
+    # arrived() accepts a leader up to d* off when an obstructed slot displaces the formation
+    goal_r2 = max(p.goal_radius_m, p.d_star_m) ** 2
     best = float(np.linalg.norm(q[lead] - target))
     best_t = 0.0
     progress_min = mission.escape.progress_min_m

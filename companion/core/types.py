@@ -39,6 +39,9 @@ class EscapeParams:
     cooldown_s: float
     max_activations: int
     stuck_follower_min_m: float  # follower trigger distance while the leader is stuck [m]
+    goal_radius_m: float  # leader within this of the target and ...
+    goal_speed_m_s: float  # ... slower than this: followers do not escape (any more)
+    relax_beyond_m: float  # a stuck leader relaxes the followers' trigger only this far out [m]
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,6 +89,7 @@ class ControlParams:
     goal_radius_m: float
     goal_speed_m_s: float
     slot_tolerance_m: float
+    settled_force_m_s2: float  # net force under which a follower at an obstructed slot settled
     escape: EscapeParams
     trigger_min_m: FloatArray  # (N,) no escape trigger closer to the goal than this [m]
     all_present: BoolArray  # (N,) all True

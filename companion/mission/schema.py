@@ -162,6 +162,8 @@ class Tolerances(_Model):
     goal_radius_m: PosNum = 1.0
     goal_speed_m_s: PosNum = 0.5
     slot_tolerance_m: PosNum = 0.5
+    # a follower held off an obstructed slot counts as in it once its net force is below this
+    settled_force_m_s2: PosNum = 0.3
 
 
 class Sim(_Model):

@@ -58,6 +58,26 @@ def arrived_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
     )
 
 
+def obstructed_slots(trajectory: Trajectory, mission: Mission) -> list[str]:
+    """Followers that ended (last sample) at an obstructed slot: outside the slot tolerance
+    but settled at the equilibrium the obstacle allows (companion.core.control.slot_status).
+
+    Vehicles without finite data in the last sample are left out (not present).
+    """
+    from companion.core.control import slot_status
+    from companion.core.params import control_params
+
+    if trajectory.n_samples == 0:
+        return []
+    q = trajectory.q_m[-1]
+    v = trajectory.v_m_s[-1]
+    present = np.isfinite(q).all(axis=1) & np.isfinite(v).all(axis=1)
+    qz = np.where(present[:, None], q, 0.0)
+    vz = np.where(present[:, None], v, 0.0)
+    _, obstructed = slot_status(control_params(mission), qz, vz, present)
+    return [trajectory.vehicle_ids[i] for i in np.flatnonzero(obstructed)]
+
+
 def build_summary(
     mission: Mission,
     trajectory: Trajectory,
@@ -82,6 +102,7 @@ def build_summary(
         "escape_method": mission.escape.method,
     }
     summary.update(metrics)
+    summary["obstructed_slots"] = obstructed_slots(trajectory, mission)
     summary["wall_time_s"] = float(wall_time_s)
     sim = summary["sim_time_s"]
     summary["realtime_factor"] = sim / wall_time_s if wall_time_s > 0 else None

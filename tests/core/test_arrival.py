@@ -1,0 +1,124 @@
+"""Arrival at obstructed slots (a follower settles where the obstacle lets it) and no follower
+escape once the leader has arrived."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from companion.core import EscapeState, control_params, control_step, slot_status
+from companion.core.simulator import SimResult, simulate
+from companion.core.types import ControlParams
+from companion.report.writer import build_summary
+from tests.core.helpers import make_mission
+
+# F1's final slot is (91.34, -5, 30); this ball's surface is 3 m from it (P_o = 15 m)
+NEAR_SLOT = {"balls": [{"center_m": [91.34, -12.0, 30.0], "radius_m": 4.0}]}
+
+
+@pytest.fixture(scope="module")
+def obstructed_run() -> tuple[Any, SimResult]:
+    m = make_mission(obstacles=NEAR_SLOT).with_escape("rotating")
+    return m, simulate(m)
+
+
+def test_a_follower_at_an_obstructed_slot_arrives_and_its_error_is_reported(
+    obstructed_run: tuple[Any, SimResult],
+) -> None:
+    m, r = obstructed_run
+    assert r.reached and r.stop_reason == "arrived"
+    summary = build_summary(m, r.trajectory, wall_time_s=1.0, reached=r.reached)
+    # the true error is reported, not hidden: the repulsion holds F1 off its slot
+    assert summary["final_tracking_error_m"] > m.tolerances.slot_tolerance_m
+    assert "F1" in summary["obstructed_slots"]
+    assert summary["collisions"] == 0
+    err = r.trajectory.tracking_error_m[-1]
+    assert err[1] == pytest.approx(summary["final_tracking_error_m"])
+
+
+def _settled_state(p: ControlParams, r: SimResult) -> tuple[np.ndarray, np.ndarray]:
+    return r.trajectory.q_m[-1].copy(), r.trajectory.v_m_s[-1].copy()
+
+
+def test_obstructed_slot_needs_a_slow_settled_follower(
+    obstructed_run: tuple[Any, SimResult],
+) -> None:
+    m, r = obstructed_run
+    p = control_params(m)
+    q, v = _settled_state(p, r)
+    in_slot, obstructed = slot_status(p, q, v)
+    assert in_slot[1] and obstructed[1]
+    moving = v.copy()
+    moving[1] = [1.0, 0.0, 0.0]  # faster than goal speed
+    in_slot, obstructed = slot_status(p, q, moving)
+    assert not in_slot[1] and not obstructed[1]
+    pushed = q.copy()
+    pushed[1] += [0.0, 3.0, 0.0]  # off the equilibrium: the net force is large
+    in_slot, obstructed = slot_status(p, pushed, v)
+    assert not in_slot[1] and not obstructed[1]
+
+
+def test_a_follower_off_a_free_slot_is_not_in_it() -> None:
+    # no ball anywhere near the final slots: only the slot tolerance counts
+    m = make_mission(obstacles={"balls": [{"center_m": [50.0, 40.0, 30.0], "radius_m": 4.0}]})
+    p = control_params(m)
+    q = np.array([p.target_m, p.target_m + p.offsets_m[1], p.target_m + p.offsets_m[2]])
+    q[1] += [0.0, 0.8, 0.0]
+    in_slot, obstructed = slot_status(p, q, np.zeros_like(q))
+    assert not in_slot[1] and not obstructed.any()
+    assert in_slot[2] and not in_slot[0]
+
+
+# F1 stuck behind a ball between it and its slot: the follower detector fires unless the
+# leader has arrived.
+BEHIND = {"balls": [{"center_m": [85.0, -5.0, 30.0], "radius_m": 3.0}]}
+
+
+def _hold_follower(leader_at_m: list[float], seconds: float) -> list[bool]:
+    m = make_mission(obstacles=BEHIND).with_escape("rotating")
+    p = control_params(m)
+    q = np.array(
+        [
+            leader_at_m,
+            [75.0, -5.0, 30.0],  # F1, 16 m behind its slot, the ball in between
+            np.asarray(leader_at_m) + p.offsets_m[2],
+        ]
+    )
+    esc = EscapeState.initial(p.n)
+    active = []
+    for k in range(int(seconds * 100) + 1):
+        out = control_step(p, q, np.zeros_like(q), k * 0.01, esc)
+        esc = out.escape
+        active.append(bool(esc.active[1]))
+    return active
+
+
+def test_a_follower_escapes_while_the_leader_has_not_arrived() -> None:
+    # the leader 3 m short of the target (outside the goal radius): F1 is trapped, it escapes
+    active = _hold_follower([97.0, 0.0, 30.0], 6.0)
+    assert any(active)
+
+
+def test_no_follower_escape_once_the_leader_has_arrived() -> None:
+    active = _hold_follower([100.0, 0.0, 30.0], 6.0)
+    assert not any(active)
+
+
+def test_an_active_follower_field_is_released_when_the_leader_arrives() -> None:
+    m = make_mission(obstacles=BEHIND).with_escape("rotating")
+    p = control_params(m)
+    away = np.array([97.0, 0.0, 30.0])
+    q = np.array([away, [75.0, -5.0, 30.0], away + p.offsets_m[2]])
+    esc = EscapeState.initial(p.n)
+    k = 0
+    while not esc.active[1]:
+        esc = control_step(p, q, np.zeros_like(q), k * 0.01, esc).escape
+        k += 1
+        assert k < 1000, "the follower never escaped"
+    q[0] = p.target_m
+    q[2] = p.target_m + p.offsets_m[2]
+    out = control_step(p, q, np.zeros_like(q), k * 0.01, esc)
+    assert not out.escape.active[1]
+    assert np.all(out.f_escape[1] == 0.0)
