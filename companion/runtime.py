@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -27,6 +28,7 @@ from companion.fly.phases import (
     Timeouts,
 )
 from companion.mavlink.api import VehicleLink
+from companion.mavlink.limits import AutopilotLimits, raise_limits, read_limits
 from companion.mavlink.types import GeoPoint, Kinematics
 from companion.mavlink.url import parse_link_url
 from companion.mission import Mission, load_mission
@@ -52,7 +54,7 @@ class CompanionConfig:
     log_dir: Path | None = None
     rate_hz: float = 25.0
     state_hz: float = 10.0
-    telemetry_hz: float = 50.0
+    telemetry_hz: float | None = None  # LOCAL_POSITION_NED rate; None: the control rate
     escape: Literal["none", "rotating"] | None = None
     stop_action: Literal["hold", "land"] = "hold"
     swarm_timeout_s: float = 60.0
@@ -60,6 +62,7 @@ class CompanionConfig:
     connect_timeout_s: float = 30.0
     assemble_tol_m: float = 0.05  # in place before "go": start (leader) / slot (followers)
     assemble_speed_m_s: float = 0.05
+    raise_limits: bool = False  # configure the autopilot's speed/accel limits for the mission
     lost_grace_s: float = 2.0  # offline this long (vehicle time) before a vehicle counts as lost
 
 
@@ -69,13 +72,17 @@ async def open_link(cfg: CompanionConfig, name: str) -> AsyncIterator[VehicleLin
     if cfg.link == "mavsdk":
         from companion.mavlink.mavsdk_link import MavsdkLink
 
-        async with MavsdkLink(url, name=name, telemetry_hz=cfg.telemetry_hz) as mlink:
+        async with MavsdkLink(
+            url, name=name, telemetry_hz=cfg.telemetry_hz or cfg.rate_hz
+        ) as mlink:
             await mlink.wait_connected(cfg.connect_timeout_s)
             yield mlink
     else:
         from companion.mavlink.link import MavlinkLink
 
-        async with MavlinkLink(url, name=name, telemetry_hz=cfg.telemetry_hz) as plink:
+        async with MavlinkLink(
+            url, name=name, telemetry_hz=cfg.telemetry_hz or cfg.rate_hz
+        ) as plink:
             await plink.wait_connected(cfg.connect_timeout_s)
             yield plink
 
@@ -117,14 +124,13 @@ class Companion:
         self.start_m = np.asarray(self.mission.vehicles[self.index].start_m, dtype=float)
         leader_start = np.asarray(self.mission.vehicles[self.leader].start_m, dtype=float)
         fence = self.mission.limits.geofence
-        self.controller = Controller(
-            self.params,
-            self.index,
-            start_m=leader_start,
-            geofence=None
+        self._leader_start = leader_start
+        self._fence = (
+            None
             if fence is None
-            else (np.asarray(fence.min_m, dtype=float), np.asarray(fence.max_m, dtype=float)),
+            else (np.asarray(fence.min_m, dtype=float), np.asarray(fence.max_m, dtype=float))
         )
+        self.controller = self._make_controller()
         neigh = {ids[j] for j in np.flatnonzero(self.params.adjacency[self.index])}
         self.sources = neigh | {ids[self.leader]}
         sim = self.mission.sim
@@ -158,6 +164,51 @@ class Companion:
         self.ticks = 0
         self.last_setpoint_enu: tuple[np.ndarray, np.ndarray] | None = None
 
+    def _make_controller(self) -> Controller:
+        return Controller(self.params, self.index, start_m=self._leader_start, geofence=self._fence)
+
+    async def _adopt_limits(self, link: VehicleLink) -> None:
+        """Fly within the autopilot's own limits too: a reference the vehicle cannot follow
+        would run away from it. With ``raise_limits`` the autopilot is first configured for the
+        mission (a limit below the mission's is raised to it; none is ever lowered)."""
+        lim = self.mission.limits
+        if self.cfg.raise_limits:
+            want = AutopilotLimits(lim.v_max_m_s, lim.climb_m_s, lim.descent_m_s, lim.a_max_m_s2)
+            ap = await raise_limits(link, want)
+        else:
+            ap = await read_limits(link)
+
+        def tighter(mission_value: float, autopilot_value: float | None) -> float:
+            return mission_value if autopilot_value is None else min(mission_value, autopilot_value)
+
+        p = self.params
+        eff = dataclasses.replace(
+            p,
+            v_max_m_s=tighter(p.v_max_m_s, ap.v_xy_m_s),
+            climb_m_s=tighter(p.climb_m_s, ap.climb_m_s),
+            descent_m_s=tighter(p.descent_m_s, ap.descent_m_s),
+            a_max_m_s2=tighter(p.a_max_m_s2, ap.a_xy_m_s2),
+        )
+        self.vlog.event(
+            None,
+            "limits",
+            autopilot=dataclasses.asdict(ap),
+            effective={
+                "v_max_m_s": eff.v_max_m_s,
+                "climb_m_s": eff.climb_m_s,
+                "descent_m_s": eff.descent_m_s,
+                "a_max_m_s2": eff.a_max_m_s2,
+            },
+        )
+        if eff != p:
+            log.warning(
+                "%s: the autopilot's limits are tighter than the mission's: flying with "
+                "v_max %.2f m/s, climb %.2f, descent %.2f, a_max %.2f m/s^2",
+                self.id, eff.v_max_m_s, eff.climb_m_s, eff.descent_m_s, eff.a_max_m_s2,
+            )  # fmt: skip
+            self.params = eff
+            self.controller = self._make_controller()
+
     # -- the top ---------------------------------------------------------------------------
 
     async def run(self) -> int:
@@ -175,6 +226,7 @@ class Companion:
                 ):
                     self.bus, self.link = bus, link
                     vlog.event(None, "connected", peer=link.peer, flavour=link.flavour.name)
+                    await self._adopt_limits(link)
                     try:
                         async with asyncio.TaskGroup() as tg:
                             await self._loop(tg)

@@ -35,6 +35,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--escape", choices=("none", "rotating"), default=None)
     p.add_argument(
+        "--raise-limits",
+        action="store_true",
+        help="raise the autopilot's speed/acceleration limits (MPC_*/WPNAV_*) that are below "
+        "the mission's (none is lowered); without it the companion flies within them",
+    )
+    p.add_argument(
         "--on-stop",
         choices=("hold", "land"),
         default="hold",
@@ -69,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         log_dir=args.log,
         rate_hz=args.rate,
         state_hz=args.state_rate,
+        raise_limits=args.raise_limits,
         escape=args.escape,
         stop_action=args.on_stop,
         swarm_timeout_s=args.swarm_timeout,

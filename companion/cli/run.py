@@ -34,6 +34,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--gcs-port", type=int, default=None, help="emulator also streams to 127.0.0.1:PORT (QGC)"
     )
+    p.add_argument(
+        "--keep-autopilot-limits",
+        action="store_true",
+        help="do not configure the emulated autopilots' speed/acceleration limits for the mission",
+    )
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--timeout", type=float, default=None, help="give up after this many wall s")
     p.set_defaults(func=run)
@@ -77,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
             plots=not args.no_plots,
             timeout_s=args.timeout,
             gcs_port=args.gcs_port,
+            raise_limits=not args.keep_autopilot_limits,
         )
         return asyncio.run(Supervisor(mission, opts).run())
     except UsageError as exc:

@@ -46,6 +46,7 @@ class RunOptions:
     timeout_s: float | None = None
     ready_timeout_s: float = 60.0
     gcs_port: int | None = None
+    raise_limits: bool = True
 
 
 def free_tcp_port() -> int:
@@ -320,6 +321,7 @@ class Supervisor:
                     "--rate", f"{opts.rate_hz:g}",
                     "--state-rate", f"{opts.state_hz:g}",
                     "--escape", opts.escape,
+                    *(["--raise-limits"] if opts.raise_limits else []),
                 ]  # fmt: skip
                 c = Child(vid, argv, vdirs[vid] / "companion.log")
                 await c.start(pumps, wait_ready_s=None)

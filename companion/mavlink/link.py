@@ -304,6 +304,27 @@ class MavlinkLink:
         finally:
             self._params.pop(name, None)
 
+    async def get_param(self, name: str) -> float:
+        """PARAM_REQUEST_READ until the PARAM_VALUE with that name comes back."""
+        assert self._target is not None
+        fut: asyncio.Future[float] = asyncio.get_running_loop().create_future()
+        self._params[name] = fut
+        try:
+            for _ in range(self._cmd_retries + 1):
+                self._send(
+                    self._codec.mav.param_request_read_encode(
+                        self._target[0], self._target[1], name.encode(), -1
+                    )
+                )
+                try:
+                    async with asyncio.timeout(self._cmd_timeout_s):
+                        return await asyncio.shield(fut)
+                except TimeoutError:
+                    continue
+            raise WaitTimeout(f"PARAM_VALUE {name} from {self.peer}")
+        finally:
+            self._params.pop(name, None)
+
     async def _wait_heartbeat(self, pred: Any, what: str, timeout_s: float = 5.0) -> None:
         try:
             async with asyncio.timeout(timeout_s):
@@ -334,10 +355,16 @@ class MavlinkLink:
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
             mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: 5.0,
+            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+            # not used by the companion: off on this link (-1), to save both ends' CPU
+            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: -1.0,
+            mavlink.MAVLINK_MSG_ID_VFR_HUD: -1.0,
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: -1.0,
         }
         for msg_id, hz in rates.items():
+            interval_us = -1.0 if hz < 0 else 1e6 / hz
             try:
-                await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+                await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
             except (CommandRejected, WaitTimeout) as exc:
                 log.warning("%s: stream request for message %d: %s", self._name, msg_id, exc)
         for msg_id in (

@@ -263,6 +263,28 @@ class MavsdkLink:
             code = int(getattr(res, "value", -1))
             raise CommandRejected(f"action {what}", code, str(res), self.peer) from None
 
+    async def get_param(self, name: str) -> float:
+        from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
+
+        try:
+            async with asyncio.timeout(10.0):
+                return float(await ParamAsync(self._system).get_param_float(name))
+        except TimeoutError:
+            raise WaitTimeout(f"parameter {name} from {self.peer}") from None
+        except ParamError as exc:
+            raise CommandRejected(f"get_param {name}", -1, str(exc.result), self.peer) from None
+
+    async def set_param(self, name: str, value: float) -> None:
+        from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
+
+        try:
+            async with asyncio.timeout(10.0):
+                await ParamAsync(self._system).set_param_float(name, value)
+        except TimeoutError:
+            raise WaitTimeout(f"parameter {name} set on {self.peer}") from None
+        except ParamError as exc:
+            raise CommandRejected(f"set_param {name}", -1, str(exc.result), self.peer) from None
+
     async def arm(self) -> None:
         await self._act("arm", self._action.arm)
 

@@ -1,0 +1,59 @@
+"""The autopilot's own speed and acceleration limits (parameters), per flavour, in SI units."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from companion.errors import CommandRejected, WaitTimeout
+from companion.mavlink.api import VehicleLink
+
+log = logging.getLogger(__name__)
+
+# limit -> (parameter, scale to SI) per flavour
+PARAMS: dict[str, dict[str, tuple[str, float]]] = {
+    "px4": {
+        "v_xy_m_s": ("MPC_XY_VEL_MAX", 1.0),
+        "climb_m_s": ("MPC_Z_VEL_MAX_UP", 1.0),
+        "descent_m_s": ("MPC_Z_VEL_MAX_DN", 1.0),
+        "a_xy_m_s2": ("MPC_ACC_HOR", 1.0),
+    },
+    "ardupilot": {
+        "v_xy_m_s": ("WPNAV_SPEED", 0.01),
+        "climb_m_s": ("WPNAV_SPEED_UP", 0.01),
+        "descent_m_s": ("WPNAV_SPEED_DN", 0.01),
+        "a_xy_m_s2": ("WPNAV_ACCEL", 0.01),
+    },
+}
+
+
+@dataclass(frozen=True, slots=True)
+class AutopilotLimits:
+    """What the autopilot lets a setpoint do (None: not readable)."""
+
+    v_xy_m_s: float | None = None
+    climb_m_s: float | None = None
+    descent_m_s: float | None = None
+    a_xy_m_s2: float | None = None
+
+
+async def read_limits(link: VehicleLink) -> AutopilotLimits:
+    values: dict[str, float | None] = {}
+    for key, (name, scale) in PARAMS[link.flavour.name].items():
+        try:
+            values[key] = await link.get_param(name) * scale
+        except (CommandRejected, WaitTimeout) as exc:
+            log.warning("%s: cannot read %s: %s", link.peer, name, exc)
+            values[key] = None
+    return AutopilotLimits(**values)
+
+
+async def raise_limits(link: VehicleLink, wanted: AutopilotLimits) -> AutopilotLimits:
+    """Raise every autopilot limit that is below ``wanted`` (never lowers one); re-read."""
+    have = await read_limits(link)
+    for key, (name, scale) in PARAMS[link.flavour.name].items():
+        want, got = getattr(wanted, key), getattr(have, key)
+        if want is not None and got is not None and got < want - 1e-6:
+            log.info("%s: raising %s from %g to %g", link.peer, name, got / scale, want / scale)
+            await link.set_param(name, want / scale)
+    return await read_limits(link)
