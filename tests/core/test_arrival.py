@@ -122,3 +122,37 @@ def test_an_active_follower_field_is_released_when_the_leader_arrives() -> None:
     out = control_step(p, q, np.zeros_like(q), k * 0.01, esc)
     assert not out.escape.active[1]
     assert np.all(out.f_escape[1] == 0.0)
+
+
+def _follower_escapes_behind_a_ball(ball_near_leader: bool) -> bool:
+    """Leader held still 50 m from the target (no progress), F1 5 m behind its slot with a
+    small ball in between: does F1's field trigger within 10 s?"""
+    balls = [{"center_m": [22.02, -15.0, 30.0], "radius_m": 1.0}]  # 30 m from the leader
+    if ball_near_leader:
+        balls.append({"center_m": [50.0, 12.0, 30.0], "radius_m": 5.0})
+    slots = [
+        {"vehicle": "F1", "distance_m": 30.0, "bearing_deg": 30.0},  # slot (24.02, -15, 30)
+        {"vehicle": "F2", "distance_m": 10.0, "bearing_deg": -30.0},
+    ]
+    m = make_mission(obstacles={"balls": balls}, formation={"slots": slots})
+    p = control_params(m.with_escape("rotating"))
+    lead = np.array([50.0, 0.0, 30.0])
+    q = np.array([lead, [19.02, -15.0, 30.0], lead + p.offsets_m[2]])
+    esc = EscapeState.initial(p.n)
+    for k in range(1001):
+        out = control_step(p, q, np.zeros_like(q), k * 0.01, esc)
+        esc = out.escape
+        assert not esc.active[0]
+        if esc.active[1]:
+            return True
+    return False
+
+
+def test_a_leader_stuck_at_an_obstacle_lets_followers_escape_off_their_slots() -> None:
+    # narrow-gap rule: the formation may be held by one blocked follower near its slot
+    assert _follower_escapes_behind_a_ball(ball_near_leader=True)
+
+
+def test_a_leader_held_only_by_its_followers_does_not_relax_their_trigger() -> None:
+    # no obstacle near the leader: F1 (5 m off, under follower_min_error_m) does not escape
+    assert not _follower_escapes_behind_a_ball(ball_near_leader=False)
