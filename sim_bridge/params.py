@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from enum import Enum
 
 MAV_PARAM_TYPE_INT8 = 2
+MAV_PARAM_TYPE_INT16 = 4
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 _INT_TYPES = {1, 2, 3, 4, 5, 6}
@@ -65,18 +66,20 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     _i("COM_RC_IN_MODE", 4, 0, 4),
 )
 
+#: ArduCopter 4.5 types: AP_Float -> REAL32, AP_Int8/16/32 -> INT8/16/32 (clients such as MAVSDK
+#: ask for an integer parameter as an int and refuse a REAL32 answer).
 ARDUCOPTER_PARAMS: tuple[ParamSpec, ...] = (
     _f("GUID_TIMEOUT", 3.0, 0.1, 5.0),  # velocity/accel target timeout [s]
     _f("WPNAV_SPEED", 1000.0, 20.0, 2000.0),  # horizontal speed [cm/s]
     _f("WPNAV_SPEED_UP", 250.0, 10.0, 1000.0),  # climb speed [cm/s]
     _f("WPNAV_SPEED_DN", 150.0, 10.0, 500.0),  # descent speed [cm/s]
     _f("WPNAV_ACCEL", 250.0, 50.0, 500.0),  # horizontal acceleration [cm/s^2]
-    _f("PILOT_ACCEL_Z", 250.0, 50.0, 500.0),  # vertical acceleration [cm/s^2]
-    _f("LAND_SPEED", 50.0, 30.0, 200.0),  # final landing speed [cm/s]
-    _f("RTL_ALT", 1500.0, 200.0, 300000.0),  # RTL altitude [cm]
-    _f("RTL_SPEED", 0.0, 0.0, 2000.0),  # 0 = WPNAV_SPEED [cm/s]
+    _i("PILOT_ACCEL_Z", 250, 50, 500, MAV_PARAM_TYPE_INT16),  # vertical acceleration [cm/s^2]
+    _i("LAND_SPEED", 50, 30, 200, MAV_PARAM_TYPE_INT16),  # final landing speed [cm/s]
+    _i("RTL_ALT", 1500, 200, 300000),  # RTL altitude [cm] (AP_Int32: MAVSDK reads it as int)
+    _i("RTL_SPEED", 0, 0, 2000, MAV_PARAM_TYPE_INT16),  # 0 = WPNAV_SPEED [cm/s]
     _i("DISARM_DELAY", 10, 0, 127, MAV_PARAM_TYPE_INT8),  # auto-disarm [s]
-    _i("SYSID_THISMAV", 1, 1, 255),
+    _i("SYSID_THISMAV", 1, 1, 255, MAV_PARAM_TYPE_INT16),
     _i("FS_GCS_ENABLE", 0, 0, 7, MAV_PARAM_TYPE_INT8),
 )
 

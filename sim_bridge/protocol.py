@@ -401,6 +401,8 @@ class VehicleLink:
             r, extra = self._get_interval(p[0])
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
             r, extra = self._request_message(p[0], now_s, snap)
+        elif cmd == M.MAV_CMD_GET_HOME_POSITION:  # deprecated, still answered by both stacks
+            r, extra = self._request_message(float(M.MAVLINK_MSG_ID_HOME_POSITION), now_s, snap)
         elif cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             r = Result.ACCEPTED
             extra = [tm.build_autopilot_version(self, snap())]
@@ -666,6 +668,7 @@ class VehicleLink:
         name = _param_name(msg.param_id)
         if store.index_of(name) is None:
             self.counters.unknown_params += 1
+            log.debug("vehicle %d: no parameter %r (no reply, as the autopilot)", self.index, name)
             return []
         return [self._param_value(name)]
 
@@ -675,6 +678,7 @@ class VehicleLink:
         idx = store.index_of(name)
         if idx is None:
             self.counters.unknown_params += 1
+            log.debug("vehicle %d: PARAM_SET of unknown %r (no reply)", self.index, name)
             return []
         if name not in ("MAV_SYS_ID", "SYSID_THISMAV"):  # would need a reboot: unchanged
             value = decode_value(float(msg.param_value), int(msg.param_type), store.encoding)

@@ -38,6 +38,7 @@ PX4_DEFAULT_RATES_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
     M.MAVLINK_MSG_ID_GPS_RAW_INT: 2.0,
     M.MAVLINK_MSG_ID_VFR_HUD: 2.0,
+    M.MAVLINK_MSG_ID_ALTITUDE: 10.0,
 }
 
 #: ArduCopter streams only the heartbeat until asked (SET_MESSAGE_INTERVAL / REQUEST_DATA_STREAM).
@@ -200,6 +201,7 @@ def build_global_position_int(v: VehicleLink, s: Snapshot) -> mav.MAVLink_messag
 
 
 def build_gps_raw_int(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message:
+    """GPS_RAW_INT; cog is always valid as both stacks send it (the heading when hovering)."""
     assert s.lat is not None and s.lon is not None and s.alt is not None
     i = v.index
     ready = v.vehicle.ready(s.t_s)
@@ -216,7 +218,7 @@ def build_gps_raw_int(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message:
         90 if ready else 0xFFFF,
         130 if ready else 0xFFFF,
         int(round(gs * 100.0)),
-        cog if gs > 0.2 else 0xFFFF,
+        cog if gs > 0.2 else int(round(math.degrees(float(s.yaw[i])) % 360.0 * 100.0)) % 36000,
         12 if ready else 3,
         int(round((alt + v.geoid_sep_m) * 1000.0)) if ready else 0,
         500 if ready else 0,
@@ -330,6 +332,23 @@ def build_vfr_hud(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
     return mav.MAVLink_vfr_hud_message(gs, gs, hdg, thr, float(s.alt[i]), float(-q[2]))
 
 
+def build_altitude(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
+    """ALTITUDE as PX4 fills it: AMSL, local (up), above home; no terrain or range sensor."""
+    if s.alt is None or not v.vehicle.ready(s.t_s):
+        return None
+    i = v.index
+    amsl = float(s.alt[i])
+    return mav.MAVLink_altitude_message(
+        s.time_usec,
+        amsl,
+        amsl,
+        float(-s.pos[i, 2]),
+        amsl - v.home_alt_m(),
+        math.nan,
+        math.nan,
+    )
+
+
 def build_ekf_status_report(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message:
     """ArduPilot's EKF health: all estimates good once booted, nothing before."""
     if not v.vehicle.ready(s.t_s):
@@ -380,6 +399,7 @@ BUILDERS: dict[int, Builder] = {
     M.MAVLINK_MSG_ID_BATTERY_STATUS: build_battery_status,
     M.MAVLINK_MSG_ID_VFR_HUD: build_vfr_hud,
     M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: build_ekf_status_report,
+    M.MAVLINK_MSG_ID_ALTITUDE: build_altitude,
     M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: build_autopilot_version,
 }
 
@@ -389,6 +409,7 @@ NEEDS_GEODETIC = frozenset(
         M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
         M.MAVLINK_MSG_ID_GPS_RAW_INT,
         M.MAVLINK_MSG_ID_VFR_HUD,
+        M.MAVLINK_MSG_ID_ALTITUDE,
     }
 )
 

@@ -79,6 +79,8 @@ async def test_mavsdk_full_flight() -> None:
                 tg.create_task(latest.follow("mode", tel.subscribe_flight_mode())),
                 tg.create_task(latest.follow("landed", tel.subscribe_landed_state())),
                 tg.create_task(latest.follow("in_air", tel.subscribe_in_air())),
+                # telemetry.altitude() needs the ALTITUDE message (PX4 streams it at 10 Hz).
+                tg.create_task(latest.follow("altitude", tel.subscribe_altitude())),
                 tg.create_task(latest.follow_connection(system.is_connected_state())),
             ]
             try:
@@ -166,6 +168,10 @@ async def _fly(latest: Latest, act: Any, off: Any, par: Any) -> None:
     )
     alt = latest.get("pos").relative_altitude_m
     assert alt == pytest.approx(4.0, abs=0.3)
+    altitude = latest.get("altitude")
+    assert altitude is not None, "MAVSDK telemetry.altitude() never updated"
+    assert altitude.altitude_relative_m == pytest.approx(alt, abs=0.3)
+    assert altitude.altitude_amsl_m == pytest.approx(488.0 + alt, abs=0.3)
 
     await off.stop()
     await wait_until(lambda: latest.get("mode") == FlightMode.HOLD, 5, "hold after offboard stop")
@@ -245,6 +251,11 @@ async def test_mavsdk_flies_the_arducopter_personality_once_it_asks_for_streams(
                 assert await par.get_param_int("DISARM_DELAY") == 8
                 await par.set_param_float("GUID_TIMEOUT", 2.5)
                 assert await par.get_param_float("GUID_TIMEOUT") == pytest.approx(2.5)
+                # RTL_ALT is an AP_Int32 in cm: MAVSDK reads and writes it as an int (after
+                # RTL_ALT_M of ArduCopter >= 4.7 goes unanswered, as on a real 4.5).
+                assert await act.get_return_to_launch_altitude() == pytest.approx(15.0)
+                await act.set_return_to_launch_altitude(12.0)
+                assert await par.get_param_int("RTL_ALT") == 1200
                 await act.arm()
                 await act.takeoff()  # MAVSDK switches to GUIDED and sends the altitude in param7
                 await wait_until(

@@ -81,6 +81,17 @@ def test_streams_only_on_request() -> None:
         ):
             assert command(c, M.MAV_CMD_REQUEST_MESSAGE, msg_id).result == ACCEPTED
             recv(c, kind, 3)
+        # The deprecated GET_HOME_POSITION (410) that older GCSs send is still answered.
+        assert command(c, M.MAV_CMD_GET_HOME_POSITION).result == ACCEPTED
+        home = recv(c, "HOME_POSITION", 3)
+        assert abs(home.latitude / 1e7 - 47.397742) < 1e-5
+        # Integer parameters keep ArduCopter's integer types (RTL_ALT is an AP_Int32 in cm).
+        c.mav.param_request_read_send(1, 1, b"RTL_ALT", -1)
+        pv = recv(c, "PARAM_VALUE", 3, lambda m: m.param_id == "RTL_ALT")
+        assert (pv.param_type, pv.param_value) == (M.MAV_PARAM_TYPE_INT32, 1500.0)
+        c.mav.param_request_read_send(1, 1, b"LAND_SPEED", -1)
+        pv = recv(c, "PARAM_VALUE", 3, lambda m: m.param_id == "LAND_SPEED")
+        assert (pv.param_type, pv.param_value) == (M.MAV_PARAM_TYPE_INT16, 50.0)
 
 
 def wait_armable_via_request(c: object) -> None:

@@ -63,6 +63,12 @@ def test_heartbeat_acks_and_arming_rules() -> None:
         ):
             assert av.capabilities & cap
         wait_armable(c)
+        # The deprecated GET_HOME_POSITION (410) is answered with HOME_POSITION, and ALTITUDE
+        # (MAVSDK's telemetry.altitude) streams by default, as on PX4's onboard link.
+        assert command(c, M.MAV_CMD_GET_HOME_POSITION).result == ACCEPTED
+        recv(c, "HOME_POSITION", 2)
+        alt = recv(c, "ALTITUDE", 2)
+        assert abs(alt.altitude_amsl - 488.0) < 0.05 and abs(alt.altitude_relative) < 0.05
         # Heartbeats at 20 Hz to time the auto-disarm (SET_MESSAGE_INTERVAL is honoured).
         ack = command(c, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, 50_000)
         assert ack.result == ACCEPTED
