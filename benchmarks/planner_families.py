@@ -416,6 +416,7 @@ def run_one(job: tuple[Scenario, str, str | None, bool, list[str]]) -> dict[str,
         "path_length_ratio",
         "escape_activations",
         "escape_duration_s",
+        "obstructed_slots",
         "stop_reason",
         "sim_time_s",
         "wall_time_s",
@@ -551,6 +552,8 @@ def _progress(row: dict[str, Any]) -> None:
         f"t={'-' if t is None else f'{t:.1f}'} "
         f"dist={row['final_distance_to_target_m']:.1f} esc={row['escape_activations']} "
         f"slot_clear={_fmt(row['final_slot_clearance_m'])} "
+        f"err={_fmt(row['final_tracking_error_m'])} "
+        f"obstructed={','.join(row['obstructed_slots'] or []) or '-'} "
         f"wall={row['wall_time_s']:.2f}s",
         file=sys.stderr,
         flush=True,
