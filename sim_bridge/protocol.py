@@ -107,7 +107,13 @@ class Px4(Personality):
     encoding = Encoding.BYTEWISE
     default_rates_hz = tm.PX4_DEFAULT_RATES_HZ
     flight_sw_version = (1 << 24) | (14 << 16) | (0 << 8) | 0xFF  # v1.14.0 release
-    capabilities = Personality.capabilities | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    # PX4 advertises MISSION_INT too: without it MAVSDK refuses any mission transfer locally
+    # (INT_MESSAGES_NOT_SUPPORTED) instead of getting the honest empty list / UNSUPPORTED upload.
+    capabilities = (
+        Personality.capabilities
+        | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+        | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    )
 
     _REPORT = {
         Mode.HOLD: (PX4_AUTO, PX4_AUTO_LOITER),

@@ -12,9 +12,11 @@ from typing import Any
 import pytest
 from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.mission_raw import MissionItem, MissionRawError, MissionRawResult
 from mavsdk.plugins.offboard import OffboardError, VelocityNedYaw
 from mavsdk.plugins.telemetry import FlightMode, LandedState
 
@@ -59,6 +61,11 @@ async def mavsdk_system(port: int) -> AsyncIterator[Any]:
         yield system
 
 
+def _raw_waypoint() -> Any:
+    """One NAV_WAYPOINT 10 m above home, in MAVLink's MISSION_ITEM_INT terms."""
+    return MissionItem(0, 6, 16, 1, 1, 0.0, 0.0, 0.0, math.nan, 473977420, 85455940, 10.0, 0)
+
+
 @pytest.mark.timeout(90)
 async def test_mavsdk_full_flight() -> None:
     async with (
@@ -69,6 +76,13 @@ async def test_mavsdk_full_flight() -> None:
         assert await system.autopilot_type() == Autopilot.PX4
         tel, act = TelemetryAsync(system), ActionAsync(system)
         off, par = OffboardAsync(system), ParamAsync(system)
+        # Missions are not emulated, but honestly: MAVSDK (which needs the MISSION_INT capability
+        # to try at all) downloads an empty mission and gets UNSUPPORTED for an upload.
+        raw = MissionRawAsync(system)
+        assert await raw.download_mission() == []
+        with pytest.raises(MissionRawError) as err:
+            await raw.upload_mission([_raw_waypoint()])
+        assert err.value.result == MissionRawResult.UNSUPPORTED
         latest = Latest()
         async with asyncio.TaskGroup() as tg:
             tasks = [

@@ -60,6 +60,7 @@ def test_heartbeat_acks_and_arming_rules() -> None:
             M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT,
             M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
             M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+            M.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
         ):
             assert av.capabilities & cap
         wait_armable(c)
