@@ -57,8 +57,9 @@ class Controller:
     The reference (q_ref, v_ref) is the paper's ideal vehicle q'' = u: the core evaluates this
     vehicle's forces at its reference state (neighbours at their measured, extrapolated states)
     and the reference is integrated semi-implicitly on vehicle time. It is seeded from the
-    measured state and kept on a leash: never more than ``resync_m`` / ``resync_m_s`` from it
-    (clamped, so the setpoint stays continuous). The setpoint is v_ref + k_pos (q_ref - q) with dv_ref/dt as acceleration
+    measured state and re-seeded on it when they differ by more than ``resync_m`` or
+    ``resync_m_s``; the runtime keeps the mission's limits within the autopilot's own, so a
+    reference the vehicle can follow does not diverge. The setpoint is v_ref + k_pos (q_ref - q) with dv_ref/dt as acceleration
     feed-forward, within v_max / climb / descent / a_max and braking before the geofence.
     """
 
@@ -116,23 +117,17 @@ class Controller:
             err = float(np.linalg.norm(q_i - slot))
         # the reference: the ideal vehicle q'' = u, seeded from (and re-synced to) the measurement
         resynced = False
-        if self._q_ref is None or self._v_ref is None:
-            self._q_ref, self._v_ref = q_i.copy(), v_i.copy()
-        else:
-            # keep the reference on a leash: never more than resync_m / resync_m_s ahead of
-            # the vehicle (an autopilot slower than the mission's limits, a gust, a pilot);
-            # clamping instead of snapping back keeps the setpoint continuous
-            dq = self._q_ref - q_i
-            nq = float(np.linalg.norm(dq))
-            if nq > self._resync_pos:
-                self._q_ref = q_i + dq * (self._resync_pos / nq)
-                resynced = True
-            dv = self._v_ref - v_i
-            nv = float(np.linalg.norm(dv))
-            if nv > self._resync:
-                self._v_ref = v_i + dv * (self._resync / nv)
-                resynced = True
+        if (
+            self._q_ref is None
+            or self._v_ref is None
+            or float(np.linalg.norm(self._q_ref - q_i)) > self._resync_pos
+            or float(np.linalg.norm(self._v_ref - v_i)) > self._resync
+        ):
+            # (re)seed on the measurement: a reference the vehicle does not follow (a gust, a
+            # pilot, an autopilot slower than the mission's limits) must not pull it along
+            resynced = self._q_ref is not None
             self.resyncs += int(resynced)
+            self._q_ref, self._v_ref = q_i.copy(), v_i.copy()
         q_r, v_r = self._q_ref, self._v_ref
         leaderless = mode != "hold_point" and not self.is_leader and not leader_present
         if not leaderless:

@@ -53,8 +53,7 @@ def test_reference_resyncs_when_the_vehicle_diverges() -> None:
     q2[0] += np.array([0.0, 5.0, 0.0])  # e.g. a gust or a pilot moved it 5 m
     sp = c.step(world(0.08, q2, v, present), "go")
     assert sp.resynced and c.resyncs == 1
-    # the reference is pulled to within 2 m of the vehicle, not snapped onto it
-    assert abs(np.linalg.norm(c._q_ref - q2[0]) - 2.0) < 0.3
+    assert np.linalg.norm(sp.vel_m_s) < 0.5, "re-seeded on the vehicle, not pulling it back"
 
 
 def test_geofence_brakes_before_the_wall() -> None:
