@@ -39,6 +39,9 @@ PX4_DEFAULT_RATES_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_GPS_RAW_INT: 2.0,
     M.MAVLINK_MSG_ID_VFR_HUD: 2.0,
     M.MAVLINK_MSG_ID_ALTITUDE: 10.0,
+    # PX4 also streams ODOMETRY at 30 Hz here; it is off by default (big, and every client and the
+    # companion would parse it): SET_MESSAGE_INTERVAL / MAVSDK set_rate_odometry() turn it on.
+    M.MAVLINK_MSG_ID_ODOMETRY: 0.0,
 }
 
 #: ArduCopter streams only the heartbeat until asked (SET_MESSAGE_INTERVAL / REQUEST_DATA_STREAM).
@@ -176,6 +179,46 @@ def build_attitude_quaternion(v: VehicleLink, s: Snapshot) -> mav.MAVLink_messag
     q = _quat(float(s.roll[i]), float(s.pitch[i]), float(s.yaw[i]))
     return mav.MAVLink_attitude_quaternion_message(
         s.time_boot_ms, *q, 0.0, 0.0, float(s.yaw_rate[i]), (0.0, 0.0, 0.0, 0.0)
+    )
+
+
+def build_odometry(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
+    """ODOMETRY as PX4 sends it: pose in the local NED frame, velocity in body FRD."""
+    if not v.vehicle.ready(s.t_s):
+        return None
+    i = v.index
+    roll, pitch, yaw = float(s.roll[i]), float(s.pitch[i]), float(s.yaw[i])
+    p, vn = s.pos[i], s.vel[i]
+    cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    # body = R^T ned, R = Rz(yaw) Ry(pitch) Rx(roll)
+    n, e, d = float(vn[0]), float(vn[1]), float(vn[2])
+    h1 = cy * n + sy * e  # after undoing yaw
+    h2 = -sy * n + cy * e
+    bx = cp * h1 - sp * d
+    bz1 = sp * h1 + cp * d
+    by = cr * h2 + sr * bz1
+    bz = -sr * h2 + cr * bz1
+    unknown = (math.nan,) + (0.0,) * 20  # covariance "unknown" (first element NaN)
+    return mav.MAVLink_odometry_message(
+        s.time_usec,
+        M.MAV_FRAME_LOCAL_NED,
+        M.MAV_FRAME_BODY_FRD,
+        float(p[0]),
+        float(p[1]),
+        float(p[2]),
+        _quat(roll, pitch, yaw),
+        bx,
+        by,
+        bz,
+        0.0,
+        0.0,
+        float(s.yaw_rate[i]),
+        unknown,
+        unknown,
+        0,
+        M.MAV_ESTIMATOR_TYPE_AUTOPILOT,
+        100,
     )
 
 
@@ -400,6 +443,7 @@ BUILDERS: dict[int, Builder] = {
     M.MAVLINK_MSG_ID_VFR_HUD: build_vfr_hud,
     M.MAVLINK_MSG_ID_EKF_STATUS_REPORT: build_ekf_status_report,
     M.MAVLINK_MSG_ID_ALTITUDE: build_altitude,
+    M.MAVLINK_MSG_ID_ODOMETRY: build_odometry,
     M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: build_autopilot_version,
 }
 

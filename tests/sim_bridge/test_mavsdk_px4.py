@@ -76,6 +76,7 @@ async def test_mavsdk_full_flight() -> None:
         assert await system.autopilot_type() == Autopilot.PX4
         tel, act = TelemetryAsync(system), ActionAsync(system)
         off, par = OffboardAsync(system), ParamAsync(system)
+        await tel.set_rate_odometry(30.0)  # ODOMETRY is streamed on request only
         # Missions are not emulated, but honestly: MAVSDK (which needs the MISSION_INT capability
         # to try at all) downloads an empty mission and gets UNSUPPORTED for an upload.
         raw = MissionRawAsync(system)
@@ -95,6 +96,7 @@ async def test_mavsdk_full_flight() -> None:
                 tg.create_task(latest.follow("in_air", tel.subscribe_in_air())),
                 # telemetry.altitude() needs the ALTITUDE message (PX4 streams it at 10 Hz).
                 tg.create_task(latest.follow("altitude", tel.subscribe_altitude())),
+                tg.create_task(latest.follow("odometry", tel.subscribe_odometry())),
                 tg.create_task(latest.follow_connection(system.is_connected_state())),
             ]
             try:
@@ -186,6 +188,13 @@ async def _fly(latest: Latest, act: Any, off: Any, par: Any) -> None:
     assert altitude is not None, "MAVSDK telemetry.altitude() never updated"
     assert altitude.altitude_relative_m == pytest.approx(alt, abs=0.3)
     assert altitude.altitude_amsl_m == pytest.approx(488.0 + alt, abs=0.3)
+    # ODOMETRY (PX4: local NED pose, body-frame velocity) agrees with position_velocity_ned.
+    odo, pv = latest.get("odometry"), latest.get("pv")
+    assert odo is not None, "MAVSDK telemetry.odometry() never updated"
+    assert odo.position_body.x_m == pytest.approx(pv.position.north_m, abs=0.3)
+    assert odo.position_body.z_m == pytest.approx(pv.position.down_m, abs=0.3)
+    vb = odo.velocity_body
+    assert math.hypot(vb.x_m_s, vb.y_m_s, vb.z_m_s) == pytest.approx(math.hypot(1.5, 0.5), abs=0.1)
 
     await off.stop()
     await wait_until(lambda: latest.get("mode") == FlightMode.HOLD, 5, "hold after offboard stop")

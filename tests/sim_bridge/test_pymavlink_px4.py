@@ -70,6 +70,12 @@ def test_heartbeat_acks_and_arming_rules() -> None:
         recv(c, "HOME_POSITION", 2)
         alt = recv(c, "ALTITUDE", 2)
         assert abs(alt.altitude_amsl - 488.0) < 0.05 and abs(alt.altitude_relative) < 0.05
+        ack = command(c, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ODOMETRY, 100_000)
+        assert ack.result == ACCEPTED
+        odo = recv(c, "ODOMETRY", 2)
+        assert (odo.frame_id, odo.child_frame_id) == (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD)
+        lp = recv(c, "LOCAL_POSITION_NED", 2)
+        assert abs(odo.x - lp.x) < 0.05 and abs(odo.y - lp.y) < 0.05 and abs(odo.z - lp.z) < 0.05
         # Heartbeats at 20 Hz to time the auto-disarm (SET_MESSAGE_INTERVAL is honoured).
         ack = command(c, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, 50_000)
         assert ack.result == ACCEPTED
