@@ -55,5 +55,8 @@ async def raise_limits(link: VehicleLink, wanted: AutopilotLimits) -> AutopilotL
         want, got = getattr(wanted, key), getattr(have, key)
         if want is not None and got is not None and got < want - 1e-6:
             log.info("%s: raising %s from %g to %g", link.peer, name, got / scale, want / scale)
-            await link.set_param(name, want / scale)
+            try:
+                await link.set_param(name, want / scale)
+            except CommandRejected as exc:  # e.g. clamped to the parameter's maximum
+                log.warning("%s: %s", link.peer, exc)
     return await read_limits(link)

@@ -113,7 +113,8 @@ class MavlinkLink:
         assert self._stack is not None
         if self._hb_task is not None:
             self._hb_task.cancel()
-        await self._stack.__aexit__(et, e, tb)
+        # the body's own exception propagates as it is (not wrapped in an ExceptionGroup)
+        await self._stack.__aexit__(None, None, None)
 
     # -- the interface --------------------------------------------------------------------
 

@@ -88,7 +88,7 @@ class MavsdkLink:
             t.cancel()
         assert self._tg is not None
         try:
-            await self._tg.__aexit__(et, e, tb)
+            await self._tg.__aexit__(None, None, None)  # the body's exception propagates as is
         finally:
             if self._direct is not None:
                 with contextlib.suppress(Exception):

@@ -118,7 +118,8 @@ class SwarmBus:
     ) -> None:
         assert self._tg is not None and self._task is not None
         self._task.cancel()
-        await self._tg.__aexit__(et, e, tb)
+        # the body's own exception propagates as it is (not wrapped in an ExceptionGroup)
+        await self._tg.__aexit__(None, None, None)
 
     async def wait_connected(self, timeout_s: float) -> bool:
         with contextlib.suppress(TimeoutError):
