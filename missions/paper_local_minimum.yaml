@@ -39,4 +39,4 @@ escape: {method: rotating}
 tolerances: {goal_radius_m: 1.0, goal_speed_m_s: 0.5, slot_tolerance_m: 0.5}
 # dt 0.05 s (20 Hz, the companion's own control rate): same verdicts and metrics as 0.01 s
 # (tests/core/test_simulator.py checks it); the step is still split near obstacles
-sim: {dt_s: 0.05, t_max_s: 200.0}
+sim: {dt_s: 0.05, t_max_s: 200.0, stall_stop_s: 15.0}   # plain APF: stopped 15 s in front of the ball = stalled
