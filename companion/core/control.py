@@ -34,6 +34,32 @@ def _present(p: ControlParams, present: BoolArray | None) -> BoolArray:
     return np.asarray(present, dtype=bool)
 
 
+def _repulse(
+    p: ControlParams,
+    q: FloatArray,
+    *,
+    goal: FloatArray | None = None,
+    with_potential: bool = True,
+    gnron_rows: BoolArray | None = None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``repulsion`` from the mission's balls with its gains (GNRON only where ``goal`` is given)."""
+    return repulsion(
+        q,
+        p.centers_m,
+        p.radii_m,
+        k_r=p.k_r,
+        p_o=p.p_o_m,
+        rho_min=p.rho_min_m,
+        vehicle_radius=p.vehicle_radius_m,
+        goal=goal,
+        gnron_n=p.gnron_n,
+        gnron_s0=p.gnron_s0_m,
+        with_potential=with_potential,
+        grid=p.obstacle_grid,
+        gnron_rows=gnron_rows,
+    )
+
+
 def goals(p: ControlParams, q: FloatArray, present: BoolArray | None = None) -> FloatArray:
     """(N, 3) goals [m]: the target for the leader, s_i = q_L + R(psi) o_i for followers.
 
@@ -70,19 +96,11 @@ def control_step(
         v = np.where(pres[:, None], v, 0.0)
     goal = goals(p, q, pres)
     f_a = attraction(q, goal, p.k_t, p.d_star_m)
-    f_r, _, clearance = repulsion(
+    f_r, _, clearance = _repulse(
+        p,
         q,
-        p.centers_m,
-        p.radii_m,
-        k_r=p.k_r,
-        p_o=p.p_o_m,
-        rho_min=p.rho_min_m,
-        vehicle_radius=p.vehicle_radius_m,
         goal=goal,
-        gnron_n=p.gnron_n,
-        gnron_s0=p.gnron_s0_m,
         with_potential=False,
-        grid=p.obstacle_grid,
         gnron_rows=p.is_leader,
     )
     edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
@@ -152,18 +170,10 @@ def energy(
     g = goals(p, q, pres) if goal is None else goal
     qs, gs, vs = q[pres], g[pres], v[pres]
     u_a = attraction_potential(qs, gs, p.k_t, p.d_star_m)
-    _, u_r, _ = repulsion(
+    _, u_r, _ = _repulse(
+        p,
         qs,
-        p.centers_m,
-        p.radii_m,
-        k_r=p.k_r,
-        p_o=p.p_o_m,
-        rho_min=p.rho_min_m,
-        vehicle_radius=p.vehicle_radius_m,
         goal=gs,
-        gnron_n=p.gnron_n,
-        gnron_s0=p.gnron_s0_m,
-        grid=p.obstacle_grid,
         gnron_rows=p.is_leader[pres],
     )
     edges = p.adjacency[np.ix_(pres, pres)]
@@ -185,19 +195,11 @@ def _settled(
     damping) <= settled_force_m_s2, no contact (clearance > 0, every present vehicle at
     least min_separation away). Speed is the caller's test."""
     qr = q[rows]
-    f_r, _, clear = repulsion(
+    f_r, _, clear = _repulse(
+        p,
         qr,
-        p.centers_m,
-        p.radii_m,
-        k_r=p.k_r,
-        p_o=p.p_o_m,
-        rho_min=p.rho_min_m,
-        vehicle_radius=p.vehicle_radius_m,
         goal=goal,
-        gnron_n=p.gnron_n,
-        gnron_s0=p.gnron_s0_m,
         with_potential=False,
-        grid=p.obstacle_grid,
         gnron_rows=p.leader_mask[rows],
     )
     pq = np.where(pres[:, None], q, 0.0)
@@ -244,16 +246,10 @@ def slot_status(
     if rest.size == 0:
         return ok, obstructed
     slots = q[p.leader][None, :] + p.offsets_m[rest]
-    _, _, slot_clear = repulsion(
+    _, _, slot_clear = _repulse(
+        p,
         slots,
-        p.centers_m,
-        p.radii_m,
-        k_r=p.k_r,
-        p_o=p.p_o_m,
-        rho_min=p.rho_min_m,
-        vehicle_radius=p.vehicle_radius_m,
         with_potential=False,
-        grid=p.obstacle_grid,
     )
     keep = slot_clear <= p.p_o_m
     rest, slots = rest[keep], slots[keep]
@@ -328,18 +324,10 @@ def energy_series(p: ControlParams, q: FloatArray, v: FloatArray) -> FloatArray:
     flat_q = q.reshape(-1, 3)
     flat_g = g.reshape(-1, 3)
     u_a = attraction_potential(flat_q, flat_g, p.k_t, p.d_star_m).reshape(t, n)
-    _, u_r, _ = repulsion(
+    _, u_r, _ = _repulse(
+        p,
         flat_q,
-        p.centers_m,
-        p.radii_m,
-        k_r=p.k_r,
-        p_o=p.p_o_m,
-        rho_min=p.rho_min_m,
-        vehicle_radius=p.vehicle_radius_m,
         goal=flat_g,
-        gnron_n=p.gnron_n,
-        gnron_s0=p.gnron_s0_m,
-        grid=p.obstacle_grid,
         gnron_rows=np.tile(p.is_leader, t),
     )
     out = (u_a + u_r.reshape(t, n)).sum(axis=1) + 0.5 * np.einsum("tik,tik->t", v, v)
