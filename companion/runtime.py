@@ -14,6 +14,7 @@ from typing import Literal
 
 import numpy as np
 
+from companion.core import leader_arrived, slot_status
 from companion.core.params import control_params
 from companion.errors import CommandRejected, PeerError, UsageError, WaitTimeout
 from companion.fly.control import Controller, Mode, World
@@ -147,6 +148,7 @@ class Companion:
         self._action_done: Action | None = None
         self._action_failed: tuple[Action, str] | None = None
         self._streaming_since: float | None = None
+        self._obstructed = False  # follower: settled off an obstructed slot (published)
         self._next_tick: float | None = None
         # a sample this close before the tick is taken for it (telemetry timestamps jitter)
         self._tick_slack_s = 0.25 / cfg.rate_hz
@@ -390,13 +392,20 @@ class Companion:
         p = self.params
         speed = float(np.linalg.norm(v))
         if m.phase is Phase.GO or m.phase is Phase.ARRIVED:
-            # the mission's own tolerances decide arrival
+            # the core's arrival rules, on this vehicle's view of the swarm: a follower at an
+            # obstructed slot counts once settled there, and then the leader may be displaced
+            world, _ = self._world(now, q, v)
             if self.is_leader:
-                at_goal = float(np.linalg.norm(q - p.target_m)) <= p.goal_radius_m
-                self._in_slot = at_goal and speed <= p.goal_speed_m_s
+                displaced = any(f is not None and f.online and f.obstructed for f in fstat)
+                self._in_slot = leader_arrived(
+                    p, world.q_m, world.v_m_s, world.present, displaced=displaced
+                )
+            elif world.present[self.leader]:
+                in_slot, obstructed = slot_status(p, world.q_m, world.v_m_s, world.present)
+                self._in_slot = bool(in_slot[self.index])
+                self._obstructed = bool(obstructed[self.index]) and self._in_slot
             else:
-                err = self._tracking_error(q, now)
-                self._in_slot = err is not None and err <= p.slot_tolerance_m
+                self._in_slot = self._obstructed = False
         else:
             # assembly is tighter: the ideal model starts exactly in place and at rest, and
             # plain APF's trap in front of a ball on the start-target line is a knife edge
@@ -407,6 +416,7 @@ class Companion:
                 err_f = self._tracking_error(q, now)
                 err = float("inf") if err_f is None else err_f
             self._in_slot = err <= tol and speed <= slow
+            self._obstructed = False
         stalled = False
         if self.is_leader and m.phase is Phase.GO:
             d = float(np.linalg.norm(q - p.target_m))
@@ -583,6 +593,7 @@ class Companion:
                 self._status_t,
                 detail=m.outcome or "",
                 in_slot=bool(getattr(self, "_in_slot", False)),
+                obstructed=self._obstructed,
             )
         )
 

@@ -47,6 +47,7 @@ class StatusMsg:
     t_s: float | None
     detail: str = ""
     in_slot: bool = False  # follower within its slot tolerance / leader at its goal
+    obstructed: bool = False  # follower settled off an obstructed slot (counts as in_slot)
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,6 +86,7 @@ def encode_state(m: StateMsg) -> bytes:
 def encode_status(m: StatusMsg) -> bytes:
     body = {"ver": VERSION, "kind": "status", "id": m.vehicle_id, "online": m.online}
     body.update({"phase": m.phase, "t": m.t_s, "detail": m.detail, "in_slot": m.in_slot})
+    body["obstructed"] = m.obstructed
     return json.dumps(body, separators=(",", ":")).encode()
 
 
@@ -179,6 +181,7 @@ def decode_status(payload: bytes) -> StatusMsg:
         t_s=_num(obj, "t", optional=True),
         detail=detail[:200],
         in_slot=_bool(obj, "in_slot") if "in_slot" in obj else False,
+        obstructed=_bool(obj, "obstructed") if "obstructed" in obj else False,
     )
 
 

@@ -285,3 +285,34 @@ async def test_swarm_land_command_lands_every_vehicle(tmp_path: Path, mosquitto:
         phases = [e["phase"] for e in events if e["event"] == "phase"]
         assert "land" in phases and phases[-1] == "done", (vid, phases)
         assert end_event(out, vid)["outcome"] == "swarm command land"
+
+
+async def test_obstructed_slot_arrives_on_the_stack_as_in_the_ideal_model(tmp_path: Path) -> None:
+    """A ball 3 m from F1's final slot holds it ~2 m off: the companions apply the core's
+    obstructed-slot rule (settled at the obstacle's equilibrium) and the run succeeds with the
+    true residual error reported, as `iapf simulate` does."""
+    import yaml
+
+    from tests.core.helpers import mission_dict
+
+    d = mission_dict(
+        name="obstructed",
+        obstacles={"balls": [{"center_m": [91.34, -12.0, 30.0], "radius_m": 4.0}]},
+        limits={"v_max_m_s": 5.0},
+    )
+    mission = tmp_path / "obstructed.yaml"
+    mission.write_text(yaml.safe_dump(d, sort_keys=False))
+    out = tmp_path / "run"
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "companion", "run", str(mission), "--speedup", SPEEDUP,
+        "--out", str(out), "--no-plots",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
+    )  # fmt: skip
+    rc, text = await finish(proc)
+    assert rc == 0, text
+    s = summary(out)
+    assert s["reached"] is True and s["collisions"] == 0
+    assert "F1" in s["obstructed_slots"]
+    assert 1.0 < s["final_tracking_error_m"] < 3.0  # the true residual, not hidden
+    for vid in ("L", "F1", "F2"):
+        assert end_event(out, vid)["outcome"] == "success"
