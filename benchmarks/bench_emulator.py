@@ -36,28 +36,10 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
+from companion.fly.supervisor import free_udp_base
+
 REPO = Path(__file__).resolve().parent.parent
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def _free_base(n: int) -> int:
-    import random
-
-    for _ in range(200):
-        base = random.randrange(20000, 60000 - n)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no free port range")
 
 
 def _cpu_s(pid: int) -> float:
@@ -66,7 +48,7 @@ def _cpu_s(pid: int) -> float:
 
 
 def measure(n: int, window_s: float, setpoints_hz: float, extra: list[str]) -> dict[str, float]:
-    base = _free_base(n)
+    base = free_udp_base(n)
     socks = []
     sel = selectors.DefaultSelector()
     for i in range(n):

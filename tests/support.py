@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 from collections.abc import Awaitable, Callable
+
+from companion.fly.supervisor import free_tcp_port, free_udp_base
+
+__all__ = ["free_tcp_port", "free_udp_port_range", "wait_until"]
 
 
 async def wait_until(
@@ -24,29 +27,6 @@ async def wait_until(
         await asyncio.sleep(0.02)
 
 
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def free_udp_port_range(count: int, start: int = 20000, stop: int = 60000) -> int:
-    """Return a base port such that base..base+count-1 are all free UDP ports on 127.0.0.1."""
-    import random
-
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(start, stop - count)
-        socks: list[socket.socket] = []
-        try:
-            for i in range(count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError(f"no run of {count} free UDP ports found")
+def free_udp_port_range(count: int) -> int:
+    """A base port such that base..base+count-1 are all free UDP ports on 127.0.0.1."""
+    return free_udp_base(count)
