@@ -174,7 +174,9 @@ def format_error(err: Mapping[str, Any]) -> str:
         model = _model_at(loc)
         allowed = f" (expected one of: {', '.join(model.model_fields)})" if model else ""
         return f"{path}: unknown field{allowed}"
-    if msg.startswith("Input should be "):
+    if kind == "tuple_type":  # YAML has lists, not tuples
+        msg = "expected a list"
+    elif msg.startswith("Input should be "):
         msg = "expected " + msg[len("Input should be ") :]
     elif msg.startswith("Value error, "):
         msg = msg[len("Value error, ") :]

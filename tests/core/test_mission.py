@@ -164,6 +164,11 @@ CASES: list[tuple[str, Any, str]] = [
         "target_m: expected a target altitude z > 0 [m] (got -1.0)",
     ),
     (
+        "vehicles not a list",
+        lambda d: d.update(vehicles=3),
+        "vehicles: expected a list (got 3)",
+    ),
+    (
         "bad name",
         lambda d: d.update(name="my mission"),
         "name: expected a string matching '^[A-Za-z0-9_-]+$' (got 'my mission')",
