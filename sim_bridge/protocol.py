@@ -547,26 +547,19 @@ class VehicleLink:
         return []
 
     def _on_position_target_local(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
-        c = self.counters
-        c.setpoints += 1
-        sp = self._local_setpoint(msg)
-        if sp is None:
-            c.setpoints_rejected += 1
-            return []
-        if not self.vehicle.external_setpoint(now_s, sp):
-            c.setpoints_rejected += 1
+        self._take_setpoint(self._local_setpoint(msg), now_s)
         return []
 
     def _on_position_target_global(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
+        self._take_setpoint(self._global_setpoint(msg), now_s)
+        return []
+
+    def _take_setpoint(self, sp: Setpoint | None, now_s: float) -> None:
+        """Count a decoded setpoint (None: unusable) and hand it to the autopilot."""
         c = self.counters
         c.setpoints += 1
-        sp = self._global_setpoint(msg)
-        if sp is None:
+        if sp is None or not self.vehicle.external_setpoint(now_s, sp):
             c.setpoints_rejected += 1
-            return []
-        if not self.vehicle.external_setpoint(now_s, sp):
-            c.setpoints_rejected += 1
-        return []
 
     def _masks(self, type_mask: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         bits = np.array([(type_mask >> b) & 1 == 0 for b in range(9)])
