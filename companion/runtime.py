@@ -17,7 +17,8 @@ import numpy as np
 from companion.core import leader_arrived, slot_status
 from companion.core.params import control_params
 from companion.errors import CommandRejected, PeerError, UsageError, WaitTimeout
-from companion.fly.control import Controller, Mode, World
+from companion.fly.clocks import ClockOffsets
+from companion.fly.control import Balls, Controller, Mode, Setpoint, Shaping, World
 from companion.fly.frames import VehicleFrame, geodetic_to_mission
 from companion.fly.log import VehicleLog
 from companion.fly.phases import (
@@ -40,6 +41,12 @@ from companion.swarm.topics import Topics
 log = logging.getLogger(__name__)
 
 LinkKind = Literal["pymavlink", "mavsdk"]
+# refusals that mean "not yet" (MAV_RESULT, and MAVSDK's names for it)
+_TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
+# a silent neighbour last seen in one of these may still be in the air: an obstacle
+_AIRBORNE_PHASES = frozenset(
+    p.value for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,11 +67,16 @@ class CompanionConfig:
     stop_action: Literal["hold", "land"] = "hold"
     swarm_timeout_s: float = 60.0
     neighbour_max_age_s: float = 1.0
-    connect_timeout_s: float = 30.0
-    assemble_tol_m: float = 0.05  # in place before "go": start (leader) / slot (followers)
-    assemble_speed_m_s: float = 0.05
+    connect_timeout_s: float = 90.0  # ArduCopter sends positions ~40 s after boot
     raise_limits: bool = False  # configure the autopilot's speed/accel limits for the mission
+    arm_retry_s: float = 20.0  # an arming refusal that says "not yet" is retried this long
     lost_grace_s: float = 2.0  # offline this long (vehicle time) before a vehicle counts as lost
+    # a silent vehicle stays an obstacle at its last known position: the ball covers half its
+    # coast at the last velocity (ArduCopter keeps a velocity target GUID_TIMEOUT = 3 s) and
+    # grows with the state's age
+    lost_coast_s: float = 3.0
+    lost_growth_m_s: float = 0.2
+    lost_radius_max_m: float = 10.0
 
 
 @contextlib.asynccontextmanager
@@ -89,13 +101,15 @@ async def open_link(cfg: CompanionConfig, name: str) -> AsyncIterator[VehicleLin
 
 
 def extrapolate(
-    st: StateMsg, now_s: float, max_age_s: float = 0.5
+    st: StateMsg, now_s: float, max_age_s: float = 0.5, *, reference: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """A neighbour's position and velocity at ``now_s`` from its last state (constant
-    commanded acceleration over the message's age, capped at ``max_age_s``)."""
+    commanded acceleration over the message's age, capped at ``max_age_s``); with
+    ``reference`` its reference state when it sent one (else its measured state)."""
     age = min(max(now_s - st.t_s, 0.0), max_age_s)
-    q = np.asarray(st.q_m, dtype=float)
-    v = np.asarray(st.v_m_s, dtype=float)
+    ref = reference and st.q_ref_m is not None and st.v_ref_m_s is not None
+    q = np.asarray(st.q_ref_m if ref else st.q_m, dtype=float)
+    v = np.asarray(st.v_ref_m_s if ref else st.v_m_s, dtype=float)
     if st.a_m_s2 is None:
         return q + age * v, v
     a = np.asarray(st.a_m_s2, dtype=float)
@@ -165,9 +179,20 @@ class Companion:
         self.overruns = 0
         self.ticks = 0
         self.last_setpoint_enu: tuple[np.ndarray, np.ndarray] | None = None
+        self.tol = self.mission.tolerances
+        self._ff_gain_xy = 1.0
+        self.clocks = ClockOffsets()
+        self._arrived_since: float | None = None
+        self._in_slot = False
 
-    def _make_controller(self) -> Controller:
-        return Controller(self.params, self.index, start_m=self._leader_start, geofence=self._fence)
+    def _make_controller(self, shaping: Shaping | None = None) -> Controller:
+        return Controller(
+            self.params,
+            self.index,
+            start_m=self._leader_start,
+            geofence=self._fence,
+            shaping=shaping,
+        )
 
     async def _adopt_limits(self, link: VehicleLink) -> None:
         """Fly within the autopilot's own limits too: a reference the vehicle cannot follow
@@ -202,6 +227,15 @@ class Companion:
                 "a_max_m_s2": eff.a_max_m_s2,
             },
         )
+        # the reference stays within the accelerations the autopilot's position controller
+        # follows (horizontal and vertical)
+        shaping = Shaping(
+            a_xy_m_s2=eff.a_max_m_s2,
+            a_z_m_s2=tighter(eff.a_max_m_s2, ap.a_z_m_s2),
+            ff_gain_xy=1.0 + (ap.vel_d_acc_xy or 0.0),
+        )
+        self.vlog.event(None, "shaping", **dataclasses.asdict(shaping))
+        self._ff_gain_xy = shaping.ff_gain_xy
         if eff != p:
             log.warning(
                 "%s: the autopilot's limits are tighter than the mission's: flying with "
@@ -209,7 +243,7 @@ class Companion:
                 self.id, eff.v_max_m_s, eff.climb_m_s, eff.descent_m_s, eff.a_max_m_s2,
             )  # fmt: skip
             self.params = eff
-            self.controller = self._make_controller()
+        self.controller = self._make_controller(shaping)
 
     # -- the top ---------------------------------------------------------------------------
 
@@ -313,6 +347,8 @@ class Companion:
             if action is not None:
                 tg.create_task(self._run_action(action))
             self._maybe_control(kin, obs, q, v)
+            if self._streaming_since is None and obs.connected:
+                self._publish_state(self._swarm_t(kin.time_boot_s), q, v, None, rate_hz=2.0)
             self._publish_status(self._swarm_t(kin.time_boot_s))
 
     def _swarm_t(self, t_boot: float) -> float:
@@ -335,8 +371,11 @@ class Companion:
         home = link.home() if hasattr(link, "home") else None
         ground_z = geodetic_to_mission(home, self._origin)[2] if home is not None else 0.0
         self._alt_rel = float(self.start_m[2] - ground_z)
-        tol = max(0.5, 0.05 * self._alt_rel)
+        tol = self.tol.takeoff_m
         now = self._swarm_t(t)
+        self._observe_clocks(t, now)
+        for severity, text in link.take_statustexts():
+            self.vlog.event(t, "statustext", severity=severity, text=text)
         commands = bus.take_commands()
         statuses = bus.statuses
         for vid, su in statuses.items():
@@ -357,7 +396,7 @@ class Companion:
                     vid not in self._lost
                     and t - since >= self.cfg.lost_grace_s
                     and time.monotonic() - since_wall >= self.cfg.lost_grace_s
-                    and (fresh is None or now - fresh.t_s > self.cfg.neighbour_max_age_s)
+                    and (fresh is None or self._age(vid, fresh, now) > self.cfg.neighbour_max_age_s)
                 ):
                     self.vlog.event(t, "vehicle_lost", vehicle=vid, detail=su.detail)
                     self._lost.add(vid)
@@ -367,7 +406,10 @@ class Companion:
         lead_status = statuses.get(lead_id)
         lead_state = bus.neighbours.get(lead_id)
         leader_phase = None
-        if lead_state is not None and now - lead_state.t_s < self.cfg.neighbour_max_age_s:
+        if (
+            lead_state is not None
+            and self._age(lead_id, lead_state, now) < self.cfg.neighbour_max_age_s
+        ):
             leader_phase = lead_state.phase
         elif lead_status is not None:
             leader_phase = lead_status.phase
@@ -393,8 +435,9 @@ class Companion:
         speed = float(np.linalg.norm(v))
         if m.phase is Phase.GO or m.phase is Phase.ARRIVED:
             # the core's arrival rules, on this vehicle's view of the swarm: a follower at an
-            # obstructed slot counts once settled there, and then the leader may be displaced
-            world, _ = self._world(now, q, v)
+            # obstructed slot counts once settled there, and then the leader may be displaced;
+            # on the measured states (the report's), not on the references
+            world, _ = self._world(now, q, v, reference=False)
             if self.is_leader:
                 displaced = any(f is not None and f.online and f.obstructed for f in fstat)
                 self._in_slot = leader_arrived(
@@ -409,7 +452,7 @@ class Companion:
         else:
             # assembly is tighter: the ideal model starts exactly in place and at rest, and
             # plain APF's trap in front of a ball on the start-target line is a knife edge
-            tol, slow = self.cfg.assemble_tol_m, self.cfg.assemble_speed_m_s
+            tol, slow = self.tol.assemble_m, self.tol.assemble_speed_m_s
             if self.is_leader:
                 err = float(np.linalg.norm(q - self.start_m))
             else:
@@ -417,6 +460,16 @@ class Companion:
                 err = float("inf") if err_f is None else err_f
             self._in_slot = err <= tol and speed <= slow
             self._obstructed = False
+        # arrival must hold for tolerances.settle_s (the report's rule): touching the goal
+        # radius for one instant is not arriving
+        in_place = self.is_leader and self._in_slot and followers_in_slot
+        if not in_place or m.phase is not Phase.GO:
+            self._arrived_since = None
+        elif self._arrived_since is None:
+            self._arrived_since = t
+        arrived = (
+            self._arrived_since is not None and t - self._arrived_since >= self.tol.settle_s
+        )
         stalled = False
         if self.is_leader and m.phase is Phase.GO:
             d = float(np.linalg.norm(q - p.target_m))
@@ -435,7 +488,10 @@ class Companion:
         obs = Observation(
             t_s=t,
             connected=True,
-            healthy=st.gps_ok and st.home_set and st.prearm_ok,
+            healthy=st.gps_ok
+            and st.home_set
+            and st.prearm_ok
+            and all(vid in bus.neighbours for vid in self.sources if vid != self.id),
             armed=st.armed,
             at_altitude=st.armed and q[2] >= self.start_m[2] - tol,
             offboard_mode=st.mode == link.flavour.offboard.name,
@@ -446,7 +502,10 @@ class Companion:
             leader_phase=leader_phase,
             leader_lost=lead_id in self._lost,
             leader_success=leader_success,
-            arrived=self.is_leader and self._in_slot and followers_in_slot,
+            arrived=arrived,
+            preflight_error=self._preflight(q, now, st.armed)
+            if m.phase in (Phase.CONNECT, Phase.HEALTHY)
+            else None,
             stalled=stalled,
             landed=st.landed_state == 1 or not st.armed,
             command=cmd,
@@ -462,11 +521,50 @@ class Companion:
             return False
         return su.t_s is not None and abs(now - su.t_s) < 5.0
 
+    def _age(self, vid: str, st: StateMsg, now: float) -> float:
+        """How long ago (our clock) this neighbour's newest state came in: its liveness never
+        depends on its clock agreeing with ours."""
+        return self.clocks.receipt_age(vid, now)
+
+    def _observe_clocks(self, t: float, now: float) -> None:
+        if self.link.unix_minus_boot_s() is None:
+            return  # our own swarm clock is not on UNIX time yet
+        for vid, st in self.bus.neighbours.items():
+            if self.clocks.observe(vid, st.seq, st.t_s, now):
+                off = self.clocks.offset(vid)
+                if abs(off) > self.clocks.resolvable_s:
+                    log.warning(
+                        "%s: %s's clock is %+.2f s off ours; its states are moved onto our clock",
+                        self.id, vid, -off,
+                    )  # fmt: skip
+                self.vlog.event(t, "clock_offset", vehicle=vid, offset_s=-off)
+
+    def _preflight(self, q: np.ndarray, now: float, armed: bool) -> str | None:
+        """Why this vehicle must not arm: too far from its start, or too close to another."""
+        if armed:
+            return None  # a pilot armed it (--no-arm): not ours to refuse
+        d = float(np.linalg.norm(q[:2] - self.start_m[:2]))
+        if d > self.tol.start_m:
+            return (
+                f"{d:.1f} m from its start position ({self.start_m[0]:g}, {self.start_m[1]:g}) "
+                f"of the mission (tolerances.start_m {self.tol.start_m:g} m): not arming"
+            )
+        sep = self.mission.limits.min_separation_m
+        for vid, st in self.bus.neighbours.items():
+            r = float(np.linalg.norm(np.asarray(st.q_m) - q))
+            if r < sep and self._age(vid, st, now) < 5.0:
+                return (
+                    f"{r:.2f} m from {vid} on the ground (limits.min_separation_m {sep:g} m): "
+                    "not arming"
+                )
+        return None
+
     def _tracking_error(self, q: np.ndarray, now: float) -> float | None:
-        lead = self.bus.neighbours.get(self.ids[self.leader])
-        if lead is None or now - lead.t_s > self.cfg.neighbour_max_age_s:
+        lead_id = self.ids[self.leader]
+        lead = self.bus.neighbours.get(lead_id)
+        if lead is None or self._age(lead_id, lead, now) > self.cfg.neighbour_max_age_s:
             return None
-        q_l, _ = extrapolate(lead, now)
+        q_l, _ = extrapolate(lead, now - self.clocks.correction(lead_id))
         return float(np.linalg.norm(q - (q_l + self.params.offsets_m[self.index])))
 
     def _on_phase(self, prev: Phase, new: Phase, t: float) -> None:
@@ -491,7 +589,7 @@ class Companion:
         t0 = time.perf_counter()
         try:
             if action == "arm_takeoff":
-                await link.takeoff(self._alt_rel)
+                await self._arm_takeoff()
             elif action == "enter_offboard":
                 await link.enter_offboard()
             elif action == "hold":
@@ -505,6 +603,29 @@ class Companion:
             return
         self.vlog.event(None, "action_done", action=action, wall_s=time.perf_counter() - t0)
         self._action_done = action
+
+    async def _arm_takeoff(self) -> None:
+        """Arm and take off; an arming refusal that says "try again" is tried again for
+        ``arm_retry_s`` of vehicle time (PX4 answers TEMPORARILY_REJECTED, "Resolve system
+        health failures first", for a few seconds after its pre-arm checks first pass)."""
+        link = self.link
+        kin = link.kinematics()
+        t0 = kin.time_boot_s if kin is not None else 0.0
+        while True:
+            try:
+                await link.takeoff(self._alt_rel)
+                return
+            except CommandRejected as exc:
+                st, kin = link.status(), link.kinematics()
+                now = kin.time_boot_s if kin is not None else t0
+                if (
+                    exc.result_name.rsplit(".", 1)[-1] not in _TRY_AGAIN
+                    or (st is not None and st.armed)
+                    or now - t0 >= self.cfg.arm_retry_s
+                ):
+                    raise
+                self.vlog.event(now, "arm_retry", error=str(exc))
+                await asyncio.sleep(1.0)
 
     # -- control ---------------------------------------------------------------------------
 
@@ -547,9 +668,10 @@ class Companion:
             self._next_tick += period
         now = self._swarm_t(t)
         world, leader_axis = self._world(now, q, v)
-        sp = self.controller.step(world, mode, leader_axis)
+        sp = self.controller.step(world, mode, leader_axis, self._silent_balls(now))
         vel_ned = self._frame.vector_to_ned(sp.vel_m_s)
-        acc_ned = self._frame.vector_to_ned(sp.acc_m_s2)
+        g = self._ff_gain_xy
+        acc_ned = self._frame.vector_to_ned(sp.acc_m_s2 * np.array([g, g, 1.0]))
         self.link.send_setpoint(
             (float(vel_ned[0]), float(vel_ned[1]), float(vel_ned[2])),
             (float(acc_ned[0]), float(acc_ned[1]), float(acc_ned[2])),
@@ -562,24 +684,67 @@ class Companion:
             self._streaming_since = t
         phase = self.machine.phase.value
         self.vlog.sample(now, phase, q, v, sp, latency_ms, int(world.present.sum()))
-        if now - self._last_pub >= 1.0 / self.cfg.state_hz - 1e-6:
-            self._last_pub = now
-            self._seq += 1
-            ax = sp.escape_axis
-            self.bus.publish_state(
-                StateMsg(
-                    vehicle_id=self.id,
-                    seq=self._seq,
-                    t_s=now,
-                    q_m=(float(q[0]), float(q[1]), float(q[2])),
-                    v_m_s=(float(v[0]), float(v[1]), float(v[2])),
-                    phase=phase,
-                    healthy=True,
-                    escape_active=sp.escape_active,
-                    escape_axis=None if ax is None else (float(ax[0]), float(ax[1]), float(ax[2])),
-                    a_m_s2=(float(sp.acc_m_s2[0]), float(sp.acc_m_s2[1]), float(sp.acc_m_s2[2])),
-                )
+        self._publish_state(now, q, v, sp, rate_hz=self.cfg.state_hz)
+
+    def _publish_state(
+        self, now: float, q: np.ndarray, v: np.ndarray, sp: Setpoint | None, *, rate_hz: float
+    ) -> None:
+        """This vehicle's state on the bus at ``rate_hz`` (also before take-off, so the others
+        can check their separation on the ground)."""
+        if now - self._last_pub < 1.0 / rate_hz - 1e-6:
+            return
+        self._last_pub = now
+        self._seq += 1
+        ax = None if sp is None else sp.escape_axis
+
+        def vec(x: np.ndarray) -> tuple[float, float, float]:
+            return (float(x[0]), float(x[1]), float(x[2]))
+
+        self.bus.publish_state(
+            StateMsg(
+                vehicle_id=self.id,
+                seq=self._seq,
+                t_s=now,
+                q_m=vec(q),
+                v_m_s=vec(v),
+                phase=self.machine.phase.value,
+                healthy=True,
+                escape_active=False if sp is None else sp.escape_active,
+                escape_axis=None if ax is None else vec(ax),
+                a_m_s2=None if sp is None else vec(sp.acc_m_s2),
+                q_ref_m=None if sp is None else vec(sp.q_ref_m),
+                v_ref_m_s=None if sp is None else vec(sp.v_ref_m_s),
             )
+        )
+
+    def _silent_balls(self, now: float) -> Balls | None:
+        """Neighbours that flew and went silent, as balls at their last known position: the
+        ball covers half their coast at the last velocity and grows with the state's age."""
+        cfg = self.cfg
+        if not self.bus.connected:
+            return None  # our own outage: everyone is silent, nobody is known to be lost
+        ages = {vid: self._age(vid, st, now) for vid, st in self.bus.neighbours.items()}
+        silent = {vid for vid, age in ages.items() if age > cfg.neighbour_max_age_s}
+        if len(ages) > 1 and len(silent) == len(ages) and not silent <= self._lost:
+            return None  # all silent at once: more likely our link than all of them
+        centers, radii = [], []
+        for vid, st in self.bus.neighbours.items():
+            age = ages[vid]
+            if vid not in silent or st.phase not in _AIRBORNE_PHASES:
+                continue
+            age_s = min(age, 1e3)
+            coast = min(age_s, cfg.lost_coast_s)
+            v = np.asarray(st.v_m_s, dtype=float)
+            radius = (
+                self.mission.limits.vehicle_radius_m
+                + 0.5 * float(np.linalg.norm(v)) * coast
+                + cfg.lost_growth_m_s * age_s
+            )
+            centers.append(np.asarray(st.q_m, dtype=float) + 0.5 * coast * v)
+            radii.append(min(radius, cfg.lost_radius_max_m))
+        if not centers:
+            return None
+        return np.asarray(centers), np.round(np.asarray(radii), 1)
 
     def _publish_status(self, now: float) -> None:
         m = self.machine
@@ -598,8 +763,10 @@ class Companion:
         )
 
     def _world(
-        self, now: float, q: np.ndarray, v: np.ndarray
+        self, now: float, q: np.ndarray, v: np.ndarray, *, reference: bool = True
     ) -> tuple[World, tuple[np.ndarray, bool] | None]:
+        """The swarm at ``now``: this vehicle at ``q, v`` and the fresh neighbours at their
+        reference states (``reference``, what the formation law runs on) or measured ones."""
         n = self.params.n
         qs = np.zeros((n, 3))
         vs = np.zeros((n, 3))
@@ -607,9 +774,14 @@ class Companion:
         qs[self.index], vs[self.index], present[self.index] = q, v, True
         leader_axis = None
         lead_id = self.ids[self.leader]
-        for vid, st in self.bus.fresh_neighbours(now, self.cfg.neighbour_max_age_s).items():
+        fresh = self.bus.fresh_neighbours(
+            lambda vid, st: self._age(vid, st, now), self.cfg.neighbour_max_age_s
+        )
+        for vid, st in fresh.items():
             j = self.ids.index(vid)
-            qs[j], vs[j] = extrapolate(st, now)
+            qs[j], vs[j] = extrapolate(
+                st, now - self.clocks.correction(vid), reference=reference
+            )
             present[j] = True
             if vid == lead_id:
                 ax = st.escape_axis

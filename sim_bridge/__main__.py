@@ -34,7 +34,8 @@ async def _serve(cfg: Config) -> None:
             print(
                 f"vehicle {vid}: sysid {i + 1} compid 1 autopilot {cfg.autopilot} "
                 f"sends to 127.0.0.1:{cfg.base_port + i} from 127.0.0.1:{emu.local_port(i)}"
-                + (f" (+ gcs 127.0.0.1:{cfg.gcs_port})" if cfg.gcs_port is not None else ""),
+                + (f" (+ gcs 127.0.0.1:{cfg.gcs_port})" if cfg.gcs_port is not None else "")
+                + (f" tcp 127.0.0.1:{emu.tcp_port(i)}" if cfg.tcp_base_port is not None else ""),
                 flush=True,
             )
         print("READY", flush=True)
@@ -56,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         asyncio.run(_serve(cfg))
     except OSError as exc:
-        print(f"sim_bridge: cannot open UDP sockets on 127.0.0.1 ({exc.strerror})", file=sys.stderr)
+        print(f"sim_bridge: cannot open sockets on 127.0.0.1 ({exc.strerror})", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         pass

@@ -39,6 +39,19 @@ class Config:
     offboard_warmup_s: float = 0.0
     origin_offset_m: float = 4.0
     stats_s: float = 0.0
+    #: "ideal" (point mass behind a first-order velocity loop, everything exact) or "firmware"
+    #: (the autopilot's position controller, estimator error, boot sequence, STATUSTEXT)
+    fidelity: str = "firmware"
+    #: EKF origin set at this simulated time [s] (NaN: at ``boot_s``)
+    ekf_origin_s: float = math.nan
+    #: added to each vehicle's SYSTEM_TIME (index i; missing entries 0) [s]
+    clock_offsets_s: tuple[float, ...] = ()
+    #: ArduCopter SITL-like TCP servers on 127.0.0.1:tcp_base_port + 10 i (None: off)
+    tcp_base_port: int | None = None
+
+    @property
+    def firmware(self) -> bool:
+        return self.fidelity == "firmware"
 
     @property
     def n(self) -> int:
@@ -207,10 +220,41 @@ def parser() -> argparse.ArgumentParser:
         "--physics-hz", type=float, default=250.0, help="physics rate in simulated Hz (>= 250)"
     )
     m.add_argument(
+        "--fidelity",
+        choices=("ideal", "firmware"),
+        default="firmware",
+        help="firmware (default): the autopilot's own position controller, estimator error, "
+        "boot sequence and STATUSTEXT, as measured on SITL; ideal: an exact point mass",
+    )
+    m.add_argument(
         "--boot-s",
         type=float,
-        default=3.0,
-        help="simulated seconds until GPS fix and home (default 3)",
+        default=None,
+        help="simulated seconds until the vehicle is armable (default 3; firmware: PX4 10, "
+        "ArduCopter 40)",
+    )
+    m.add_argument(
+        "--ekf-origin-s",
+        type=float,
+        default=None,
+        help="simulated seconds until the EKF origin is set and positions are sent (default: "
+        "at --boot-s; firmware ArduCopter: 0.45 x boot, i.e. 18 of 40 s)",
+    )
+    m.add_argument(
+        "--clock-offsets-s",
+        default=None,
+        metavar="S0,S1,...",
+        help="seconds added to vehicle i's SYSTEM_TIME clock (missing: 0)",
+    )
+    m.add_argument(
+        "--tcp",
+        nargs="?",
+        const=5760,
+        type=int,
+        default=None,
+        metavar="BASE",
+        help="also serve vehicle i on TCP 127.0.0.1:BASE+10i like ArduCopter SITL's SERIAL0 "
+        "(default BASE 5760)",
     )
     m.add_argument(
         "--offboard-warmup-s",
@@ -272,10 +316,6 @@ def from_args(ns: argparse.Namespace) -> Config:
         f"--physics-hz: expected 250..2000 (got {ns.physics_hz})",
     )
     _check(
-        math.isfinite(ns.boot_s) and 0 <= ns.boot_s <= 600,
-        f"--boot-s: expected 0..600 s (got {ns.boot_s})",
-    )
-    _check(
         math.isfinite(ns.offboard_warmup_s) and 0 <= ns.offboard_warmup_s <= 10,
         f"--offboard-warmup-s: expected 0..10 s (got {ns.offboard_warmup_s})",
     )
@@ -283,6 +323,10 @@ def from_args(ns: argparse.Namespace) -> Config:
         math.isfinite(ns.stats_s) and ns.stats_s >= 0,
         f"--stats-s: expected >= 0 (got {ns.stats_s})",
     )
+    boot_s, origin_s = _boot(ns)
+    offsets = _offsets(ns.clock_offsets_s)
+    if ns.tcp is not None:
+        _check(1 <= ns.tcp <= 65535, f"--tcp: expected a port 1..65535 (got {ns.tcp})")
     if ns.mission is not None:
         if ns.origin is not None:
             raise ConfigError(
@@ -300,6 +344,15 @@ def from_args(ns: argparse.Namespace) -> Config:
         ids = tuple(f"v{i}" for i in range(n))
         starts = np.array([[ns.spacing * i, 0.0, 0.0] for i in range(n)], dtype=np.float64)
     _check(len(ids) <= 250, f"vehicles: at most 250 (sysid = index + 1), got {len(ids)}")
+    _check(
+        len(offsets) <= len(ids),
+        f"--clock-offsets-s: {len(offsets)} values for {len(ids)} vehicles",
+    )
+    if ns.tcp is not None:
+        _check(
+            ns.tcp + 10 * (len(ids) - 1) + 2 <= 65535,
+            f"--tcp: {ns.tcp}+10*{len(ids) - 1} exceeds 65535",
+        )
     _check(
         ns.base_port + len(ids) - 1 <= 65535,
         f"--base-port: {ns.base_port}+{len(ids)} vehicles exceeds 65535",
@@ -327,8 +380,51 @@ def from_args(ns: argparse.Namespace) -> Config:
         faults=faults,
         physics_hz=ns.physics_hz,
         lag_s=ns.lag_s,
-        boot_s=ns.boot_s,
+        boot_s=boot_s,
         offboard_warmup_s=ns.offboard_warmup_s,
         origin_offset_m=ns.origin_offset_m,
         stats_s=ns.stats_s,
+        fidelity=ns.fidelity,
+        ekf_origin_s=origin_s,
+        clock_offsets_s=offsets,
+        tcp_base_port=ns.tcp,
     )
+
+
+#: Simulated boot of the ``firmware`` fidelity (measured on SITL): armable after [s].
+FIRMWARE_BOOT_S = {"px4": 10.0, "ardupilot": 40.0}
+#: ArduCopter sets its EKF origin at about 18 of its 40 s of boot.
+ARDU_ORIGIN_FRACTION = 18.0 / 40.0
+
+
+def _boot(ns: argparse.Namespace) -> tuple[float, float]:
+    """(armable after, EKF origin at) [s] from --boot-s / --ekf-origin-s and the fidelity."""
+    firmware = ns.fidelity == "firmware"
+    default = FIRMWARE_BOOT_S[ns.autopilot] if firmware else 3.0
+    boot = default if ns.boot_s is None else float(ns.boot_s)
+    _check(math.isfinite(boot) and 0 <= boot <= 600, f"--boot-s: expected 0..600 s (got {boot})")
+    if ns.ekf_origin_s is not None:
+        origin = ns.ekf_origin_s
+        _check(
+            math.isfinite(origin) and 0 <= origin <= boot,
+            f"--ekf-origin-s: expected 0..--boot-s ({boot}) s (got {origin})",
+        )
+    elif firmware and ns.autopilot == "ardupilot":
+        origin = boot * ARDU_ORIGIN_FRACTION
+    else:
+        origin = math.nan
+    return boot, origin
+
+
+def _offsets(text: str | None) -> tuple[float, ...]:
+    if text is None:
+        return ()
+    try:
+        vals = tuple(float(p) for p in text.split(","))
+    except ValueError:
+        raise ConfigError(
+            f"--clock-offsets-s: expected S0,S1,... in seconds (got {text!r})"
+        ) from None
+    if not all(math.isfinite(v) and abs(v) < 1e6 for v in vals):
+        raise ConfigError(f"--clock-offsets-s: expected finite seconds (got {text!r})")
+    return vals

@@ -64,6 +64,19 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     _i("NAV_DLL_ACT", 0, 0, 6),
     _i("MAV_SYS_ID", 1, 1, 250),
     _i("COM_RC_IN_MODE", 4, 0, 4),
+    # Position controller (mc_pos_control), used by the ``firmware`` fidelity.
+    _f("MPC_XY_P", 0.95, 0.0, 2.0),  # horizontal position gain [1/s]
+    _f("MPC_Z_P", 1.0, 0.1, 1.5),  # vertical position gain [1/s]
+    _f("MPC_XY_VEL_P_ACC", 1.8, 1.2, 5.0),  # horizontal velocity P [1/s]
+    _f("MPC_XY_VEL_I_ACC", 0.4, 0.0, 60.0),  # horizontal velocity I [1/s^2]
+    _f("MPC_XY_VEL_D_ACC", 0.2, 0.1, 2.0),  # horizontal velocity D [-]
+    _f("MPC_Z_VEL_P_ACC", 4.0, 2.0, 15.0),
+    _f("MPC_Z_VEL_I_ACC", 2.0, 0.2, 3.0),
+    _f("MPC_Z_VEL_D_ACC", 0.0, 0.0, 2.0),
+    _f("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0),  # maximum tilt in the air [deg]
+    _f("MPC_JERK_AUTO", 4.0, 1.0, 80.0),  # auto-mode jerk limit [m/s^3]
+    _f("MC_ROLL_P", 6.5, 0.0, 12.0),  # attitude P gain [1/s] (sets the attitude lag)
+    _f("COM_FAIL_ACT_T", 5.0, 0.0, 25.0),  # hold this long before the failsafe action [s]
 )
 
 #: ArduCopter 4.5 types: AP_Float -> REAL32, AP_Int8/16/32 -> INT8/16/32 (clients such as MAVSDK
@@ -81,6 +94,21 @@ ARDUCOPTER_PARAMS: tuple[ParamSpec, ...] = (
     _i("DISARM_DELAY", 10, 0, 127, MAV_PARAM_TYPE_INT8),  # auto-disarm [s]
     _i("SYSID_THISMAV", 1, 1, 255, MAV_PARAM_TYPE_INT16),
     _i("FS_GCS_ENABLE", 0, 0, 7, MAV_PARAM_TYPE_INT8),
+    # Position controller (AC_PosControl, AC_WPNav, pilot), used by the ``firmware`` fidelity.
+    _f("WPNAV_ACCEL_Z", 100.0, 50.0, 500.0),  # vertical acceleration [cm/s^2]
+    _f("PSC_JERK_XY", 5.0, 1.0, 20.0),  # horizontal jerk limit [m/s^3]
+    _f("PSC_JERK_Z", 5.0, 5.0, 50.0),  # vertical jerk limit [m/s^3]
+    _f("PSC_POSXY_P", 1.0, 0.5, 2.0),  # horizontal position P [1/s]
+    _f("PSC_VELXY_P", 2.0, 0.1, 6.0),  # horizontal velocity P [1/s]
+    _f("PSC_VELXY_I", 1.0, 0.02, 1.0),  # horizontal velocity I [1/s^2]
+    _f("PSC_VELXY_D", 0.25, 0.0, 1.0),  # horizontal velocity D [-] (4.7; 0.5 up to 4.4)
+    _f("PSC_POSZ_P", 1.0, 1.0, 3.0),  # vertical position P [1/s]
+    _f("PSC_VELZ_P", 5.0, 1.0, 8.0),  # vertical velocity P [1/s]
+    _f("ATC_INPUT_TC", 0.15, 0.0, 1.0),  # attitude input time constant [s]
+    _i("ANGLE_MAX", 3000, 1000, 8000, MAV_PARAM_TYPE_INT16),  # maximum lean angle [cdeg]
+    _i("PILOT_SPEED_UP", 250, 50, 500, MAV_PARAM_TYPE_INT16),  # pilot climb rate [cm/s]
+    _i("PILOT_SPEED_DN", 0, 0, 500, MAV_PARAM_TYPE_INT16),  # pilot descent, 0 = SPEED_UP [cm/s]
+    _i("THR_DZ", 100, 0, 300, MAV_PARAM_TYPE_INT16),  # throttle dead zone around mid [PWM]
 )
 
 
@@ -110,6 +138,8 @@ class ParamStore:
         self.encoding = encoding
         self._index = {s.name: i for i, s in enumerate(specs)}
         self.values = {s.name: s.default for s in specs}
+        #: incremented by every ``set``, so consumers can cache derived values
+        self.version = 0
 
     def __getitem__(self, name: str) -> float:
         return self.values[name]
@@ -128,4 +158,5 @@ class ParamStore:
         if spec.mav_type in _INT_TYPES:
             value = float(round(value))
         self.values[name] = min(max(value, spec.minimum), spec.maximum)
+        self.version += 1
         return True

@@ -82,6 +82,12 @@ class Physics:
     _integ: F64 = field(init=False)
     #: (N, 3) acceleration the rotors produce beyond hovering, wind not included [m/s^2]
     thrust: F64 = field(init=False)
+    #: (N, 3) estimator error: reported/estimated minus true position [m] and velocity [m/s]
+    #: (zero unless a firmware estimator model writes them)
+    pos_err: F64 = field(init=False)
+    vel_err: F64 = field(init=False)
+    #: (N,) setpoints go to the controller unshaped (PX4 OFFBOARD; ``firmware`` fidelity only)
+    direct_sp: Bool = field(init=False)
     #: (N,) the vehicle rests on the ground (set by ``step``)
     on_ground: Bool = field(init=False)
     t_s: float = 0.0
@@ -102,6 +108,13 @@ class Physics:
         self.wind = _zeros(n, 3)
         self._integ = _zeros(n, 3)
         self.on_ground = np.ones(n, dtype=np.bool_)
+        self.pos_err, self.vel_err = _zeros(n, 3), _zeros(n, 3)
+        self.direct_sp = np.zeros(n, dtype=np.bool_)
+
+    def est_pos(self, i: int) -> F64:
+        """Estimated (reported) local NED position of vehicle ``i`` [m]."""
+        row: F64 = self.pos[i] + self.pos_err[i]
+        return row
 
     def place(self, i: int, pos_ned: F64, yaw_rad: float = 0.0) -> None:
         """Put vehicle ``i`` at rest at ``pos_ned``, which also defines its ground level."""
@@ -111,7 +124,7 @@ class Physics:
         self.yaw[i] = yaw_rad
 
     def step(self, dt: float) -> None:
-        """Advance every vehicle by ``dt`` seconds (semi-implicit Euler)."""
+        """Advance every vehicle by ``dt`` seconds (semi-implicit Euler), ideal velocity loop."""
         pos, vel = self.pos, self.vel
         has_pos = ~np.isnan(self.pos_sp)
         has_vel = ~np.isnan(self.vel_sp)
@@ -128,6 +141,18 @@ class Physics:
             a += self.k_int * self._integ
         _clip_norm_xy(a, self.a_xy_max)
         np.clip(a[:, 2], -self.a_up_max, self.a_dn_max, out=a[:, 2])
+        self._integrate(a, dt, clip_speed=True)
+
+    def step_thrust(self, thrust: F64, dt: float) -> None:
+        """Advance every vehicle by ``dt`` with the rotors producing ``thrust``.
+
+        ``thrust``: (N, 3) NED acceleration beyond hovering [m/s^2], as a flight controller
+        commands it (``firmware``); wind drag and gravity (disarmed) are added here.
+        """
+        self._integrate(thrust.copy(), dt, clip_speed=False)
+
+    def _integrate(self, a: F64, dt: float, *, clip_speed: bool) -> None:
+        pos, vel = self.pos, self.vel
         # What the rotors produce (besides hovering); the attitude follows from it.
         self.thrust = np.where(self.armed[:, None], a, 0.0)
         if self.drag_per_s > 0.0:
@@ -135,8 +160,9 @@ class Physics:
         # Disarmed: no thrust, the vehicle falls.
         a = np.where(self.armed[:, None], a, np.array([0.0, 0.0, GRAVITY_M_S2]))
         vel += a * dt
-        # Do not let feed-forward push the speed beyond the limits.
-        _clip_norm_xy(vel, self.v_xy_max * 1.05)
+        if clip_speed:
+            # Do not let feed-forward push the speed beyond the limits.
+            _clip_norm_xy(vel, self.v_xy_max * 1.05)
         pos += vel * dt
         # Ground contact: nothing goes below the ground; resting vehicles do not slide.
         below = pos[:, 2] >= self.ground_d

@@ -98,6 +98,17 @@ class Personality:
     def result(self, r: Result) -> int:
         return int(_RESULT[r])
 
+    def follows_throttle(self, custom_mode: int) -> bool:
+        """The mode's climb rate follows the throttle stick (``firmware`` fidelity)."""
+        return False
+
+    #: vehicle event -> the STATUSTEXTs (severity, text) the autopilot sends for it
+    TEXTS: dict[str, tuple[tuple[int, str], ...]] = {}
+
+    def streams_origin(self) -> bool:
+        """GPS_GLOBAL_ORIGIN can be streamed with SET_MESSAGE_INTERVAL (``firmware``)."""
+        return True
+
 
 class Px4(Personality):
     name = "px4"
@@ -163,6 +174,23 @@ class Px4(Personality):
             return Mode.HOLD, px4_custom_mode(main)
         return None  # MANUAL / ACRO / STABILIZED need RC; MISSION needs a mission
 
+    TEXTS = {
+        "ready": ((M.MAV_SEVERITY_INFO, "[commander] Ready for takeoff!"),),
+        "takeoff_detected": ((M.MAV_SEVERITY_INFO, "Takeoff detected"),),
+        "landed": ((M.MAV_SEVERITY_INFO, "Landing detected"),),
+        "offboard_lost": (
+            (M.MAV_SEVERITY_CRITICAL, "Failsafe activated: entering Hold for {hold_s} seconds"),
+        ),
+        "failsafe_action": ((M.MAV_SEVERITY_CRITICAL, "Failsafe activated: No offboard signal"),),
+        "armed": ((M.MAV_SEVERITY_INFO, "Armed by external command"),),
+        "disarmed": ((M.MAV_SEVERITY_INFO, "Disarmed by external command"),),
+    }
+
+    def streams_origin(self) -> bool:
+        # PX4 sends GPS_GLOBAL_ORIGIN only on REQUEST_MESSAGE or when it changes; an interval
+        # for it is ACCEPTED and sends nothing.
+        return False
+
     def takeoff_height_m(self, v: Vehicle, param7: float, home_alt_m: float) -> float:
         # PX4: param7 is an AMSL altitude; NaN means MIS_TAKEOFF_ALT above home, and an altitude
         # below home + MIS_TAKEOFF_ALT is raised to it ("Using minimum takeoff altitude").
@@ -226,6 +254,26 @@ class ArduCopter(Personality):
     def takeoff_height_m(self, v: Vehicle, param7: float, home_alt_m: float) -> float:
         return param7  # ArduCopter: metres above home
 
+    def follows_throttle(self, custom_mode: int) -> bool:
+        return custom_mode in (AC_ALT_HOLD, AC_LOITER, AC_POSHOLD)
+
+    TEXTS = {
+        "boot": (
+            (M.MAV_SEVERITY_INFO, "ArduCopter V4.7.0-dev (90700977)"),
+            (M.MAV_SEVERITY_INFO, "Frame: QUAD/PLUS"),
+        ),
+        "origin_set": (
+            (M.MAV_SEVERITY_INFO, "EKF3 IMU0 origin set"),
+            (M.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS"),
+        ),
+        "prearm_wait": ((M.MAV_SEVERITY_CRITICAL, "PreArm: EKF3 still initialising"),),
+        "armed": ((M.MAV_SEVERITY_INFO, "Arming motors"),),
+        "disarmed": ((M.MAV_SEVERITY_INFO, "Disarming motors"),),
+        "takeoff_detected": (
+            (M.MAV_SEVERITY_INFO, "EKF3 IMU0 MAG0 in-flight yaw alignment complete"),
+        ),
+    }
+
     def result(self, r: Result) -> int:
         if r in (Result.DENIED, Result.TEMPORARILY_REJECTED):
             return int(M.MAV_RESULT_FAILED)
@@ -273,6 +321,9 @@ class VehicleLink:
         layout: Layout,
         schedule: Schedule,
         faults: Faults,
+        *,
+        firmware: bool = False,
+        clock_offset_s: float = 0.0,
     ) -> None:
         self.index = index
         self.sysid = index + 1
@@ -283,6 +334,10 @@ class VehicleLink:
         self.schedule = schedule
         self.faults = faults
         self.counters = Counters()
+        #: ``firmware`` fidelity: STATUSTEXT, boot sequence and stream quirks of the real stack
+        self.firmware = firmware
+        #: added to SYSTEM_TIME.time_unix_usec (per-vehicle GPS clock offset) [s]
+        self.clock_offset_s = clock_offset_s
         self.uid = 0x5B1D0000 + self.sysid
         self.geoid_sep_m = 47.0
         self._home_geo: tuple[float, float, float] | None = None
@@ -443,7 +498,10 @@ class VehicleLink:
         if decoded is None:
             return Result.DENIED
         mode, variant = decoded
-        return self.vehicle.set_mode(now_s, mode, variant)
+        r = self.vehicle.set_mode(now_s, mode, variant)
+        if r is Result.ACCEPTED and self.firmware:
+            self.vehicle.follows_throttle = self.personality.follows_throttle(variant)
+        return r
 
     def _reposition(self, p: tuple[float, ...], frame: int | None, now_s: float) -> Result:
         v = self.vehicle
@@ -490,6 +548,12 @@ class VehicleLink:
         if not math.isfinite(msg_id_f) or int(msg_id_f) not in tm.STREAM_COLUMN:
             return Result.UNSUPPORTED
         msg_id = int(msg_id_f)
+        if (
+            self.firmware
+            and msg_id == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+            and not self.personality.streams_origin()
+        ):
+            return Result.ACCEPTED  # and nothing is sent (PX4)
         if not math.isfinite(interval_us) or interval_us == 0:
             hz = self.schedule.default_hz(msg_id)
         elif interval_us < 0:
@@ -521,7 +585,29 @@ class VehicleLink:
             return Result.TEMPORARILY_REJECTED, []
         return Result.ACCEPTED, [out]
 
+    def event_messages(self, events: list[str], snap: SnapshotFn) -> list[Msg]:
+        """STATUSTEXT (and one-shot messages) for the vehicle's events (``firmware`` only)."""
+        out: list[Msg] = []
+        if not self.firmware:
+            return out
+        hold_s = self.vehicle.params.values.get("COM_FAIL_ACT_T", 0.0)
+        for ev in events:
+            for severity, text in self.personality.TEXTS.get(ev, ()):
+                out.append(statustext(severity, text.format(hold_s=int(hold_s))))
+            if ev == "origin_set" and not self.personality.streams_origin():
+                origin = tm.build_gps_global_origin(self, snap())
+                if origin is not None:
+                    out.append(origin)  # PX4: sent once when it changes
+        return out
+
     # ------------------------------------------------------- other messages
+    def _on_rc_channels_override(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
+        if self.personality.flavour is Flavour.ARDUCOPTER and self.firmware:
+            self.vehicle.throttle(now_s, float(msg.chan3_raw))
+        else:
+            self.counters.ignored += 1
+        return []
+
     def _on_set_mode(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
         if not msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             r = Result.UNSUPPORTED
@@ -737,6 +823,7 @@ class VehicleLink:
         "REQUEST_DATA_STREAM": _on_request_data_stream,
         "SET_POSITION_TARGET_LOCAL_NED": _on_position_target_local,
         "SET_POSITION_TARGET_GLOBAL_INT": _on_position_target_global,
+        "RC_CHANNELS_OVERRIDE": _on_rc_channels_override,
         "PARAM_REQUEST_LIST": _on_param_request_list,
         "PARAM_REQUEST_READ": _on_param_request_read,
         "PARAM_SET": _on_param_set,
@@ -746,6 +833,11 @@ class VehicleLink:
         "MISSION_COUNT": _on_mission_count,
         "MISSION_CLEAR_ALL": _on_mission_clear_all,
     }
+
+
+def statustext(severity: int, text: str) -> Msg:
+    """One STATUSTEXT (text up to 50 characters, as both autopilots send it)."""
+    return mav.MAVLink_statustext_message(severity, text.encode("ascii")[:50], 0, 0)
 
 
 def _param_name(raw: str | bytes) -> str:

@@ -26,12 +26,20 @@ from . import telemetry as tm
 from .clock import SimClock
 from .config import Config
 from .faults import Faults
+from .firmware import (
+    ARDU_ESTIMATOR,
+    PX4_ESTIMATOR,
+    ArduPosControl,
+    Estimator,
+    PositionController,
+    Px4PosControl,
+)
 from .geo import Layout, layout, ned_to_geodetic
 from .params import ParamStore
 from .physics import Physics
 from .protocol import PERSONALITIES, VehicleLink
 from .telemetry import Schedule, Snapshot
-from .vehicle import Timing, Vehicle
+from .vehicle import Flavour, Timing, Vehicle
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +117,23 @@ class Emulator:
         personality = PERSONALITIES[cfg.autopilot]()
         self.personality = personality
         self.schedule = Schedule(n, personality.default_rates_hz)
-        timing = Timing(boot_s=cfg.boot_s, offboard_warmup_s=cfg.offboard_warmup_s)
+        timing = Timing(
+            boot_s=cfg.boot_s, origin_s=cfg.ekf_origin_s, offboard_warmup_s=cfg.offboard_warmup_s
+        )
+        fw = cfg.firmware
+        self.estimator: Estimator | None = None
+        self.controller: PositionController | None = None
+        if fw:
+            spec = PX4_ESTIMATOR if personality.flavour is Flavour.PX4 else ARDU_ESTIMATOR
+            # Its own stream of draws, so the ideal fidelity's draws stay what they were.
+            self.estimator = Estimator(spec, n, np.random.default_rng([cfg.seed, 7]))
+            ctrl = Px4PosControl if personality.flavour is Flavour.PX4 else ArduPosControl
+            self.controller = ctrl(self.phys)
+            # The SITL airframes' drag (fitted to the recordings), with or without wind.
+            self.phys.drag_per_s = max(self.phys.drag_per_s, ctrl.DRAG_PER_S)
+            if not personality.streams_origin():
+                for i in range(n):
+                    self.schedule.set_rate(i, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0.0, 0.0)
         self.links: list[VehicleLink] = []
         self.encoders: list[mav.MAVLink] = []
         for i in range(n):
@@ -118,9 +142,21 @@ class Emulator:
             for sysid_param in ("MAV_SYS_ID", "SYSID_THISMAV"):
                 if params.index_of(sysid_param) is not None:
                     params.values[sysid_param] = float(i + 1)
-            veh = Vehicle(i, personality.flavour, params, self.phys, timing)
+            veh = Vehicle(i, personality.flavour, params, self.phys, timing, firmware=fw)
+            if fw:
+                veh.events.append("boot")
+            offset = cfg.clock_offsets_s[i] if i < len(cfg.clock_offsets_s) else 0.0
             self.links.append(
-                VehicleLink(i, personality, veh, self.layout, self.schedule, self.faults)
+                VehicleLink(
+                    i,
+                    personality,
+                    veh,
+                    self.layout,
+                    self.schedule,
+                    self.faults,
+                    firmware=fw,
+                    clock_offset_s=offset,
+                )
             )
             enc = mav.MAVLink(_Writer(self, i), srcSystem=i + 1, srcComponent=1)
             self.encoders.append(enc)
@@ -140,6 +176,11 @@ class Emulator:
         self._delayed_seq = 0
         self._snap: Snapshot | None = None
         self._unix_epoch_s = time.time()
+        if fw and personality.flavour is Flavour.ARDUCOPTER:
+            # SITL's GPS clock starts at its launch time truncated to a whole second.
+            self._unix_epoch_s = float(math.floor(self._unix_epoch_s))
+        self._tcp_servers: list[asyncio.AbstractServer] = []
+        self._tcp_writers: list[set[asyncio.StreamWriter]] = [set() for _ in range(n)]
         self._dt = 1.0 / cfg.physics_hz
         self._ctrl_every = max(1, round(cfg.physics_hz / cfg.control_hz))
         self._steps = 0
@@ -178,6 +219,19 @@ class Emulator:
             raise
         self._tg = asyncio.TaskGroup()
         await self._tg.__aenter__()
+        if self.cfg.tcp_base_port is not None:
+            try:
+                for i in range(self.cfg.n):
+                    server = await asyncio.start_server(
+                        functools.partial(self._tcp_accept, i),
+                        LOOPBACK,
+                        self.cfg.tcp_base_port + 10 * i,
+                    )
+                    self._tcp_servers.append(server)
+            except OSError:
+                self._close_transports()
+                await self._tg.__aexit__(None, None, None)
+                raise
         self._tg.create_task(self._run(), name="sim_bridge tick")
         if self.cfg.stats_s > 0:
             self._tg.create_task(self._report_stats(), name="sim_bridge stats")
@@ -191,6 +245,7 @@ class Emulator:
     ) -> None:
         self._closed.set()
         assert self._tg is not None
+        self._close_tcp()
         try:
             await self._tg.__aexit__(exc_type, exc, tb)
         finally:
@@ -203,6 +258,49 @@ class Emulator:
 
     async def wait_closed(self) -> None:
         await self._closed.wait()
+
+    def _close_tcp(self) -> None:
+        for server in self._tcp_servers:
+            server.close()
+        for writers in self._tcp_writers:
+            for w in writers:
+                w.close()
+
+    def tcp_port(self, i: int) -> int | None:
+        """TCP port vehicle ``i`` listens on (``--tcp``), or None."""
+        base = self.cfg.tcp_base_port
+        return None if base is None else base + 10 * i
+
+    async def _tcp_accept(
+        self, i: int, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        # The connection's lifetime belongs to the emulator's TaskGroup, not to the server.
+        if self._closed.is_set() or self._tg is None:
+            writer.close()
+            return
+        self._tg.create_task(self._tcp_serve(i, reader, writer), name=f"sim_bridge tcp {i}")
+
+    async def _tcp_serve(
+        self, i: int, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        """One TCP client of vehicle ``i`` (like SITL's SERIAL0): it gets every stream."""
+        peer = writer.get_extra_info("peername")
+        addr: Addr = ("tcp", int(peer[1]) if peer else 0)
+        parser = mav.MAVLink(None, srcSystem=i + 1, srcComponent=1)
+        parser.robust_parsing = True
+        self._tcp_writers[i].add(writer)
+        log.info("vehicle %d: TCP client %s", i, peer)
+        try:
+            while data := await reader.read(65536):
+                self.stats[i].rx_datagrams += 1
+                self.stats[i].rx_bytes += len(data)
+                self._handle_bytes(i, data, parser, addr)
+        except ConnectionError:
+            pass
+        finally:
+            self._tcp_writers[i].discard(writer)
+            writer.close()
+            log.info("vehicle %d: TCP client %s gone", i, peer)
 
     def _close_transports(self) -> None:
         for t in self._transports:
@@ -242,6 +340,10 @@ class Emulator:
             parser = mav.MAVLink(None, srcSystem=i + 1, srcComponent=1)
             parser.robust_parsing = True
             self._parsers[i][addr] = parser
+        self._handle_bytes(i, data, parser, addr)
+
+    def _handle_bytes(self, i: int, data: bytes, parser: mav.MAVLink, addr: Addr) -> None:
+        """Decode ``data`` with the peer's parser; act on each message and send the replies."""
         try:
             msgs = parser.parse_buffer(data) or []
         except (mav.MAVError, struct_error, ValueError, IndexError, TypeError) as exc:
@@ -268,6 +370,9 @@ class Emulator:
 
     # ------------------------------------------------------------- sending
     def send_raw(self, i: int, buf: bytes) -> None:
+        for w in self._tcp_writers[i]:
+            if not w.is_closing():
+                w.write(buf)  # TCP: reliable, no emulated loss or latency
         for dest in self._destinations(i):
             if self.faults.drop_out():
                 continue
@@ -326,11 +431,15 @@ class Emulator:
         ph = self.phys
         roll, pitch = ph.attitude()
         pos = ph.pos + self.faults.pos_error if self.cfg.faults.pos_drift_m > 0 else ph.pos.copy()
+        vel = ph.vel.copy()
+        if self.estimator is not None:
+            pos += ph.pos_err
+            vel += ph.vel_err
         snap = Snapshot(
             ph.t_s,
             self._unix_epoch_s,
             pos,
-            ph.vel.copy(),
+            vel,
             roll,
             pitch,
             ph.yaw.copy(),
@@ -357,16 +466,34 @@ class Emulator:
             if self._delayed and self._delayed[0].due_s <= ph.t_s:
                 self._deliver_delayed()
             if self._steps % self._ctrl_every == 0:
-                now = ph.t_s
-                for link in self.links:
-                    link.vehicle.update(now)
-                self.faults.advance(ctrl_dt)
-                if self.cfg.faults.any_wind:
-                    ph.wind[:] = self.faults.wind()
-            ph.step(dt)
+                self._control_step(ctrl_dt)
+            if self.controller is None:
+                ph.step(dt)
+            else:
+                ph.step_thrust(self.controller.thrust(dt), dt)
             self._steps += 1
             # Keep t_s an exact multiple of dt, whatever the rounding of the sums.
             ph.t_s = self._steps * dt
+
+    def _control_step(self, ctrl_dt: float) -> None:
+        """Autopilot state machines, their events, and the slow processes (50 Hz)."""
+        ph, now = self.phys, self.phys.t_s
+        for link in self.links:
+            veh = link.vehicle
+            veh.update(now)
+            if veh.events:
+                for msg in link.event_messages(veh.drain_events(), self.snapshot):
+                    self.encoders[link.index].send(msg)
+                    self.messages_sent += 1
+            if self.controller is not None:
+                self.controller.load(link.index, veh.params)
+        self.faults.advance(ctrl_dt)
+        if self.cfg.faults.any_wind:
+            ph.wind[:] = self.faults.wind()
+        if self.estimator is not None:
+            self.estimator.advance(ctrl_dt)
+            ph.pos_err[:] = self.estimator.pos_err
+            ph.vel_err[:] = self.estimator.vel_err
 
     def emit_telemetry(self) -> None:
         rows, cols = self.schedule.due(self.phys.t_s)

@@ -16,7 +16,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from .physics import F64
-from .vehicle import LandedState
+from .vehicle import Flavour, LandedState
 
 if TYPE_CHECKING:
     from .protocol import VehicleLink
@@ -140,7 +140,7 @@ def build_heartbeat(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message:
 
 
 def build_local_position_ned(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
-    if not v.vehicle.ready(s.t_s):
+    if not v.vehicle.origin_set(s.t_s):
         return None
     i = v.index
     p, q = s.pos[i], s.vel[i]
@@ -184,7 +184,7 @@ def build_attitude_quaternion(v: VehicleLink, s: Snapshot) -> mav.MAVLink_messag
 
 def build_odometry(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
     """ODOMETRY as PX4 sends it: pose in the local NED frame, velocity in body FRD."""
-    if not v.vehicle.ready(s.t_s):
+    if not v.vehicle.origin_set(s.t_s):
         return None
     i = v.index
     roll, pitch, yaw = float(s.roll[i]), float(s.pitch[i]), float(s.yaw[i])
@@ -223,13 +223,18 @@ def build_odometry(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
 
 
 def build_global_position_int(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
-    if not v.vehicle.ready(s.t_s):
-        return None
-    assert s.lat is not None and s.lon is not None and s.alt is not None
     i = v.index
-    home_alt = v.home_alt_m()
     q = s.vel[i]
     hdg = int(round(math.degrees(float(s.yaw[i])) % 360.0 * 100.0)) % 36000
+    if not v.vehicle.origin_set(s.t_s):
+        if not v.firmware or v.personality.flavour is not Flavour.ARDUCOPTER:
+            return None
+        # ArduCopter sends it anyway, with the stale (never set: zero) location.
+        return mav.MAVLink_global_position_int_message(
+            s.time_boot_ms, 0, 0, 0, 0, *(int(round(float(x) * 100.0)) for x in q), hdg
+        )
+    assert s.lat is not None and s.lon is not None and s.alt is not None
+    home_alt = v.home_alt_m()
     return mav.MAVLink_global_position_int_message(
         s.time_boot_ms,
         _deg7(float(s.lat[i])),
@@ -327,7 +332,7 @@ def build_home_position(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | No
 
 
 def build_gps_global_origin(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
-    if not v.vehicle.ready(s.t_s):
+    if not v.vehicle.origin_set(s.t_s):
         return None
     lay, i = v.layout, v.index
     return mav.MAVLink_gps_global_origin_message(
@@ -339,7 +344,8 @@ def build_gps_global_origin(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message 
 
 
 def build_system_time(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message:
-    return mav.MAVLink_system_time_message(int((s.unix_epoch_s + s.t_s) * 1e6), s.time_boot_ms)
+    unix_s = s.unix_epoch_s + v.clock_offset_s + s.t_s
+    return mav.MAVLink_system_time_message(int(unix_s * 1e6), s.time_boot_ms)
 
 
 def build_battery_status(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message:
@@ -377,7 +383,7 @@ def build_vfr_hud(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
 
 def build_altitude(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
     """ALTITUDE as PX4 fills it: AMSL, local (up), above home; no terrain or range sensor."""
-    if s.alt is None or not v.vehicle.ready(s.t_s):
+    if s.alt is None or not v.vehicle.origin_set(s.t_s):
         return None
     i = v.index
     amsl = float(s.alt[i])
@@ -393,8 +399,8 @@ def build_altitude(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message | None:
 
 
 def build_ekf_status_report(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message:
-    """ArduPilot's EKF health: all estimates good once booted, nothing before."""
-    if not v.vehicle.ready(s.t_s):
+    """ArduPilot's EKF health: all estimates good once the origin is set, nothing before."""
+    if not v.vehicle.origin_set(s.t_s):
         return mav.MAVLink_ekf_status_report_message(M.EKF_ATTITUDE, 1.0, 1.0, 1.0, 0.1, 0.0, 0.0)
     flags = (
         M.EKF_ATTITUDE

@@ -76,10 +76,22 @@ class Timing:
     """Autopilot timings that are not parameters [s of simulated time]."""
 
     boot_s: float = 3.0  # until GPS fix, EKF origin and home: armable afterwards
+    # EKF origin set (positions reported, guided modes possible) [s]; NaN = at ``boot_s``.
+    origin_s: float = math.nan
     # Setpoint stream age needed before OFFBOARD is accepted. PX4's commander accepts as soon as
     # the last setpoint is recent (offboard_control_mode within its timeout), so 0 by default.
     offboard_warmup_s: float = 0.0
     ardu_land_disarm_s: float = 1.0  # ArduCopter disarms this long after touching down
+    # ArduCopter: an RC_CHANNELS_OVERRIDE counts this long (RC_OVERRIDE_TIME) [s]
+    rc_override_s: float = 3.0
+
+    @property
+    def origin_at_s(self) -> float:
+        return self.boot_s if math.isnan(self.origin_s) else min(self.origin_s, self.boot_s)
+
+
+#: ArduCopter's throttle with no RC at all (SITL's RC input rests at 1000) [PWM us]
+THROTTLE_NO_RC = 1000.0
 
 
 @dataclass
@@ -91,6 +103,8 @@ class Vehicle:
     params: ParamStore
     phys: Physics
     timing: Timing = field(default_factory=Timing)
+    #: ``firmware`` fidelity: failsafes, holds and limits as the real autopilot
+    firmware: bool = False
     mode: Mode = Mode.HOLD
     #: the personality's exact mode number when the client chose it (e.g. BRAKE vs LOITER)
     mode_variant: int | None = None
@@ -104,6 +118,16 @@ class Vehicle:
     stream_since_s: float = -math.inf
     guided_stopped: bool = False
     failsafe: str = ""
+    #: what happened since the last ``drain_events`` (personality-neutral keys, see EVENTS)
+    events: list[str] = field(default_factory=list)
+    #: ArduCopter LOITER / POSHOLD / ALT_HOLD: the climb rate follows the throttle stick
+    follows_throttle: bool = False
+    throttle_pwm: float = THROTTLE_NO_RC
+    throttle_at_s: float = -math.inf
+    _booted: int = 0
+    _failsafe_mode: Mode | None = None
+    _failsafe_at_s: float = math.inf
+    _airborne: bool = False
     _target: F64 = field(default_factory=lambda: np.zeros(3))
     _target_speed_m_s: float = math.nan
     _rtl_phase: int = 0
@@ -117,13 +141,29 @@ class Vehicle:
 
     # ----------------------------------------------------------------- state
     def ready(self, now_s: float) -> bool:
-        """GPS fix, EKF origin and home are available (after the simulated boot)."""
+        """GPS fix, EKF origin and home are available, pre-arm checks pass (boot complete)."""
         return now_s >= self.timing.boot_s
+
+    def origin_set(self, now_s: float) -> bool:
+        """The EKF origin is set: local positions exist (ArduCopter: ~18 s, before arming)."""
+        return now_s >= self.timing.origin_at_s
 
     @property
     def pos(self) -> F64:
-        row: F64 = self.phys.pos[self.i]
-        return row
+        """Estimated local NED position [m] (the truth plus the estimator error)."""
+        return self.phys.est_pos(self.i)
+
+    def drain_events(self) -> list[str]:
+        out, self.events = self.events, []
+        return out
+
+    def throttle(self, now_s: float, pwm: float) -> None:
+        """RC_CHANNELS_OVERRIDE of the throttle channel (0 / 65535: released)."""
+        if 800.0 <= pwm <= 2200.0:
+            self.throttle_pwm = pwm
+            self.throttle_at_s = now_s
+        else:
+            self.throttle_at_s = -math.inf
 
     @property
     def on_ground(self) -> bool:
@@ -148,6 +188,8 @@ class Vehicle:
             return Result.ACCEPTED
         if not force:
             if not self.ready(now_s):
+                if self.firmware:
+                    self.events.append("prearm_wait")
                 return Result.TEMPORARILY_REJECTED
             if self.mode in (Mode.LAND, Mode.RTL):
                 return Result.DENIED if self.flavour is Flavour.PX4 else Result.FAILED
@@ -161,6 +203,7 @@ class Vehicle:
         if not self._takeoff_active:
             self._target = self.pos.copy()
         self.failsafe = ""
+        self.events.append("armed")
         log.info("vehicle %d: armed", self.i)
         return Result.ACCEPTED
 
@@ -172,6 +215,7 @@ class Vehicle:
         self.armed = False
         self._takeoff_active = False
         self._landing = False
+        self.events.append("disarmed")
         log.info("vehicle %d: disarmed (%s)", self.i, why)
         return Result.ACCEPTED
 
@@ -230,10 +274,11 @@ class Vehicle:
 
     def set_mode(self, now_s: float, mode: Mode, variant: int | None = None) -> Result:
         """A client asks for ``mode``; refused like the autopilot would."""
+        self._failsafe_mode = None
         if mode is self.mode:
             self.mode_variant = variant
             return Result.ACCEPTED
-        if mode is not Mode.MANUAL and not self.ready(now_s):
+        if mode is not Mode.MANUAL and not self._modes_ready(now_s):
             return Result.TEMPORARILY_REJECTED
         if mode is Mode.OFFBOARD and not self.offboard_ready(now_s):
             return Result.TEMPORARILY_REJECTED
@@ -244,6 +289,12 @@ class Vehicle:
             self.setpoint = None
             self.guided_stopped = False
         return Result.ACCEPTED
+
+    def _modes_ready(self, now_s: float) -> bool:
+        # ArduCopter allows position modes once the EKF has an origin, before it is armable.
+        if self.firmware and self.flavour is Flavour.ARDUCOPTER:
+            return self.origin_set(now_s)
+        return self.ready(now_s)
 
     def set_speed(self, speed_m_s: float) -> Result:
         """DO_CHANGE_SPEED: horizontal speed for auto modes (<= 0 restores the default)."""
@@ -281,13 +332,21 @@ class Vehicle:
     def update(self, now_s: float) -> None:
         """Advance timers and transitions, and write this vehicle's physics inputs."""
         ph, i = self.phys, self.i
+        if self._booted < 2:
+            self._watch_boot(now_s)
         if self.armed:
             self._watch_ground(now_s)
         ph.armed[i] = self.armed
+        ph.direct_sp[i] = self.firmware and self.mode is Mode.OFFBOARD
         if self.mode is Mode.OFFBOARD and now_s - self.setpoint_at_s > self.params["COM_OF_LOSS_T"]:
             self.failsafe = "offboard setpoints lost"
-            log.warning("vehicle %d: offboard lost, holding", i)
-            self._set_mode(Mode.LAND if self.params["COM_OBL_RC_ACT"] == 4 else Mode.HOLD)
+            self.events.append("offboard_lost")
+            self._offboard_lost(now_s)
+        if self._failsafe_mode is not None and now_s >= self._failsafe_at_s:
+            mode, self._failsafe_mode = self._failsafe_mode, None
+            if self.mode is Mode.HOLD and self.armed:
+                self.events.append("failsafe_action")
+                self._set_mode(mode)
         if self._takeoff_active:
             self._run_takeoff()
         elif self.mode is Mode.LAND:
@@ -301,10 +360,41 @@ class Vehicle:
                 self._apply_setpoint(self.setpoint)
             self._limits(auto=False)
         else:
-            self._hold_target()
+            self._hold_target(now_s)
+
+    def _watch_boot(self, now_s: float) -> None:
+        if self._booted == 0 and self.origin_set(now_s):
+            self._booted = 1
+            self.events.append("origin_set")
+        if self._booted == 1 and self.ready(now_s):
+            self._booted = 2
+            self.events.append("ready")
+
+    def _offboard_lost(self, now_s: float) -> None:
+        """PX4 COM_OBL_RC_ACT after COM_OF_LOSS_T without offboard setpoints."""
+        act = int(self.params["COM_OBL_RC_ACT"])
+        if not self.firmware:
+            log.warning("vehicle %d: offboard lost, holding", self.i)
+            self._set_mode(Mode.LAND if act == 4 else Mode.HOLD)
+            return
+        # 0 Position, 1 Altitude, 2 Manual need RC: without it PX4 falls back to Return.
+        if act in (6, 7):
+            log.warning("vehicle %d: offboard lost, terminating", self.i)
+            self.disarm(now_s, force=True, why="offboard loss: terminate")
+            self._set_mode(Mode.HOLD)
+            return
+        mode = {4: Mode.LAND, 5: Mode.HOLD}.get(act, Mode.RTL)
+        log.warning("vehicle %d: offboard lost, Hold, then %s", self.i, mode.name)
+        self._set_mode(Mode.HOLD)
+        # PX4 holds for COM_FAIL_ACT_T ("entering Hold for 5 seconds"), then acts.
+        self._failsafe_mode = mode
+        self._failsafe_at_s = now_s + self.params["COM_FAIL_ACT_T"]
 
     def _watch_ground(self, now_s: float) -> None:
         if not self.on_ground:
+            if not self._airborne:
+                self._airborne = True
+                self.events.append("takeoff_detected")
             self.flown_since_arm = True
             self.ground_since_s = now_s
             return
@@ -312,9 +402,14 @@ class Vehicle:
             self.ground_since_s = now_s
             return
         if self.flown_since_arm:
+            if self._airborne:
+                self._airborne = False
+                self.events.append("landed")
             self._landing = False
             if self.flavour is Flavour.PX4:
                 delay = self.params["COM_DISARM_LAND"]
+            elif self.firmware and self.mode not in (Mode.LAND, Mode.RTL):
+                delay = self.params["DISARM_DELAY"]  # landed with the throttle low
             else:
                 delay = self.timing.ardu_land_disarm_s
         else:
@@ -328,27 +423,64 @@ class Vehicle:
 
     # ------------------------------------------------------------ behaviours
     def _set_mode(self, mode: Mode, variant: int | None = None) -> None:
-        ph, i = self.phys, self.i
+        i = self.i
         if mode is not self.mode:
             log.info("vehicle %d: mode %s -> %s", i, self.mode.name, mode.name)
         self.mode = mode
         self.mode_variant = variant
+        self.follows_throttle = False
         self._takeoff_active = False
         self._landing = mode in (Mode.LAND,)
         self._target_speed_m_s = math.nan
         if mode is Mode.RTL:
             self._rtl_phase = 0
         # Hold where we are (PX4 and ArduCopter both brake and hold on a mode change).
-        self._target = ph.pos[i].copy()
+        here = self.pos
+        self._target = here.copy()
+        if self.firmware and not self.on_ground:
+            # Real firmware brakes and holds where it comes to rest, not where it was.
+            self._target += self._stopping_offset()
         if mode is Mode.LAND or self.on_ground:
-            self._target[2] = ph.pos[i, 2]
+            self._target[2] = here[2]
 
-    def _hold_target(self) -> None:
+    def _stopping_offset(self) -> F64:
+        """Distance to come to rest from the current (estimated) velocity [m] (NED)."""
+        ph, i = self.phys, self.i
+        v = ph.vel[i] + ph.vel_err[i]
+        axy = max(float(ph.a_xy_max[i]), 0.5)
+        az = max(float(min(ph.a_up_max[i], ph.a_dn_max[i])), 0.5)
+        out: F64 = np.array([v[0] * abs(v[0]), v[1] * abs(v[1]), v[2] * abs(v[2])])
+        out /= 2.0 * np.array([axy, axy, az])
+        return out
+
+    def _pilot_climb_down_m_s(self, now_s: float) -> float:
+        """Downward speed the throttle asks for (ArduCopter get_pilot_desired_climb_rate)."""
+        p = self.params
+        pwm = self.throttle_pwm
+        if now_s - self.throttle_at_s > self.timing.rc_override_s:
+            pwm = THROTTLE_NO_RC
+        up = p["PILOT_SPEED_UP"] / 100.0
+        dn = p["PILOT_SPEED_DN"] / 100.0 or up
+        mid, dz, lo, hi = 1500.0, p["THR_DZ"], 1000.0, 2000.0
+        top, bottom = mid + dz / 2.0, mid - dz / 2.0
+        if pwm < bottom:
+            return dn * min(1.0, (bottom - pwm) / (bottom - lo))
+        if pwm > top:
+            return -up * min(1.0, (pwm - top) / (hi - top))
+        return 0.0
+
+    def _hold_target(self, now_s: float) -> None:
         ph, i = self.phys, self.i
         if self.on_ground and self.armed and not self._takeoff_active:
             # Idle on the ground: keep pressing down, no horizontal motion.
             ph.pos_sp[i] = (np.nan, np.nan, np.nan)
             ph.vel_sp[i] = (0.0, 0.0, 0.5)
+        elif self.follows_throttle:
+            # ArduCopter LOITER / POSHOLD / ALT_HOLD: hold x/y, climb at the stick's rate.
+            ph.pos_sp[i] = (self._target[0], self._target[1], np.nan)
+            ph.vel_sp[i] = (np.nan, np.nan, self._pilot_climb_down_m_s(now_s))
+            self._target[2] = self.pos[2]
+            self._landing = ph.vel_sp[i, 2] > 0.0
         else:
             ph.pos_sp[i] = self._target
             ph.vel_sp[i] = np.nan
@@ -364,7 +496,7 @@ class Vehicle:
         self._limits(auto=True, climb=self._takeoff_speed())
         if not self.armed:
             return
-        if abs(ph.pos[i, 2] - self._target[2]) < REACHED_M:
+        if abs(self.pos[2] - self._target[2]) < REACHED_M:
             self._takeoff_active = False
             log.info("vehicle %d: takeoff complete at %.1f m", i, self.height_m())
             if self.flavour is Flavour.PX4:
@@ -408,7 +540,7 @@ class Vehicle:
         else:
             rtl_alt = self.params["RTL_ALT"] / 100.0
         home = self.home_ned
-        pos = ph.pos[i]
+        pos = self.pos
         if self._rtl_phase == 0:  # climb to the return altitude if below it
             d = min(pos[2], home[2] - rtl_alt)
             self._target[2] = d
@@ -432,7 +564,7 @@ class Vehicle:
     def _run_guided(self, now_s: float) -> None:
         sp = self.setpoint
         if sp is None:
-            self._hold_target()
+            self._hold_target(now_s)
             return
         if (
             not sp.uses_position
@@ -470,6 +602,11 @@ class Vehicle:
             up, dn = p["WPNAV_SPEED_UP"] / 100.0, p["WPNAV_SPEED_DN"] / 100.0
             axy, aup = p["WPNAV_ACCEL"] / 100.0, p["PILOT_ACCEL_Z"] / 100.0
             adn = aup
+            if self.firmware and self.follows_throttle:
+                up = p["PILOT_SPEED_UP"] / 100.0
+                dn = p["PILOT_SPEED_DN"] / 100.0 or up
+            elif self.firmware:  # GUIDED / auto modes: AC_WPNav's vertical acceleration
+                aup = adn = p["WPNAV_ACCEL_Z"] / 100.0
         if math.isfinite(self._target_speed_m_s) and self._target_speed_m_s > 0:
             vxy = min(vxy, self._target_speed_m_s)
         if self._landing or self.mode is Mode.LAND:

@@ -1,4 +1,4 @@
-"""`iapf run FILE`: the whole stack on this machine: broker, emulator, one companion per vehicle."""
+"""`iapf run FILE`: the whole stack here: broker, emulator or SITL firmware, N companions."""
 
 from __future__ import annotations
 
@@ -6,25 +6,77 @@ import argparse
 import asyncio
 import sys
 from pathlib import Path
+from typing import Literal
 
-from companion.errors import MissionError, UsageError
+from companion.cli.common import load_or_report
+from companion.errors import IapfError, UsageError
+
+# The firmware's environment variables (companion.fly.sitl.ENV_VARS; imported lazily, it is heavy)
+ENV_VARS = {"arducopter": "IAPF_ARDUCOPTER_SITL", "px4": "IAPF_PX4_SITL"}
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "run",
-        help="fly a mission end to end on the emulator: broker + sim_bridge + N companions",
+        help="fly a mission end to end: broker + emulator or SITL firmware + N companions",
         description=(
-            "Start a broker (embedded amqtt unless --broker), the sim_bridge emulator with the "
-            "mission's vehicles and one companion process per vehicle; show live progress; write "
-            "the run folder (summary.json as `iapf simulate`, plots, per-vehicle logs). Exit 0 "
-            "when the mission succeeded, 1 when not, 2 on bad input, 130 when interrupted."
+            "Start a broker (embedded amqtt unless --broker), the mission's vehicles (the "
+            "sim_bridge emulator, or with --sim arducopter|px4 one real SITL process per vehicle "
+            "at its start position, see docs/sitl.md) and one companion process per vehicle; show "
+            "live progress; write the run folder (summary.json as `iapf simulate`, plots, "
+            "per-vehicle logs). Exit 0 when the mission succeeded, 1 when not, 2 on bad input, "
+            "130 when interrupted."
         ),
     )
     p.add_argument("file", type=Path, metavar="FILE", help="mission YAML file")
-    p.add_argument("--speedup", type=float, default=1.0, help="simulated time / wall time")
+    p.add_argument(
+        "--sim",
+        choices=("emulator", "arducopter", "px4"),
+        default="emulator",
+        help="the vehicles: the sim_bridge emulator (default), ArduCopter SITL or PX4 SIH",
+    )
+    p.add_argument(
+        "--arducopter",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help=f"ArduCopter SITL: a folder with arducopter + copter.parm, or the binary "
+        f"[env {ENV_VARS['arducopter']}]",
+    )
+    p.add_argument(
+        "--px4",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help=f"PX4 SITL: the build folder with bin/px4 and etc/ [env {ENV_VARS['px4']}]",
+    )
+    p.add_argument(
+        "--fidelity",
+        choices=("firmware", "ideal"),
+        default="firmware",
+        help="emulator: the autopilots' own position controllers, estimator error and boot "
+        "as measured on SITL (default), or exact point masses",
+    )
+    p.add_argument(
+        "--sitl-instance-base",
+        type=int,
+        default=0,
+        metavar="K",
+        help="SITL instance of the first vehicle (ports follow it; PX4: K + N - 1 <= 9)",
+    )
+    p.add_argument(
+        "--speedup",
+        type=float,
+        default=1.0,
+        help="simulated time / wall time (emulator only: SITL runs in real time)",
+    )
     p.add_argument("--broker", default=None, help="use this broker (mqtt://HOST:PORT)")
-    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot"),
+        default=None,
+        help="emulator personality [px4]; with --sim it follows the firmware",
+    )
     p.add_argument("--escape", choices=("none", "rotating"), default=None)
     p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
     p.add_argument("--rate", type=float, default=25.0, help="companion control rate [Hz]")
@@ -44,16 +96,43 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from companion.mission import load_mission
+Autopilot = Literal["px4", "ardupilot"]
+SIM_AUTOPILOT: dict[str, Autopilot] = {"arducopter": "ardupilot", "px4": "px4"}
 
-    try:
-        mission = load_mission(args.file)
-    except MissionError as exc:
-        for problem in exc.problems:
-            print(f"{args.file}: {problem}", file=sys.stderr)
+
+def sim_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with the --sim combination of options, or None."""
+    if args.sim == "emulator":
+        if args.arducopter is not None or args.px4 is not None:
+            return "--arducopter / --px4 go with --sim arducopter / --sim px4"
+        return None
+    if args.speedup != 1.0:
+        return (
+            f"--speedup {args.speedup:g}: --sim {args.sim} flies real firmware in real time "
+            "(--speedup 1)"
+        )
+    if args.autopilot not in (None, SIM_AUTOPILOT[args.sim]):
+        return f"--autopilot {args.autopilot} contradicts --sim {args.sim}"
+    if args.base_port is not None or args.gcs_port is not None:
+        return "--base-port / --gcs-port are emulator options (SITL ports: docs/sitl.md)"
+    if args.link == "mavsdk" and args.sim != "px4":
+        return "--link mavsdk drives PX4 only (use --sim px4)"
+    other = "px4" if args.sim == "arducopter" else "arducopter"
+    if getattr(args, other) is not None:
+        return f"--{other} does not go with --sim {args.sim}"
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    mission = load_or_report(args.file)
+    if mission is None:
         return 2
-    if args.link == "mavsdk" and args.autopilot != "px4":
+    why = sim_problem(args)
+    if why is not None:
+        print(f"iapf run: {why}", file=sys.stderr)
+        return 2
+    autopilot: Autopilot = SIM_AUTOPILOT.get(args.sim, args.autopilot or "px4")
+    if args.link == "mavsdk" and autopilot != "px4":
         print("iapf run: --link mavsdk drives PX4 only (use --autopilot px4)", file=sys.stderr)
         return 2
     if not 0.1 <= args.speedup <= 50:
@@ -64,16 +143,23 @@ def run(args: argparse.Namespace) -> int:
 
         if args.broker is not None:
             parse_broker_url(args.broker)
+        from companion.fly.sitl import check_instances, find_firmware
         from companion.fly.supervisor import RunOptions, Supervisor
 
+        firmware = None
+        if args.sim != "emulator":
+            firmware = find_firmware(args.sim, getattr(args, args.sim))
+            check_instances(args.sim, args.sitl_instance_base, len(mission.vehicles))
+
         escape = args.escape or mission.escape.method
-        out = args.out or Path("runs") / f"{mission.name}-run-{escape}"
+        kind = "run" if args.sim == "emulator" else args.sim
+        out = args.out or Path("runs") / f"{mission.name}-{kind}-{escape}"
         opts = RunOptions(
             mission_path=args.file,
             out_dir=out,
             speedup=args.speedup,
             broker=args.broker,
-            autopilot=args.autopilot,
+            autopilot=autopilot,
             escape=escape,
             link=args.link,
             rate_hz=args.rate,
@@ -82,9 +168,17 @@ def run(args: argparse.Namespace) -> int:
             plots=not args.no_plots,
             timeout_s=args.timeout,
             gcs_port=args.gcs_port,
-            raise_limits=not args.keep_autopilot_limits,
+            # real firmware keeps what PARAM_SET writes: its limits are not changed for a run
+            raise_limits=args.sim == "emulator" and not args.keep_autopilot_limits,
+            sim=args.sim,
+            firmware=firmware,
+            sitl_instance_base=args.sitl_instance_base,
+            fidelity=args.fidelity,
         )
         return asyncio.run(Supervisor(mission, opts).run())
     except UsageError as exc:
         print(f"iapf run: {exc}", file=sys.stderr)
         return 2
+    except IapfError as exc:  # the vehicles never came up (a SITL instance exited, timed out)
+        print(f"iapf run: {exc}", file=sys.stderr)
+        return 1

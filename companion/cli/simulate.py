@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any, Literal
 
 from rich.console import Console
 from rich.table import Table
 
-from companion.errors import MissionError
+from companion.cli.common import load_or_report
 
 EscapeMethod = Literal["none", "rotating"]
 
@@ -45,20 +44,21 @@ def register(sub: Any) -> None:
 
 
 def succeeded(summary: dict[str, Any]) -> bool:
-    """What exit status 0 means: target reached, formation in place, nothing hit."""
-    return bool(summary["reached"]) and int(summary["collisions"]) == 0
+    """What exit status 0 means: target reached, formation in place, nothing hit (in the go
+    phase, and in every phase when the companions' logs say: ``collisions_all_phases``)."""
+    return (
+        bool(summary["reached"])
+        and int(summary["collisions"]) == 0
+        and int(summary.get("collisions_all_phases", 0)) == 0
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.mission import load_mission
     from companion.report.simrun import run_simulation
     from companion.report.writer import write_report
 
-    try:
-        mission = load_mission(args.file)
-    except MissionError as exc:
-        for problem in exc.problems:
-            print(f"{args.file}: {problem}", file=sys.stderr)
+    mission = load_or_report(args.file)
+    if mission is None:
         return 2
     escape: EscapeMethod = args.escape or mission.escape.method
     out_dir: Path = args.out or Path("runs") / f"{mission.name}-{escape}"

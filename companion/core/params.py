@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Literal
 
 import numpy as np
@@ -106,4 +107,22 @@ def control_params(
         trigger_min_m=_frozen(tol),
         all_present=everyone,
         leader_mask=lead_mask,
+    )
+
+
+def with_extra_balls(p: ControlParams, centers_m: FloatArray, radii_m: FloatArray) -> ControlParams:
+    """``p`` with more ball obstacles (e.g. a vehicle that went silent, at its last known
+    position), the cell index rebuilt over all of them."""
+    centers_m = np.asarray(centers_m, dtype=float).reshape(-1, 3)
+    radii_m = np.asarray(radii_m, dtype=float).reshape(-1)
+    if radii_m.size == 0:
+        return p
+    centers = np.concatenate([p.centers_m, centers_m])
+    radii = np.concatenate([p.radii_m, radii_m])
+    grid, order = build_grid(centers, float(radii.max()) + p.vehicle_radius_m + p.p_o_m)
+    return dataclasses.replace(
+        p,
+        centers_m=_frozen(centers[order]),
+        radii_m=_frozen(radii[order]),
+        obstacle_grid=grid,
     )

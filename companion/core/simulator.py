@@ -2,7 +2,7 @@
 
 Semi-implicit Euler at ``sim.dt_s``, split into substeps where the system is stiff (close to an
 obstacle: ~3 k_r / rho^4; close to a neighbour), the control law re-evaluated every substep.
-Stops when the swarm has arrived and stayed so for ``sim.settle_s``, at ``sim.t_max_s``, or when
+Stops when the swarm has arrived and stayed so for ``tolerances.settle_s``, at ``sim.t_max_s``, or when
 the leader has made no progress for ``sim.stall_stop_s`` and no escape is left to try.
 """
 
@@ -158,7 +158,7 @@ def simulate(mission: Mission, *, escape: Literal["none", "rotating"] | None = N
         if dist2 <= goal_r2 and arrived(p, q, v):
             if arrived_since is None:
                 arrived_since = t
-            if t - arrived_since >= sim.settle_s - eps:
+            if t - arrived_since >= mission.tolerances.settle_s - eps:
                 stop = "arrived"
                 break
         else:

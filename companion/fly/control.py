@@ -10,9 +10,11 @@ import numpy as np
 
 from companion.core.control import control_step
 from companion.core.forces import limit_velocity, saturate
+from companion.core.params import with_extra_balls
 from companion.core.types import BoolArray, ControlParams, EscapeState, FloatArray
 
 Mode = Literal["hold_point", "assemble", "go"]
+Balls = tuple[FloatArray, FloatArray]  # centres (K, 3) [m], radii (K,) [m]
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,6 +40,36 @@ class Setpoint:
     tracking_error_m: float
     clearance_m: float
     resynced: bool
+    # the reference at this tick's time, before it is advanced (what the neighbours see, with
+    # the tick's timestamp: the advanced one is dt in the future, and neighbours that see the
+    # leader dt ahead made it overshoot the target by twice the ideal model's 2.7 m)
+    q_ref_m: FloatArray
+    v_ref_m_s: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class Shaping:
+    """The accelerations the autopilot follows: the reference keeps its acceleration within
+    ``a_xy_m_s2`` (horizontal, by norm) and ``a_z_m_s2`` (ArduCopter GUIDED shapes setpoints
+    with WPNAV_ACCEL / WPNAV_ACCEL_Z; PX4 flies its own trajectories within MPC_ACC_HOR /
+    MPC_ACC_DOWN_MAX). The feed-forward is always the reference's own acceleration.
+
+    The reference is not jerk-limited: a jerk limit is a lag inside the formation loop, and
+    with the paper's stiff formation gains (about 5 s^-2 against k_d = 1.5) a lag of a few
+    tenths of a second makes the formation oscillate (tried: collisions on the emulator).
+    The swarm's references stay the ideal model, coupled among themselves (neighbours'
+    references on the bus); each autopilot's own shaping and lag only make its vehicle
+    trail its reference, which the position correction in the setpoint takes up.
+    """
+
+    a_xy_m_s2: float
+    a_z_m_s2: float
+    # what the horizontal acceleration feed-forward is multiplied by on the wire (the runtime
+    # does it; ``Setpoint.acc_m_s2`` stays the reference's own acceleration): PX4's
+    # velocity loop subtracts D times the measured acceleration, so it follows a feed-forward
+    # a only as a / (1 + D); 1 + MPC_XY_VEL_D_ACC (1.2) makes up for it. ArduCopter adds the
+    # feed-forward after its shaping as it is: 1.
+    ff_gain_xy: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,10 +102,11 @@ class Controller:
         *,
         start_m: FloatArray,
         geofence: tuple[FloatArray, FloatArray] | None,
-        resync_m_s: float = 1.5,
-        resync_m: float = 2.0,
+        resync_m_s: float = 2.5,
+        resync_m: float = 3.0,
         position_gain: float = 1.0,
         hold_gain: float = 1.0,
+        shaping: Shaping | None = None,
     ) -> None:
         self.p = params
         self.i = index
@@ -85,6 +118,7 @@ class Controller:
         self._resync = resync_m_s
         self._resync_pos = resync_m
         self._k_pos = position_gain
+        self._shaping = shaping or Shaping(params.a_max_m_s2, params.a_max_m_s2)
         self._k_hold = hold_gain
         self.escape = EscapeState.initial(params.n)
         self._v_ref: FloatArray | None = None
@@ -93,18 +127,34 @@ class Controller:
         self.hold_point: FloatArray | None = None  # None: hold where the vehicle is
         self._brake_point: FloatArray | None = None
         self.resyncs = 0
+        self._balls_key: tuple[int, bytes, bytes] | None = None
+        self._balls_params: ControlParams | None = None
 
     def reset_reference(self) -> None:
         self._q_ref = None
         self._v_ref = None
         self._t_prev = None
 
+    def _with_balls(self, params: ControlParams, balls: Balls | None) -> ControlParams:
+        """``params`` with the extra balls (cached: they change about once a second)."""
+        if balls is None or balls[1].size == 0:
+            return params
+        key = (id(params), balls[0].round(2).tobytes(), balls[1].round(2).tobytes())
+        if self._balls_key != key:
+            self._balls_key = key
+            self._balls_params = with_extra_balls(params, balls[0], balls[1])
+        assert self._balls_params is not None
+        return self._balls_params
+
     def step(
         self,
         world: World,
         mode: Mode,
         leader_axis: tuple[FloatArray, bool] | None = None,
+        extra_balls: Balls | None = None,
     ) -> Setpoint:
+        """One tick; ``extra_balls`` (centres (K, 3), radii (K,)) are obstacles beyond the
+        mission's, e.g. vehicles that went silent."""
         i, p = self.i, self.p
         q_i, v_i = world.q_m[i], world.v_m_s[i]
         dt = 0.0 if self._t_prev is None else min(max(0.0, world.t_s - self._t_prev), 0.2)
@@ -148,7 +198,9 @@ class Controller:
             f_a, f_r, f_f, f_e, goal = u, zero, zero, zero, point
             esc_active, axis, clearance = False, None, float("inf")
         else:
-            params = self._assemble_params if mode == "assemble" else p
+            params = self._with_balls(
+                self._assemble_params if mode == "assemble" else p, extra_balls
+            )
             esc = self.escape
             if leader_axis is not None and not self.is_leader:
                 esc = esc.with_leader_axis(p.leader, leader_axis[0], leader_axis[1])
@@ -168,14 +220,17 @@ class Controller:
             esc_active = bool(out.escape.active[i]) and mode == "go"
             axis = out.escape.axis[i].copy() if esc_active else None
             clearance = float(out.clearance_m[i])
-        # semi-implicit Euler of the reference, within the limits and the geofence
-        v_new = self._limit(v_r + u * dt, q_r)
-        acc = (v_new - v_r) / dt if dt > 0 else u.copy()
-        acc = saturate(acc[None, :], p.a_max_m_s2)[0]
+        # semi-implicit Euler of the reference: its acceleration is u within the autopilot's
+        # acceleration limits, its velocity within the speed limits and the geofence
+        a_cmd = self._shape(u)
+        v_new = self._limit(v_r + a_cmd * dt, q_r)
+        acc = (v_new - v_r) / dt if dt > 0 else a_cmd
         self._q_ref = q_r + v_new * dt
         self._v_ref = v_new
         # what the autopilot tracks: the reference velocity, corrected toward the reference
-        # position, plus the reference acceleration as feed-forward
+        # position, plus the reference acceleration as feed-forward. (An integral of the
+        # position error against PX4's steady velocity deficit, 10-25 % below the setpoint in
+        # SIH, was tried: with PX4's own lag it made a 15 s oscillation around the target.)
         v_sp = self._limit(v_new + self._k_pos * (q_r - q_i), q_i)
         return Setpoint(
             vel_m_s=v_sp,
@@ -191,7 +246,21 @@ class Controller:
             tracking_error_m=err,
             clearance_m=clearance,
             resynced=resynced,
+            q_ref_m=q_r,
+            v_ref_m_s=v_r,
         )
+
+    def _shape(self, u: FloatArray) -> FloatArray:
+        """``u`` scaled as a whole (keeping its direction, DESIGN.md §3) until both its
+        horizontal norm and its vertical part are within the limits."""
+        sh = self._shaping
+        h = float(np.hypot(u[0], u[1]))
+        z = abs(float(u[2]))
+        scale = min(
+            1.0, sh.a_xy_m_s2 / h if h > 0 else 1.0, sh.a_z_m_s2 / z if z > 0 else 1.0
+        )
+        out: FloatArray = u * scale
+        return out
 
     def _limit(self, v: FloatArray, q: FloatArray) -> FloatArray:
         p = self.p

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -23,20 +24,27 @@ def load_samples(folder: Path) -> dict[str, np.ndarray] | None:
         return {k: z[k] for k in z.files}
 
 
+def phase_time(samples: dict[str, np.ndarray], phase: str) -> float | None:
+    """Swarm-clock time of the first sample in ``phase``."""
+    names = [str(x) for x in samples["phase_names"]]
+    if phase not in names:
+        return None
+    idx = np.flatnonzero(samples["phase"] == names.index(phase))
+    return float(samples["t_s"][idx[0]]) if idx.size else None
+
+
 def go_time(samples: dict[str, np.ndarray]) -> float | None:
     """Swarm-clock time of the first sample in the go phase."""
-    names = [str(x) for x in samples["phase_names"]]
-    if "go" not in names:
-        return None
-    idx = np.flatnonzero(samples["phase"] == names.index("go"))
-    return float(samples["t_s"][idx[0]]) if idx.size else None
+    return phase_time(samples, "go")
 
 
 def merge_logs(
     mission: Mission, vehicle_dirs: dict[str, Path], *, sample_hz: float = 20.0
 ) -> Trajectory | None:
-    """The swarm trajectory from the leader's go phase on, sampled at ``sample_hz`` on the
-    swarm clock; each vehicle's log is interpolated onto that grid (held at its ends).
+    """The swarm trajectory from the leader's go phase to its arrival (the mission; what the
+    vehicles do in their autopilots' hold afterwards is not part of it: PX4's estimate
+    wanders about 0.5 m there), or to its last sample, on a ``sample_hz`` grid of the swarm
+    clock; each vehicle's log is interpolated onto that grid (held at its ends).
     None when the leader never reached the go phase."""
     ids = mission.vehicle_ids
     lead = mission.leader_index
@@ -47,7 +55,8 @@ def merge_logs(
     t0 = go_time(lead_log)
     if t0 is None:
         return None
-    t_end = float(lead_log["t_s"][-1])
+    arrived = phase_time(lead_log, "arrived")
+    t_end = float(lead_log["t_s"][-1]) if arrived is None else arrived
     grid = np.arange(t0, t_end + 1e-9, 1.0 / sample_hz)
     if grid.size < 2:
         return None
@@ -103,4 +112,59 @@ def read_events(folder: Path) -> list[dict[str, object]]:
             out.append(json.loads(line))
         except ValueError:
             continue
+    return out
+
+
+def flight_stats(mission: Mission, vehicle_dirs: dict[str, Path]) -> dict[str, Any]:
+    """What the go-phase summary does not show, from the companions' own logs:
+
+    - ``min_separation_all_phases_m`` / ``collisions_all_phases``: the smallest distance
+      between any two vehicles over every streamed sample (assembly included; samples of
+      different vehicles paired on the swarm clock within half a control period), and how
+      many distinct approaches came below ``limits.min_separation_m``;
+    - ``leader_overshoot_m``: how far the leader went past the target along start -> target;
+    - ``velocity_error_m_s``: per vehicle, median and p95 of |v - v_setpoint| in the go phase
+      (how closely the autopilot follows what it is sent).
+    """
+    ids = mission.vehicle_ids
+    logs = {vid: load_samples(vehicle_dirs[vid]) for vid in ids}
+    out: dict[str, Any] = {}
+    vel_err: dict[str, dict[str, float]] = {}
+    for vid, s in logs.items():
+        if s is None or s["t_s"].size == 0:
+            continue
+        names = [str(x) for x in s["phase_names"]]
+        if "go" in names:
+            g = s["phase"] == names.index("go")
+            if g.any():
+                e = np.linalg.norm(s["v_m_s"][g] - s["vel_sp_m_s"][g], axis=1)
+                vel_err[vid] = {"median": float(np.median(e)), "p95": float(np.percentile(e, 95))}
+    out["velocity_error_m_s"] = vel_err
+    lead = logs[ids[mission.leader_index]]
+    if lead is not None and lead["t_s"].size:
+        start = np.asarray(mission.vehicles[mission.leader_index].start_m, dtype=float)
+        target = np.asarray(mission.target_m, dtype=float)
+        axis = (target - start) / max(float(np.linalg.norm(target - start)), 1e-9)
+        out["leader_overshoot_m"] = max(0.0, float(((lead["q_m"] - target) @ axis).max()))
+    present = [s for s in logs.values() if s is not None and s["t_s"].size]
+    if len(present) >= 2:
+        t0 = min(float(s["t_s"][0]) for s in present)
+        t1 = max(float(s["t_s"][-1]) for s in present)
+        grid = np.arange(t0, t1, 0.05)
+        q = np.full((grid.size, len(present), 3), np.nan)
+        for j, s in enumerate(present):
+            k = np.clip(np.searchsorted(s["t_s"], grid), 1, s["t_s"].size - 1)
+            near = np.where(
+                np.abs(s["t_s"][k] - grid) < np.abs(s["t_s"][k - 1] - grid), k, k - 1
+            )
+            ok = np.abs(s["t_s"][near] - grid) <= 0.05
+            q[ok, j] = s["q_m"][near[ok]]
+        d = np.linalg.norm(q[:, :, None, :] - q[:, None, :, :], axis=-1)
+        iu = np.triu_indices(len(present), 1)
+        pair = d[:, iu[0], iu[1]]
+        closest = np.nanmin(pair, axis=1, initial=np.inf)
+        out["min_separation_all_phases_m"] = float(np.min(closest))
+        below = closest < mission.limits.min_separation_m
+        starts = np.diff(below.astype(np.int8)) == 1
+        out["collisions_all_phases"] = int(np.count_nonzero(starts)) + int(below[0])
     return out

@@ -24,7 +24,7 @@ class Phase(StrEnum):
     READY = "ready"  # in formation, waiting for the leader's go
     GO = "go"  # the leader flies to the target
     ARRIVED = "arrived"
-    HOLD = "hold"  # autopilot hold (PX4 AUTO.LOITER / ArduCopter LOITER)
+    HOLD = "hold"  # autopilot hold (PX4 AUTO.LOITER / ArduCopter BRAKE)
     LAND = "land"
     DONE = "done"
     FAILED = "failed"  # ended without a vehicle action (e.g. never left the ground)
@@ -76,6 +76,7 @@ class Observation:
     stalled: bool = False  # leader: no progress to the target for sim.stall_stop_s
     arrived: bool = False  # leader: the core's arrived test holds
     landed: bool = False
+    preflight_error: str | None = None  # why this vehicle must not arm (far from its start...)
     command: Literal["abort", "hold", "land"] | None = None
     action_done: Action | None = None
     action_failed: tuple[Action, str] | None = None
@@ -168,6 +169,8 @@ class PhaseMachine:
             elif age > t.connect_s:
                 return self._fail(obs, "no usable telemetry from the autopilot", False)
         elif p is Phase.HEALTHY:
+            if obs.preflight_error is not None:
+                return self._fail(obs, f"refused to start: {obs.preflight_error}", False)
             if obs.healthy:
                 if self.no_arm:
                     self._to(Phase.OPERATOR, obs.t_s)

@@ -1,17 +1,25 @@
-"""`iapf run`'s supervisor: child processes, live progress, the run folder, orderly shutdown."""
+"""`iapf run`'s supervisor: child processes, live progress, the run folder, orderly shutdown.
+
+The vehicles are the sim_bridge emulator (``sim="emulator"``) or real firmware, one ArduCopter
+SITL or PX4 SIH process per vehicle at its mission start (``companion.fly.sitl``). Stop order,
+also on Ctrl-C and errors: companions (each holds its vehicle), then the vehicles, then the broker.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
+import shutil
 import signal
 import socket
 import sys
 import time
+from collections.abc import Coroutine
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Literal
+from typing import IO, Any, Literal
 
 import aiomqtt
 import numpy as np
@@ -21,13 +29,18 @@ from rich.table import Table
 
 from companion.core.params import control_params
 from companion.errors import MalformedMessage, UsageError
-from companion.fly.merge import merge_logs
+from companion.fly import sitl
+from companion.fly.merge import flight_stats, merge_logs
 from companion.mission import Mission
 from companion.swarm.bus import parse_broker_url
 from companion.swarm.codec import StateMsg, StatusMsg, decode_state, decode_status
 from companion.swarm.topics import Topics
 
 log = logging.getLogger(__name__)
+
+SimKind = Literal["emulator", "arducopter", "px4"]
+RUN_RECORD = "run.json"  # in the run folder: how it was made, read back by `iapf report`
+MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was flown
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +60,11 @@ class RunOptions:
     ready_timeout_s: float = 60.0
     gcs_port: int | None = None
     raise_limits: bool = True
+    sim: SimKind = "emulator"
+    firmware: sitl.Firmware | None = None  # for sim arducopter / px4
+    sitl_instance_base: int = 0
+    fidelity: Literal["firmware", "ideal"] = "firmware"  # the emulator's
+    sitl_ready_timeout_s: float = 150.0
 
 
 def free_tcp_port() -> int:
@@ -242,6 +260,7 @@ class Supervisor:
         opts, mission = self.opts, self.mission
         out = opts.out_dir
         out.mkdir(parents=True, exist_ok=True)
+        self._record_run()
         t_start = time.perf_counter()
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
@@ -279,7 +298,7 @@ class Supervisor:
         opts, mission = self.opts, self.mission
         out = opts.out_dir
         py = sys.executable
-        n = len(mission.vehicles)
+        stack = contextlib.AsyncExitStack()  # the SITL fleet: stopped after the companions
         try:
             if opts.broker is None:
                 port = free_tcp_port()
@@ -293,28 +312,20 @@ class Supervisor:
                 children.append(broker)
             else:
                 broker_url = opts.broker
-            base = opts.base_port or free_udp_base(n)
-            emu = Child(
-                "emulator",
-                [
-                    py, "-m", "sim_bridge",
-                    "--mission", str(opts.mission_path),
-                    "--base-port", str(base),
-                    "--autopilot", opts.autopilot,
-                    "--speedup", f"{opts.speedup:g}",
-                    *(["--gcs-port", str(opts.gcs_port)] if opts.gcs_port else []),
-                ],
-                out / "emulator.log",
-            )  # fmt: skip
-            await emu.start(pumps, wait_ready_s=opts.ready_timeout_s)
-            children.append(emu)
+            if opts.sim == "emulator":
+                urls = await self._start_emulator(pumps, children)
+            else:
+                fleet = await stack.enter_async_context(self._sitl_fleet())
+                if not await self._until_stopped(self._wait_sitl(fleet), stop):
+                    return dict.fromkeys(mission.vehicle_ids, None)
+                urls = fleet.connect_urls
             vdirs = {vid: out / "vehicles" / vid for vid in mission.vehicle_ids}
-            for i, vid in enumerate(mission.vehicle_ids):
+            for vid in mission.vehicle_ids:
                 argv = [
                     py, "-m", "companion", "companion",
                     "--mission", str(opts.mission_path),
                     "--vehicle", vid,
-                    "--connect", f"udpin://127.0.0.1:{base + i}",
+                    "--connect", urls[vid],
                     "--broker", broker_url,
                     "--link", opts.link,
                     "--log", str(vdirs[vid]),
@@ -331,8 +342,102 @@ class Supervisor:
             for c in companions:
                 c.signal(signal.SIGTERM)
             await asyncio.gather(*(c.stop(15.0) for c in companions))
-            for c in reversed(children):
-                await c.stop(5.0)
+            try:
+                await stack.aclose()
+            finally:
+                for c in reversed(children):
+                    await c.stop(5.0)
+
+    async def _start_emulator(
+        self, pumps: asyncio.TaskGroup, children: list[Child]
+    ) -> dict[str, str]:
+        """Start sim_bridge with the mission's vehicles; each vehicle's connect URL."""
+        opts, mission = self.opts, self.mission
+        base = opts.base_port or free_udp_base(len(mission.vehicles))
+        emu = Child(
+            "emulator",
+            [
+                sys.executable, "-m", "sim_bridge",
+                "--mission", str(opts.mission_path),
+                "--base-port", str(base),
+                "--autopilot", opts.autopilot,
+                "--speedup", f"{opts.speedup:g}",
+                "--fidelity", opts.fidelity,
+                *(["--gcs-port", str(opts.gcs_port)] if opts.gcs_port else []),
+            ],
+            opts.out_dir / "emulator.log",
+        )  # fmt: skip
+        await emu.start(pumps, wait_ready_s=opts.ready_timeout_s)
+        children.append(emu)
+        return {vid: f"udpin://127.0.0.1:{base + i}" for i, vid in enumerate(mission.vehicle_ids)}
+
+    def _sitl_fleet(self) -> sitl.SitlFleet:
+        """The SITL instances of this run, in fresh folders RUN/sitl/i<k>/ (not started yet)."""
+        opts = self.opts
+        assert opts.firmware is not None and opts.sim != "emulator"
+        sitl_dir = opts.out_dir / "sitl"
+        shutil.rmtree(sitl_dir, ignore_errors=True)  # parameters persist: start from defaults
+        specs = sitl.plan_instances(
+            opts.firmware,
+            self.mission,
+            sitl_dir,
+            instance_base=opts.sitl_instance_base,
+            start_time_s=sitl.next_start_second(),
+        )
+        last = specs[-1].instance
+        self.console.print(
+            f"starting {len(specs)} {opts.sim} SITL instances "
+            f"{opts.sitl_instance_base}..{last} ({opts.firmware.binary}) in {sitl_dir}/",
+            soft_wrap=True,
+        )
+        return sitl.SitlFleet(specs)
+
+    async def _wait_sitl(self, fleet: sitl.SitlFleet) -> None:
+        t0 = time.perf_counter()
+        results = await fleet.wait_ready(until="armable", timeout_s=self.opts.sitl_ready_timeout_s)
+        self.console.print(f"SITL ready after {time.perf_counter() - t0:.1f} s (pre-arm good):")
+        for spec in fleet.specs:
+            r = results[spec.vehicle_id]
+            off = sitl.distance_m(spec.home, r.position) if r.position else float("nan")
+            self.console.print(
+                f"  {spec.vehicle_id}: sysid {r.sysid}, {spec.connect_url}, "
+                f"{off:.2f} m from its start, log {spec.log_path}",
+                soft_wrap=True,
+            )
+
+    async def _until_stopped(self, work: Coroutine[Any, Any, None], stop: asyncio.Event) -> bool:
+        """Run ``work`` unless ``stop`` comes first (then cancel it): True when it finished."""
+        try:
+            async with asyncio.TaskGroup() as tg:
+                job = tg.create_task(work)
+                stopped = tg.create_task(stop.wait())
+                await asyncio.wait({job, stopped}, return_when=asyncio.FIRST_COMPLETED)
+                job.cancel()
+                stopped.cancel()
+        except BaseExceptionGroup as eg:
+            raise eg.exceptions[0] from None
+        return not stop.is_set()
+
+    def _record_run(self) -> None:
+        """RUN/run.json (how this run was made) and RUN/mission.yaml (what was flown)."""
+        opts, out = self.opts, self.opts.out_dir
+        copy = out / MISSION_COPY
+        with contextlib.suppress(shutil.SameFileError):
+            shutil.copyfile(opts.mission_path, copy)
+        record = {
+            "producer": "iapf run",
+            "mission": str(opts.mission_path.resolve()),
+            "mission_copy": MISSION_COPY,
+            "sim": opts.sim,
+            "autopilot": opts.autopilot,
+            "link": opts.link,
+            "escape": opts.escape,
+            "speedup": opts.speedup,
+            "sitl_instance_base": opts.sitl_instance_base if opts.sim != "emulator" else None,
+            "firmware": str(opts.firmware.binary) if opts.firmware else None,
+            "started_unix_s": time.time(),
+        }
+        (out / RUN_RECORD).write_text(json.dumps(record, indent=2) + "\n")
 
     async def _supervise(
         self, companions: list[Child], broker_url: str, stop: asyncio.Event, t_start: float
@@ -428,9 +533,11 @@ class Supervisor:
             plots=self.opts.plots,
             producer="iapf run",
             autopilot=self.opts.autopilot,
+            sim=self.opts.sim,
             link=self.opts.link,
             speedup=self.opts.speedup,
             companion_exit_status=rcs,
+            **flight_stats(mission, vdirs),
         )
         self.console.print(summary_table(summary))
         ok = succeeded(summary) and all(rc == 0 for rc in rcs.values())

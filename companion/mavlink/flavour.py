@@ -48,9 +48,11 @@ class Flavour:
 
     @property
     def hold(self) -> ModeRequest:
+        """A mode that holds position and altitude with no pilot: PX4 AUTO.LOITER; ArduCopter
+        BRAKE (its LOITER follows the throttle stick, and with no RC descends to the ground)."""
         if self.name == "px4":
             return ModeRequest("AUTO.LOITER", 1, 4, 3)
-        return ModeRequest("LOITER", 1, 5, 0)
+        return ModeRequest("BRAKE", 1, 17, 0)
 
     @property
     def land(self) -> ModeRequest:

@@ -17,12 +17,19 @@ PARAMS: dict[str, dict[str, tuple[str, float]]] = {
         "climb_m_s": ("MPC_Z_VEL_MAX_UP", 1.0),
         "descent_m_s": ("MPC_Z_VEL_MAX_DN", 1.0),
         "a_xy_m_s2": ("MPC_ACC_HOR", 1.0),
+        # OFFBOARD does not shape setpoints; this is what PX4 flies its own trajectories with
+        "a_z_m_s2": ("MPC_ACC_DOWN_MAX", 1.0),
+        # the velocity loop's D term acts on the measured acceleration, so a feed-forward a
+        # gives only a / (1 + D) (PositionControl); the setpoint is scaled to make up for it
+        "vel_d_acc_xy": ("MPC_XY_VEL_D_ACC", 1.0),
     },
     "ardupilot": {
         "v_xy_m_s": ("WPNAV_SPEED", 0.01),
         "climb_m_s": ("WPNAV_SPEED_UP", 0.01),
         "descent_m_s": ("WPNAV_SPEED_DN", 0.01),
         "a_xy_m_s2": ("WPNAV_ACCEL", 0.01),
+        # GUIDED shapes velocity + acceleration setpoints with it (AC_PosControl)
+        "a_z_m_s2": ("WPNAV_ACCEL_Z", 0.01),
     },
 }
 
@@ -35,6 +42,8 @@ class AutopilotLimits:
     climb_m_s: float | None = None
     descent_m_s: float | None = None
     a_xy_m_s2: float | None = None
+    a_z_m_s2: float | None = None
+    vel_d_acc_xy: float | None = None  # PX4's velocity-loop D gain on measured acceleration
 
 
 async def read_limits(link: VehicleLink) -> AutopilotLimits:
@@ -52,7 +61,7 @@ async def raise_limits(link: VehicleLink, wanted: AutopilotLimits) -> AutopilotL
     """Raise every autopilot limit that is below ``wanted`` (never lowers one); re-read."""
     have = await read_limits(link)
     for key, (name, scale) in PARAMS[link.flavour.name].items():
-        want, got = getattr(wanted, key), getattr(have, key)
+        want, got = getattr(wanted, key), getattr(have, key)  # None: not asked for
         if want is not None and got is not None and got < want - 1e-6:
             log.info("%s: raising %s from %g to %g", link.peer, name, got / scale, want / scale)
             try:

@@ -81,6 +81,8 @@ class MavlinkLink:
         self._kin_returned_t = -1.0
         self._kin_event = asyncio.Event()
         self._hb_event = asyncio.Event()
+        self._origin_event = asyncio.Event()
+        self._statustexts: list[tuple[int, str]] = []
         self._second_event = asyncio.Event()
         self._global: GlobalFix | None = None
         self._unix_minus_boot: float | None = None
@@ -156,9 +158,14 @@ class MavlinkLink:
         return {"rx": c.received, "bad_frames": c.bad_frames, "tx": c.sent, **self._count}
 
     async def wait_connected(self, timeout_s: float) -> None:
-        """Wait for an autopilot's HEARTBEAT, then request the streams the companion needs."""
+        """Wait for an autopilot's HEARTBEAT, request the streams the companion needs, then
+        wait (within the same ``timeout_s``) for the EKF origin and the first position:
+        ArduCopter SITL sets its origin about 20 s after boot and sends LOCAL_POSITION_NED
+        only once its EKF uses GPS (about 40 s); PX4 sends GPS_GLOBAL_ORIGIN only when asked
+        (MAV_CMD_REQUEST_MESSAGE), so the request is repeated until it comes."""
+        deadline = asyncio.get_running_loop().time() + timeout_s
         try:
-            async with asyncio.timeout(timeout_s):
+            async with asyncio.timeout_at(deadline):
                 await self._locked.wait()
         except TimeoutError:
             raise WaitTimeout(
@@ -166,6 +173,31 @@ class MavlinkLink:
             ) from None
         self._send_heartbeat()
         await self._request_streams()
+        try:
+            async with asyncio.timeout_at(deadline):
+                while self._origin is None or self._kin is None:
+                    self._request_missing()
+                    event = self._origin_event if self._origin is None else self._kin_event
+                    event.clear()
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(2.0):
+                            await event.wait()
+        except TimeoutError:
+            what = "EKF origin (GPS_GLOBAL_ORIGIN)" if self._origin is None else "LOCAL_POSITION_NED"
+            raise WaitTimeout(
+                f"no {what} from {self.peer} within {timeout_s:g} s of connecting (no GPS "
+                "fix yet, or the estimator is not using GPS: ArduCopter SITL takes ~40 s)"
+            ) from None
+
+    def _request_missing(self) -> None:
+        """MAV_CMD_REQUEST_MESSAGE for the EKF origin and home while we lack them (PX4 sends
+        GPS_GLOBAL_ORIGIN only on request; a lost answer is asked for again)."""
+        for msg_id, have in (
+            (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, self._origin),
+            (mavlink.MAVLINK_MSG_ID_HOME_POSITION, self._home),
+        ):
+            if have is None:
+                self._send(self._command_long(mavlink.MAV_CMD_REQUEST_MESSAGE, msg_id))
 
     async def next_kinematics(self, timeout_s: float) -> Kinematics:
         try:
@@ -238,11 +270,7 @@ class MavlinkLink:
         self._acks[command] = fut
         try:
             for attempt in range(self._cmd_retries + 1):
-                self._send(
-                    self._codec.mav.command_long_encode(
-                        self._target[0], self._target[1], command, attempt, *p
-                    )
-                )
+                self._send(self._command_long(command, *p, confirmation=attempt))
                 try:
                     async with asyncio.timeout(self._cmd_timeout_s):
                         result = await asyncio.shield(fut)
@@ -268,6 +296,13 @@ class MavlinkLink:
             )
         finally:
             self._acks.pop(command, None)
+
+    def _command_long(self, command: int, *params: float, confirmation: int = 0) -> MAVLinkMessage:
+        assert self._target is not None
+        p = list(params) + [0.0] * (7 - len(params))
+        return self._codec.mav.command_long_encode(
+            self._target[0], self._target[1], command, confirmation, *p
+        )
 
     async def set_mode(self, mode: ModeRequest) -> None:
         await self.command(mavlink.MAV_CMD_DO_SET_MODE, mode.param1, mode.param2, mode.param3)
@@ -368,14 +403,6 @@ class MavlinkLink:
                 await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
             except (CommandRejected, WaitTimeout) as exc:
                 log.warning("%s: stream request for message %d: %s", self._name, msg_id, exc)
-        for msg_id in (
-            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
-            mavlink.MAVLINK_MSG_ID_HOME_POSITION,
-        ):
-            try:
-                await self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, msg_id)
-            except (CommandRejected, WaitTimeout) as exc:
-                log.warning("%s: request for message %d: %s", self._name, msg_id, exc)
 
     # -- I/O --------------------------------------------------------------------------------
 
@@ -403,6 +430,8 @@ class MavlinkLink:
                 async with asyncio.timeout(1.0):
                     await self._second_event.wait()
             self._send_heartbeat()
+            if self._target is not None and self._flavour is not None:
+                self._request_missing()
 
     def _on_data(self, data: bytes, source: object) -> None:
         rx = time.perf_counter()
@@ -465,9 +494,11 @@ class MavlinkLink:
 
     def _on_origin(self, msg: Any, rx: float) -> None:
         self._origin = GeoPoint(msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+        self._origin_event.set()
 
     def _on_home(self, msg: Any, rx: float) -> None:
         self._home = GeoPoint(msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+        self._origin_event.set()
         self._update_status()
 
     def _on_sys_status(self, msg: Any, rx: float) -> None:
@@ -505,7 +536,15 @@ class MavlinkLink:
 
     def _on_statustext(self, msg: Any, rx: float) -> None:
         self._count["statustext"] += 1
-        log.info("%s: autopilot says: %s", self._name, msg.text)
+        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
+        text = text.rstrip("\x00")[:200]
+        log.info("%s: autopilot says: %s", self._name, text)
+        if len(self._statustexts) < 1000:  # bounded: a chatty or hostile peer cannot grow it
+            self._statustexts.append((int(msg.severity), text))
+
+    def take_statustexts(self) -> list[tuple[int, str]]:
+        out, self._statustexts = self._statustexts, []
+        return out
 
     def _update_status(self) -> None:
         self._status = VehicleStatus(

@@ -58,6 +58,8 @@ class MavsdkLink:
         self._kin_returned = -1.0
         self._kin_event = asyncio.Event()
         self._mode_event = asyncio.Event()
+        self._origin_event = asyncio.Event()
+        self._statustexts: list[tuple[int, str]] = []
         self._origin: GeoPoint | None = None
         self._home: GeoPoint | None = None
         self._unix_minus_boot: float | None = None
@@ -97,9 +99,13 @@ class MavsdkLink:
                 self._mavsdk.destroy()
 
     async def wait_connected(self, timeout_s: float) -> None:
+        """Discover the autopilot, subscribe, request the streams, then wait (within the same
+        ``timeout_s``) for the EKF origin: PX4 sends GPS_GLOBAL_ORIGIN only when asked
+        with MAV_CMD_REQUEST_MESSAGE, so the request is repeated until it comes."""
         from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
         from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
+        deadline = asyncio.get_running_loop().time() + timeout_s
         await self._mavsdk.add_any_connection(mavsdk_url(self._url))
         system = await self._mavsdk.first_autopilot(timeout_s=timeout_s)
         if system is None:
@@ -128,12 +134,30 @@ class MavsdkLink:
             self._sub_health,
             self._sub_landed,
             self._sub_home,
+            self._sub_statustext,
         ]
         for sub in subs:
             self._tasks.append(self._tg.create_task(sub()))
-        for msg_id, hz in ((32, self._hz), (242, 1.0), (49, 1.0), (2, 1.0)):
+        for msg_id, hz in ((32, self._hz), (242, 1.0), (2, 1.0)):
             with contextlib.suppress(CommandRejected, WaitTimeout):
                 await self._command(511, float(msg_id), 1e6 / hz)
+        try:
+            async with asyncio.timeout_at(deadline):
+                while self._origin is None:
+                    # 512 = MAV_CMD_REQUEST_MESSAGE: 49 GPS_GLOBAL_ORIGIN, 242 HOME_POSITION
+                    for msg_id, have in ((49, self._origin), (242, self._home)):
+                        if have is None:
+                            with contextlib.suppress(CommandRejected, WaitTimeout):
+                                await self._command(512, float(msg_id))
+                    self._origin_event.clear()
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(2.0):
+                            await self._origin_event.wait()
+        except TimeoutError:
+            raise WaitTimeout(
+                f"no EKF origin (GPS_GLOBAL_ORIGIN) from {self.peer} within {timeout_s:g} s "
+                "of connecting (MAVSDK)"
+            ) from None
 
     # -- subscriptions ----------------------------------------------------------------------
 
@@ -163,6 +187,7 @@ class MavsdkLink:
     async def _sub_raw_origin(self) -> None:
         async for f in self._raw("GPS_GLOBAL_ORIGIN"):
             self._origin = GeoPoint(f["latitude"] / 1e7, f["longitude"] / 1e7, f["altitude"] / 1e3)
+            self._origin_event.set()
 
     async def _sub_raw_time(self) -> None:
         async for f in self._raw("SYSTEM_TIME"):
@@ -189,9 +214,20 @@ class MavsdkLink:
         async for st in self._telemetry.subscribe_landed_state():
             self._landed = int(getattr(st, "value", 0))
 
+    async def _sub_statustext(self) -> None:
+        async for st in self._telemetry.subscribe_status_text():
+            if len(self._statustexts) < 1000:
+                sev = getattr(getattr(st, "type", None), "value", 6)
+                self._statustexts.append((int(sev), str(st.text)[:200]))
+
+    def take_statustexts(self) -> list[tuple[int, str]]:
+        out, self._statustexts = self._statustexts, []
+        return out
+
     async def _sub_home(self) -> None:
         async for h in self._telemetry.subscribe_home():
             self._home = GeoPoint(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
+            self._origin_event.set()
 
     # -- the interface ----------------------------------------------------------------------
 

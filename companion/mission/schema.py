@@ -159,18 +159,26 @@ class Escape(_Model):
 
 
 class Tolerances(_Model):
+    """When a vehicle counts as "in place". Real autopilots never hold a point exactly (PX4's
+    estimate wanders about 0.5 m in hover, ArduCopter holds within about 0.1 m), so every test
+    on the stack has a tolerance and, for arrival, a time it must hold."""
+
     goal_radius_m: PosNum = 1.0
     goal_speed_m_s: PosNum = 0.5
     slot_tolerance_m: PosNum = 0.5
     # a follower held off an obstructed slot counts as in it once its net force is below this
     settled_force_m_s2: PosNum = 0.3
+    settle_s: NonNegNum = 2.0  # arrived only once the test has held this long (vehicle time)
+    takeoff_m: PosNum = 1.0  # takeoff done within this of the start altitude
+    assemble_m: PosNum = 1.0  # before "go": leader this close to its start, followers to slots
+    assemble_speed_m_s: PosNum = 0.5  # ... and at most this fast
+    start_m: PosNum = 3.0  # on the ground, horizontally this close to start_m, or no arming
 
 
 class Sim(_Model):
     dt_s: PosNum = 0.01
     t_max_s: PosNum = 300.0
     sample_hz: PosNum = 20.0
-    settle_s: NonNegNum = 2.0
     stall_stop_s: PosNum = 30.0
     max_substeps: Annotated[int, Strict(), Field(ge=1)] = 64
 

@@ -95,7 +95,7 @@ def build_summary(
     mask = None
     if "reached" not in extra and arrived is not None:
         mask = arrived(trajectory, mission)
-    metrics = compute_summary(trajectory, scene, arrived=mask, hold_s=mission.sim.settle_s)
+    metrics = compute_summary(trajectory, scene, arrived=mask, hold_s=mission.tolerances.settle_s)
     summary: dict[str, Any] = {
         "summary_version": SUMMARY_VERSION,
         "mission": mission.name,

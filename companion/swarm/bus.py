@@ -6,7 +6,7 @@ import asyncio
 import contextlib
 import logging
 import re
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
@@ -86,7 +86,8 @@ class SwarmBus:
         self._status_dirty = asyncio.Event()
         self._status_sent = asyncio.Event()
         self._connected = asyncio.Event()
-        self.neighbours: dict[str, StateMsg] = {}
+        self.neighbours: dict[str, StateMsg] = {}  # the newest state of each source, kept
+        self._stale: set[str] = set()
         self.statuses: dict[str, StatusMsg] = {}
         self._commands: list[CommandMsg] = []
         self.counters: dict[str, int] = {
@@ -156,14 +157,20 @@ class SwarmBus:
         out, self._commands = self._commands, []
         return out
 
-    def fresh_neighbours(self, now_s: float, max_age_s: float) -> dict[str, StateMsg]:
-        """Neighbour states no older than ``max_age_s`` on the swarm clock; stale ones dropped."""
+    def fresh_neighbours(
+        self, age_s: Callable[[str, StateMsg], float], max_age_s: float
+    ) -> dict[str, StateMsg]:
+        """Neighbour states whose ``age_s(vehicle_id, state)`` is at most ``max_age_s``. A state
+        going stale is counted once and kept in ``neighbours`` (the last known state of a
+        vehicle that went silent)."""
         out: dict[str, StateMsg] = {}
-        for vid, st in list(self.neighbours.items()):
-            if now_s - st.t_s > max_age_s:
-                self.counters["stale"] += 1
-                del self.neighbours[vid]
+        for vid, st in self.neighbours.items():
+            if age_s(vid, st) > max_age_s:
+                if vid not in self._stale:
+                    self._stale.add(vid)
+                    self.counters["stale"] += 1
             else:
+                self._stale.discard(vid)
                 out[vid] = st
         return out
 
@@ -271,8 +278,6 @@ class SwarmBus:
                 if not su.online and before is not None and before.detail.startswith("exited"):
                     return  # a last-will racing a clean exit (some brokers send both)
                 self.statuses[vid] = su
-                if not su.online:
-                    self.neighbours.pop(vid, None)
             else:
                 self._commands.append(decode_command(bytes(payload)))
         except MalformedMessage as exc:

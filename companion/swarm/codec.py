@@ -22,7 +22,11 @@ class StateMsg:
     t_s: sender's vehicle time on the swarm clock (UNIX seconds from SYSTEM_TIME when the
     autopilot has it) [s]; q_m / v_m_s: mission ENU [m], [m/s]; escape_axis: the latched
     rotating-field axis (unit vector) while the sender's escape field is active, else None;
-    a_m_s2: the acceleration the sender commands, so receivers can extrapolate its state.
+    a_m_s2: the acceleration the sender commands, so receivers can extrapolate its state;
+    q_ref_m / v_ref_m_s: the sender's reference (the ideal vehicle its autopilot tracks), on
+    which receivers evaluate the formation law: the swarm of references is the paper's ideal
+    model, and each real vehicle only tracks its own (a loop closed through every autopilot's
+    lag would oscillate with the formation's stiffness).
     """
 
     vehicle_id: str
@@ -35,6 +39,8 @@ class StateMsg:
     escape_active: bool
     escape_axis: Vec3 | None
     a_m_s2: Vec3 | None = None  # the acceleration it is commanding (mission ENU) [m/s^2]
+    q_ref_m: Vec3 | None = None
+    v_ref_m_s: Vec3 | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,6 +84,8 @@ def encode_state(m: StateMsg) -> bytes:
             "esc": m.escape_active,
             "axis": _vec(m.escape_axis),
             "a": _vec(m.a_m_s2),
+            "qr": _vec(m.q_ref_m),
+            "vr": _vec(m.v_ref_m_s),
         },
         separators=(",", ":"),
     ).encode()
@@ -166,6 +174,8 @@ def decode_state(payload: bytes) -> StateMsg:
         escape_active=_bool(obj, "esc"),
         escape_axis=_vec3(obj, "axis", optional=True),
         a_m_s2=_vec3(obj, "a", optional=True),
+        q_ref_m=_vec3(obj, "qr", optional=True),
+        v_ref_m_s=_vec3(obj, "vr", optional=True),
     )
 
 

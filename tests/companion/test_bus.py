@@ -58,9 +58,11 @@ async def exchange(url: str) -> None:
         assert [c.command for c in fol.take_commands()] == ["hold"]
         # stale states are dropped from the fresh view and counted
         last = fol.neighbours["L"].t_s
-        assert "L" in fol.fresh_neighbours(last + 0.5, 1.0)
-        assert fol.fresh_neighbours(last + 5.0, 1.0) == {}
-        assert fol.counters["stale"] == 1
+        assert "L" in fol.fresh_neighbours(lambda _vid, st: last + 0.5 - st.t_s, 1.0)
+        assert fol.fresh_neighbours(lambda _vid, st: last + 5.0 - st.t_s, 1.0) == {}
+        assert fol.fresh_neighbours(lambda _vid, st: last + 6.0 - st.t_s, 1.0) == {}
+        assert fol.counters["stale"] == 1, "counted once while it stays stale"
+        assert "L" in fol.neighbours, "the last known state is kept"
 
 
 async def test_bus_over_mosquitto(mosquitto: Mosquitto) -> None:

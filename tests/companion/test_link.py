@@ -22,7 +22,7 @@ async def emulator(request: pytest.FixtureRequest) -> AsyncIterator[tuple[str, i
     base = free_udp_port_range(1)
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sim_bridge", "--vehicles", "1", "--base-port", str(base),
-        "--autopilot", request.param, "--speedup", "5", "--boot-s", "30",
+        "--autopilot", request.param, "--speedup", "5", "--boot-s", "60", "--ekf-origin-s", "2",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
     )  # fmt: skip
     assert proc.stdout is not None
@@ -41,7 +41,8 @@ async def test_refused_arm_and_mode_raise_with_the_result_code(emulator: tuple[s
     async with MavlinkLink(parse_link_url(f"udpin://127.0.0.1:{port}"), name="t") as link:
         await link.wait_connected(20.0)
         assert link.flavour.name == autopilot
-        # still booting (no GPS fix yet, --boot-s 30): arming must be refused, not hang
+        # connected once the EKF origin is set (2 s), still booting (not armable before 60 s):
+        # arming must be refused, not hang
         async with asyncio.timeout(10):
             with pytest.raises(CommandRejected) as arm:
                 await link.arm()
@@ -119,3 +120,51 @@ target_m: [25.0, 0.0, 10.0]
 on_arrival: hold
 limits: {geofence: {min_m: [-20.0, -20.0, 2.0], max_m: [60.0, 20.0, 30.0]}}
 """
+
+
+async def test_a_vehicle_booted_1_km_from_its_start_is_not_armed(
+    tmp_path: Path, mosquitto: Mosquitto
+) -> None:
+    """The emulator boots the vehicle where SOLO puts it; the companion is given the same
+    mission with its origin 1 km further north: it refuses, says why, and nothing arms."""
+    booted = tmp_path / "booted.yaml"
+    booted.write_text(SOLO)
+    far = tmp_path / "far.yaml"
+    far.write_text(SOLO.replace("lat_deg: 47.397742", "lat_deg: 47.388749"))  # 1.0 km south
+    base = free_udp_port_range(1)
+    gcs = free_udp_port_range(1)
+    emu = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "sim_bridge", "--mission", str(booted), "--base-port", str(base),
+        "--gcs-port", str(gcs), "--speedup", "5",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
+    assert emu.stdout is not None
+    try:
+        async with asyncio.timeout(30):
+            while (await emu.stdout.readline()).strip() != b"READY":
+                pass
+        logs = tmp_path / "L"
+        async with MavlinkLink(parse_link_url(f"udpin://127.0.0.1:{gcs}"), name="gcs") as gcs_link:
+            await gcs_link.wait_connected(20.0)
+            comp = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "companion", "companion", "--mission", str(far),
+                "--vehicle", "L", "--connect", f"udpin://127.0.0.1:{base}",
+                "--broker", mosquitto.url, "--log", str(logs),
+                stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE,
+            )  # fmt: skip
+            async with asyncio.timeout(60):
+                _, err = await comp.communicate()
+            assert comp.returncode == 1
+            ends = [e for e in read_events(logs) if e["event"] == "end"]
+            outcome = ends[-1]["outcome"] if ends else ""
+            assert outcome.startswith("refused to start: "), ends
+            assert 990.0 < float(outcome.split()[3]) < 1010.0, outcome
+            assert "tolerances.start_m" in ends[-1]["outcome"]
+            actions = [e for e in read_events(logs) if e["event"] in ("action_done", "action_failed")]
+            assert actions == [], "nothing was commanded"
+            status = gcs_link.status()
+            assert status is not None and not status.armed
+    finally:
+        if emu.returncode is None:
+            emu.terminate()
+            await emu.wait()

@@ -29,8 +29,12 @@ def two_vehicle_mission() -> Mission:
         "formation": {"slots": [{"vehicle": "F1", "offset_m": [-10.0, 0.0, 0.0]}]},
         "obstacles": {"balls": [{"center_m": [25.0, 0.0, 30.0], "radius_m": 5.0}]},
         "limits": {"vehicle_radius_m": 0.5, "min_separation_m": 2.0},
-        "tolerances": {"goal_radius_m": 1.0, "goal_speed_m_s": 0.5, "slot_tolerance_m": 0.5},
-        "sim": {"settle_s": 2.0},
+        "tolerances": {
+            "goal_radius_m": 1.0,
+            "goal_speed_m_s": 0.5,
+            "slot_tolerance_m": 0.5,
+            "settle_s": 2.0,
+        },
     }
     return parse_mission(data, source="unit")
 

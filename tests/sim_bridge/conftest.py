@@ -36,6 +36,10 @@ async def run_emulator(*args: str, vehicles: int = 1) -> AsyncIterator[EmulatorP
     argv = [sys.executable, "-m", "sim_bridge", "--base-port", str(base), *args]
     if "--mission" not in args and "--vehicles" not in args:
         argv += ["--vehicles", str(vehicles)]
+    if "--fidelity" not in args:
+        # the protocol tests check exact values against an exact vehicle; the firmware model
+        # (the emulator's default) has tests of its own that ask for it
+        argv += ["--fidelity", "ideal"]
     proc = await asyncio.create_subprocess_exec(
         *argv,
         stdout=asyncio.subprocess.PIPE,

@@ -45,6 +45,10 @@ def emulator(*args: str, vehicles: int = 1) -> Iterator[Proc]:
     argv = [sys.executable, "-m", "sim_bridge", "--base-port", str(base), *args]
     if "--mission" not in args and "--vehicles" not in args:
         argv += ["--vehicles", str(vehicles)]
+    if "--fidelity" not in args:
+        # the protocol tests check exact values against an exact vehicle; the firmware model
+        # (the emulator's default) has tests of its own that ask for it
+        argv += ["--fidelity", "ideal"]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO_ROOT)
     p = Proc(proc, base)
     assert proc.stdout is not None

@@ -50,6 +50,11 @@ vehicles:
         (["--physics-hz", "100"], "--physics-hz"),
         (["--vehicles", "2", "--mission", "x.yaml"], "--mission"),
         (["--mission", "/nonexistent/m.yaml"], "/nonexistent/m.yaml"),
+        (["--fidelity", "exact"], "--fidelity"),
+        (["--boot-s", "10", "--ekf-origin-s", "20"], "--ekf-origin-s"),
+        (["--clock-offsets-s", "0,one"], "--clock-offsets-s"),
+        (["--clock-offsets-s", "0,1,2", "--vehicles", "2"], "--clock-offsets-s"),
+        (["--tcp", "70000"], "--tcp"),
     ],
 )
 def test_bad_options_are_one_line_exit_2(args: list[str], needle: str) -> None:

@@ -244,7 +244,9 @@ def test_the_emulator_core_is_identical_however_time_is_batched() -> None:
     from sim_bridge.server import Emulator
 
     def flight(tick_s: float) -> np.ndarray:
-        cfg = from_args(parser().parse_args(["--vehicles", "2", "--boot-s", "1"]))
+        cfg = from_args(
+            parser().parse_args(["--vehicles", "2", "--boot-s", "1", "--fidelity", "ideal"])
+        )
         emu = Emulator(cfg)
         veh = [link.vehicle for link in emu.links]
         sp = Setpoint(np.full(3, np.nan), np.array([1.0, -0.5, 0.0]), np.zeros(3))

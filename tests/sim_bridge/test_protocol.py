@@ -19,7 +19,9 @@ ENC = mav.MAVLink(None, srcSystem=255, srcComponent=190)
 
 
 def _emu(autopilot: str = "px4") -> Emulator:
-    cfg = from_args(parser().parse_args(["--autopilot", autopilot, "--boot-s", "0"]))
+    cfg = from_args(
+        parser().parse_args(["--autopilot", autopilot, "--boot-s", "0", "--fidelity", "ideal"])
+    )
     emu = Emulator(cfg)
     emu.advance(0.1)
     return emu

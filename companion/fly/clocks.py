@@ -1,0 +1,72 @@
+"""Neighbours' clock offsets, measured from their state messages (pure, no I/O).
+
+Every state message is stamped with its sender's swarm clock (its autopilot's SYSTEM_TIME).
+Two autopilots' clocks need not agree: ArduCopter SITL instances launched across a second
+boundary are about 1 s apart. A receiver sees ``now - t_msg = offset + delay`` for each new
+message; the median over a window is the offset plus the typical delay (the median, not the
+minimum: a receiver whose own telemetry is late for a moment sees messages "from the
+future", and one such moment must not become an offset). Below ``resolvable_s`` an offset
+cannot be told from delivery delay and is taken as delay (the raw age stays, as when clocks
+agree); beyond it the neighbour's times are moved onto ours for extrapolation.
+
+Whether a neighbour is alive is never decided on its timestamps: ``receipt_age`` is the time,
+on our own clock, since its newest message was first seen, so a live neighbour is never
+dropped as stale because its clock differs (nor kept because its clock runs ahead).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class _Track:
+    seq: int = -1
+    seen_s: float = -float("inf")  # our clock when the newest message was first seen
+    samples: deque[tuple[float, float]] = field(default_factory=deque)  # (now, now - t_msg)
+    offset_s: float = 0.0
+
+
+@dataclass
+class ClockOffsets:
+    """``observe`` each neighbour's newest message once per tick; ``age`` and ``offset``."""
+
+    window_s: float = 10.0
+    resolvable_s: float = 0.5
+    _tracks: dict[str, _Track] = field(default_factory=dict)
+
+    def observe(self, vehicle_id: str, seq: int, t_msg_s: float, now_s: float) -> bool:
+        """Record a message; True when this neighbour's offset crossed ``resolvable_s``
+        (either way), so the caller can say so."""
+        tr = self._tracks.setdefault(vehicle_id, _Track())
+        if seq == tr.seq:
+            return False
+        tr.seq = seq
+        tr.seen_s = now_s
+        tr.samples.append((now_s, now_s - t_msg_s))
+        while tr.samples and tr.samples[0][0] < now_s - self.window_s:
+            tr.samples.popleft()
+        was = abs(tr.offset_s) > self.resolvable_s
+        tr.offset_s = float(np.median([d for _, d in tr.samples]))
+        return was != (abs(tr.offset_s) > self.resolvable_s)
+
+    def offset(self, vehicle_id: str) -> float:
+        """Measured offset (our clock minus theirs, plus the typical delay) [s]; 0 when unknown."""
+        tr = self._tracks.get(vehicle_id)
+        return 0.0 if tr is None else tr.offset_s
+
+    def correction(self, vehicle_id: str) -> float:
+        """What to add to this neighbour's timestamps to put them on our clock [s]."""
+        off = self.offset(vehicle_id)
+        return off if abs(off) > self.resolvable_s else 0.0
+
+    def receipt_age(self, vehicle_id: str, now_s: float) -> float:
+        """Our time since this neighbour's newest message was first seen [s] (inf: never)."""
+        tr = self._tracks.get(vehicle_id)
+        return float("inf") if tr is None else now_s - tr.seen_s
+
+    def offsets(self) -> dict[str, float]:
+        return {vid: tr.offset_s for vid, tr in self._tracks.items()}

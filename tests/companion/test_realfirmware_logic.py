@@ -1,0 +1,157 @@
+"""Pure logic the companion needs on real firmware: clock offsets, the reference's limits,
+neighbours' references on the bus, silent vehicles as obstacles, arrival that must hold."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from companion.core.params import control_params, with_extra_balls
+from companion.fly.clocks import ClockOffsets
+from companion.fly.control import Controller, Shaping, World
+from companion.fly.merge import flight_stats
+from companion.fly.phases import Observation, Phase, PhaseMachine
+from companion.mission.loader import parse_mission
+from companion.runtime import extrapolate
+from companion.swarm.codec import StateMsg, decode_state, encode_state
+
+
+def _mission() -> dict[str, object]:
+    return {
+        "schema_version": 1,
+        "name": "unit",
+        "origin": {"lat_deg": 47.0, "lon_deg": 8.0, "alt_m": 400.0},
+        "vehicles": [
+            {"id": "L", "start_m": [0.0, 0.0, 10.0]},
+            {"id": "F1", "start_m": [-10.0, 0.0, 10.0]},
+        ],
+        "leader": "L",
+        "target_m": [100.0, 0.0, 10.0],
+        "formation": {"slots": [{"vehicle": "F1", "offset_m": [-10.0, 0.0, 0.0]}]},
+        "limits": {"a_max_m_s2": 6.0, "v_max_m_s": 5.0},
+    }
+
+
+def test_a_neighbour_one_second_behind_is_measured_and_moved_onto_our_clock() -> None:
+    clocks = ClockOffsets()
+    crossed = []
+    for k in range(50):
+        now = 1000.0 + 0.1 * k
+        # its clock is 1 s behind ours; delivery takes 20-60 ms
+        crossed.append(clocks.observe("F1", k, now - 1.0 - 0.02 - 0.04 * (k % 2), now))
+    assert abs(clocks.offset("F1") - 1.04) < 0.03
+    assert abs(clocks.receipt_age("F1", 1000.0 + 4.9 + 0.3) - 0.3) < 1e-9
+    assert clocks.receipt_age("nobody", 0.0) == float("inf")
+    assert clocks.correction("F1") == clocks.offset("F1")
+    assert crossed.count(True) == 1, "said once, when it became resolvable"
+    assert clocks.observe("F1", 49, 0.0, 2000.0) is False, "the same message is not a new sample"
+
+
+def test_an_offset_below_the_resolution_is_taken_as_delay() -> None:
+    clocks = ClockOffsets()
+    for k in range(20):
+        now = 50.0 + 0.1 * k
+        clocks.observe("F2", k, now - 0.05, now)
+    assert clocks.offset("F2") > 0.0
+    assert clocks.correction("F2") == 0.0
+
+
+def test_one_late_moment_of_our_own_does_not_become_an_offset() -> None:
+    clocks = ClockOffsets()
+    for k in range(30):
+        now = 10.0 + 0.1 * k
+        late = -0.8 if k == 3 else 0.03  # our telemetry was late once: a message "from the future"
+        clocks.observe("L", k, now - late, now)
+    assert clocks.correction("L") == 0.0
+
+
+def test_the_reference_keeps_within_the_autopilot_accelerations() -> None:
+    m = parse_mission(_mission(), source="unit")
+    p = control_params(m)
+    c = Controller(
+        p, 0, start_m=np.zeros(3), geofence=None, shaping=Shaping(a_xy_m_s2=2.5, a_z_m_s2=1.0)
+    )
+    q = np.array([[0.0, 0.0, 10.0], [-10.0, 0.0, 10.0]])
+    v = np.zeros((2, 3))
+    present = np.array([True, False])
+    accs = []
+    for k in range(40):
+        sp = c.step(World(0.04 * k, q, v, present), "go")
+        accs.append(sp.acc_m_s2)
+        q[0] = sp.q_ref_m
+        v[0] = sp.v_ref_m_s
+    a = np.asarray(accs)
+    assert np.hypot(a[1:, 0], a[1:, 1]).max() <= 2.5 + 1e-9
+    assert np.abs(a[1:, 2]).max() <= 1.0 + 1e-9
+    assert np.hypot(a[1:, 0], a[1:, 1]).max() > 2.4, "the leader does accelerate at the limit"
+
+
+def test_neighbours_are_extrapolated_from_their_reference_when_they_send_one() -> None:
+    st = StateMsg("L", 3, 10.0, (1.0, 0.0, 0.0), (0.0, 0.0, 0.0), "go", True, False, None,
+                  (0.0, 0.0, 0.0), (2.0, 0.0, 0.0), (1.0, 0.0, 0.0))  # fmt: skip
+    back = decode_state(encode_state(st))
+    assert back.q_ref_m == (2.0, 0.0, 0.0) and back.v_ref_m_s == (1.0, 0.0, 0.0)
+    q, v = extrapolate(back, 10.5, reference=True)
+    assert np.allclose(q, [2.5, 0.0, 0.0]) and np.allclose(v, [1.0, 0.0, 0.0])
+    q, _ = extrapolate(back, 10.5)
+    assert np.allclose(q, [1.0, 0.0, 0.0]), "measured by default"
+
+
+def test_extra_balls_repel_like_mission_balls() -> None:
+    m = parse_mission(_mission(), source="unit")
+    p = control_params(m)
+    p2 = with_extra_balls(p, np.array([[20.0, 0.0, 10.0]]), np.array([2.0]))
+    assert p2.m == p.m + 1
+    c = Controller(p2, 0, start_m=np.zeros(3), geofence=None)
+    q = np.array([[15.0, 0.0, 10.0], [5.0, 0.0, 10.0]])
+    sp = c.step(World(0.0, q, np.zeros((2, 3)), np.array([True, False])), "go")
+    assert sp.f_repulse[0] < -1.0, "pushed back from the silent vehicle ahead"
+
+
+def test_arrival_is_declared_by_the_runtime_only_after_settle_time() -> None:
+    """The phase machine moves to ARRIVED on obs.arrived; the runtime sets it only once the
+    test held for tolerances.settle_s (checked end to end in test_flight); here: the machine
+    does not arrive on in_slot alone."""
+    m = PhaseMachine(is_leader=True, on_arrival="hold")
+    m.phase = Phase.GO
+    m.since_s = 0.0
+    m.update(Observation(t_s=1.0, connected=True, armed=True, offboard_mode=True, in_slot=True))
+    assert m.phase is Phase.GO
+    m.update(Observation(t_s=2.0, connected=True, armed=True, offboard_mode=True, arrived=True))
+    assert m.phase is Phase.ARRIVED
+
+
+def test_a_preflight_refusal_fails_on_the_ground_without_arming() -> None:
+    m = PhaseMachine(is_leader=False, on_arrival="hold")
+    m.update(Observation(t_s=0.0, connected=True))
+    assert m.phase is Phase.HEALTHY
+    action = m.update(
+        Observation(t_s=1.0, connected=True, healthy=True, preflight_error="1000.0 m from start")
+    )
+    assert action is None
+    assert m.phase is Phase.FAILED
+    assert m.outcome is not None and m.outcome.startswith("refused to start: 1000.0 m")
+
+
+def test_flight_stats_see_every_phase_and_the_overshoot(tmp_path: Path) -> None:
+    m = parse_mission(_mission(), source="unit")
+    t = np.arange(0.0, 20.0, 0.04)
+    names = np.asarray(["assemble", "go"])
+    phase = np.where(t < 5.0, 0, 1).astype(np.int16)
+    lead_x = np.clip((t - 5.0) * 8.0, 0.0, 103.0)  # 3 m past the target at x = 100
+    lead = np.stack([lead_x, np.zeros_like(t), np.full_like(t, 10.0)], axis=1)
+    # the follower comes within 1.5 m of the leader during assembly, then keeps 10 m
+    fol = lead - np.array([10.0, 0.0, 0.0])
+    fol[(t > 1.0) & (t < 2.0)] = lead[(t > 1.0) & (t < 2.0)] - np.array([1.5, 0.0, 0.0])
+    for vid, q in (("L", lead), ("F1", fol)):
+        d = tmp_path / vid
+        d.mkdir()
+        v = np.gradient(q, t, axis=0)
+        np.savez(d / "samples.npz", t_s=t + 1e9, q_m=q, v_m_s=v, vel_sp_m_s=v + 0.2,
+                 phase=phase, phase_names=names)  # fmt: skip
+    st = flight_stats(m, {vid: tmp_path / vid for vid in ("L", "F1")})
+    assert abs(st["min_separation_all_phases_m"] - 1.5) < 1e-6
+    assert st["collisions_all_phases"] == 1
+    assert abs(st["leader_overshoot_m"] - 3.0) < 1e-6
+    assert abs(st["velocity_error_m_s"]["L"]["median"] - 0.2 * np.sqrt(3)) < 1e-6
