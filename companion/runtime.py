@@ -233,6 +233,7 @@ class Companion:
             a_xy_m_s2=eff.a_max_m_s2,
             a_z_m_s2=tighter(eff.a_max_m_s2, ap.a_z_m_s2),
             ff_gain_xy=1.0 + (ap.vel_d_acc_xy or 0.0),
+            lead_s=(1.0 + (ap.vel_d_acc_xy or 0.0)) / ap.vel_p_acc_xy if ap.vel_p_acc_xy else 0.0,
         )
         self.vlog.event(None, "shaping", **dataclasses.asdict(shaping))
         self._ff_gain_xy = shaping.ff_gain_xy

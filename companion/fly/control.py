@@ -70,6 +70,12 @@ class Shaping:
     # a only as a / (1 + D); 1 + MPC_XY_VEL_D_ACC (1.2) makes up for it. ArduCopter adds the
     # feed-forward after its shaping as it is: 1.
     ff_gain_xy: float = 1.0
+    # the velocity setpoint leads the reference by this much (v_ref + lead * a_ref): PX4's
+    # velocity loop, with no position loop behind it in OFFBOARD, follows its setpoint like a
+    # first-order lag of (1 + D) / P = 0.67 s (SITL: 0.58 s on a step), which made the leader
+    # overshoot the target by 4.5 m instead of the ideal 2.7 m (3.4 m with the lead).
+    # ArduCopter holds the path it shapes: 0.
+    lead_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,7 +237,8 @@ class Controller:
         # position, plus the reference acceleration as feed-forward. (An integral of the
         # position error against PX4's steady velocity deficit, 10-25 % below the setpoint in
         # SIH, was tried: with PX4's own lag it made a 15 s oscillation around the target.)
-        v_sp = self._limit(v_new + self._k_pos * (q_r - q_i), q_i)
+        lead = self._shaping.lead_s * np.array([acc[0], acc[1], 0.0])  # horizontal loop's
+        v_sp = self._limit(v_new + lead + self._k_pos * (q_r - q_i), q_i)
         return Setpoint(
             vel_m_s=v_sp,
             acc_m_s2=acc,

@@ -22,6 +22,7 @@ PARAMS: dict[str, dict[str, tuple[str, float]]] = {
         # the velocity loop's D term acts on the measured acceleration, so a feed-forward a
         # gives only a / (1 + D) (PositionControl); the setpoint is scaled to make up for it
         "vel_d_acc_xy": ("MPC_XY_VEL_D_ACC", 1.0),
+        "vel_p_acc_xy": ("MPC_XY_VEL_P_ACC", 1.0),
     },
     "ardupilot": {
         "v_xy_m_s": ("WPNAV_SPEED", 0.01),
@@ -44,7 +45,7 @@ class AutopilotLimits:
     a_xy_m_s2: float | None = None
     a_z_m_s2: float | None = None
     vel_d_acc_xy: float | None = None  # PX4's velocity-loop D gain on measured acceleration
-
+    vel_p_acc_xy: float | None = None  # ... and its P gain
 
 async def read_limits(link: VehicleLink) -> AutopilotLimits:
     values: dict[str, float | None] = {}

@@ -155,3 +155,19 @@ def test_flight_stats_see_every_phase_and_the_overshoot(tmp_path: Path) -> None:
     assert st["collisions_all_phases"] == 1
     assert abs(st["leader_overshoot_m"] - 3.0) < 1e-6
     assert abs(st["velocity_error_m_s"]["L"]["median"] - 0.2 * np.sqrt(3)) < 1e-6
+
+
+def test_the_setpoint_leads_the_reference_by_the_lead_time_horizontally() -> None:
+    m = parse_mission(_mission(), source="unit")
+    p = control_params(m)
+    q = np.array([[0.0, 0.0, 10.0], [-10.0, 0.0, 10.0]])
+    present = np.array([True, False])
+    sps = []
+    for lead in (0.0, 0.5):
+        c = Controller(p, 0, start_m=np.zeros(3), geofence=None,
+                       shaping=Shaping(a_xy_m_s2=2.0, a_z_m_s2=1.0, lead_s=lead))  # fmt: skip
+        c.step(World(0.0, q, np.zeros((2, 3)), present), "go")
+        sps.append(c.step(World(0.04, q, np.zeros((2, 3)), present), "go"))
+    a = sps[0].acc_m_s2
+    assert np.allclose(sps[1].vel_m_s[:2] - sps[0].vel_m_s[:2], 0.5 * a[:2], atol=1e-9)
+    assert sps[1].vel_m_s[2] == sps[0].vel_m_s[2]
