@@ -528,10 +528,10 @@ class Companion:
         return self.clocks.receipt_age(vid, now)
 
     def _observe_clocks(self, t: float, now: float) -> None:
-        if self.link.unix_minus_boot_s() is None:
-            return  # our own swarm clock is not on UNIX time yet
+        # offsets only once our own swarm clock is on UNIX time; receipts always
+        unix = self.link.unix_minus_boot_s() is not None
         for vid, st in self.bus.neighbours.items():
-            if self.clocks.observe(vid, st.seq, st.t_s, now):
+            if self.clocks.observe(vid, st.seq, st.t_s, now, offset=unix):
                 off = self.clocks.offset(vid)
                 if abs(off) > self.clocks.resolvable_s:
                     log.warning(

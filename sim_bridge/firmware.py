@@ -372,6 +372,19 @@ class PositionController:
     def thrust(self, dt: float) -> F64:
         raise NotImplementedError
 
+    def _begin_step(self) -> tuple[F64, F64, Bool, Bool]:
+        """(estimated position, estimated velocity, grounded, restarted) for this step:
+        vehicles on the ground or not yet flying restart their shaper and PID from the estimate."""
+        ph = self.phys
+        est_pos, est_vel = ph.pos + ph.pos_err, ph.vel + ph.vel_err
+        ground = self._grounded()
+        restart = ground | ~self._active
+        if restart.any():
+            self.reset(restart, est_pos, est_vel)
+            self.acc_out[ground] = 0.0
+        self._active = ~ground
+        return est_pos, est_vel, ground, restart
+
     def _grounded(self) -> Bool:
         """Vehicles resting on the ground or disarmed: their controllers restart."""
         ph = self.phys
@@ -425,13 +438,7 @@ class ArduPosControl(PositionController):
 
     def thrust(self, dt: float) -> F64:
         ph = self.phys
-        est_pos, est_vel = ph.pos + ph.pos_err, ph.vel + ph.vel_err
-        ground = self._grounded()
-        restart = ground | ~self._active
-        if restart.any():
-            self.reset(restart, est_pos, est_vel)
-            self.acc_out[ground] = 0.0
-        self._active = ~ground
+        est_pos, est_vel, ground, restart = self._begin_step()
         # GUIDED extrapolates the commanded velocity with the commanded acceleration between
         # two messages (update_vel_accel_xy on the guided target); a new message overwrites it.
         raw = np.where(np.isnan(ph.vel_sp), 0.0, ph.vel_sp)
@@ -524,13 +531,7 @@ class Px4PosControl(PositionController):
 
     def thrust(self, dt: float) -> F64:
         ph = self.phys
-        est_pos, est_vel = ph.pos + ph.pos_err, ph.vel + ph.vel_err
-        ground = self._grounded()
-        restart = ground | ~self._active
-        if restart.any():
-            self.reset(restart, est_pos, est_vel)
-            self.acc_out[ground] = 0.0
-        self._active = ~ground
+        est_pos, est_vel, ground, restart = self._begin_step()
         self._shape(est_pos, est_vel, dt, self.jerk_auto, self.jerk_auto)
         # _positionControl: P on the position error plus the velocity feed-forward.
         has_pos = ~np.isnan(ph.pos_sp)

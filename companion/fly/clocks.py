@@ -38,14 +38,19 @@ class ClockOffsets:
     resolvable_s: float = 0.5
     _tracks: dict[str, _Track] = field(default_factory=dict)
 
-    def observe(self, vehicle_id: str, seq: int, t_msg_s: float, now_s: float) -> bool:
-        """Record a message; True when this neighbour's offset crossed ``resolvable_s``
-        (either way), so the caller can say so."""
+    def observe(
+        self, vehicle_id: str, seq: int, t_msg_s: float, now_s: float, *, offset: bool = True
+    ) -> bool:
+        """Record a message (its receipt always; with ``offset`` also an offset sample, which
+        needs both clocks on the same time scale); True when this neighbour's offset crossed
+        ``resolvable_s`` (either way), so the caller can say so."""
         tr = self._tracks.setdefault(vehicle_id, _Track())
         if seq == tr.seq:
             return False
         tr.seq = seq
         tr.seen_s = now_s
+        if not offset:
+            return False
         tr.samples.append((now_s, now_s - t_msg_s))
         while tr.samples and tr.samples[0][0] < now_s - self.window_s:
             tr.samples.popleft()

@@ -48,6 +48,13 @@ def test_a_neighbour_one_second_behind_is_measured_and_moved_onto_our_clock() ->
     assert clocks.observe("F1", 49, 0.0, 2000.0) is False, "the same message is not a new sample"
 
 
+def test_receipts_count_even_before_offsets_can_be_measured() -> None:
+    clocks = ClockOffsets()
+    clocks.observe("F1", 1, 5.0, 7.0, offset=False)  # our clock not on UNIX time yet
+    assert clocks.receipt_age("F1", 7.5) == 0.5
+    assert clocks.offset("F1") == 0.0
+
+
 def test_an_offset_below_the_resolution_is_taken_as_delay() -> None:
     clocks = ClockOffsets()
     for k in range(20):
