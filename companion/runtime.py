@@ -41,6 +41,7 @@ from companion.swarm.topics import Topics
 log = logging.getLogger(__name__)
 
 LinkKind = Literal["pymavlink", "mavsdk"]
+ARRIVAL_MARGIN = 0.8  # a companion's own arrival test uses 80 % of the mission's tolerances
 # refusals that mean "not yet" (MAV_RESULT, and MAVSDK's names for it)
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
 # a silent neighbour last seen in one of these may still be in the air: an obstacle
@@ -437,15 +438,23 @@ class Companion:
         if m.phase is Phase.GO or m.phase is Phase.ARRIVED:
             # the core's arrival rules, on this vehicle's view of the swarm: a follower at an
             # obstructed slot counts once settled there, and then the leader may be displaced;
-            # on the measured states (the report's), not on the references
+            # on the measured states (the report's), not on the references, and with the
+            # tolerances shrunk by ARRIVAL_MARGIN: this view (neighbours a message old and
+            # extrapolated) differs from the report's time-aligned logs by a few centimetres,
+            # which on PX4 (errors near the 0.5 m tolerance) made the verdicts disagree
             world, _ = self._world(now, q, v, reference=False)
+            pa = dataclasses.replace(
+                p,
+                goal_radius_m=ARRIVAL_MARGIN * p.goal_radius_m,
+                slot_tolerance_m=ARRIVAL_MARGIN * p.slot_tolerance_m,
+            )
             if self.is_leader:
                 displaced = any(f is not None and f.online and f.obstructed for f in fstat)
                 self._in_slot = leader_arrived(
-                    p, world.q_m, world.v_m_s, world.present, displaced=displaced
+                    pa, world.q_m, world.v_m_s, world.present, displaced=displaced
                 )
             elif world.present[self.leader]:
-                in_slot, obstructed = slot_status(p, world.q_m, world.v_m_s, world.present)
+                in_slot, obstructed = slot_status(pa, world.q_m, world.v_m_s, world.present)
                 self._in_slot = bool(in_slot[self.index])
                 self._obstructed = bool(obstructed[self.index]) and self._in_slot
             else:

@@ -103,3 +103,51 @@ async def test_ctrl_c_leaves_an_arducopter_holding_altitude(
 @pytest.mark.timeout(240)
 async def test_ctrl_c_leaves_a_px4_holding_altitude(px4: sitl.Firmware, tmp_path: Path) -> None:
     await interrupt_and_watch(px4, tmp_path, base=6)
+
+
+async def refuse_far_start(fw: sitl.Firmware, tmp_path: Path, base: int) -> None:
+    """The firmware boots where the mission puts the vehicle; the companion is given the same
+    mission with its origin 1 km further south: it refuses, and the autopilot stays disarmed."""
+    path = tmp_path / "solo.yaml"
+    path.write_text(SOLO)
+    far = tmp_path / "far.yaml"
+    far.write_text(SOLO.replace("lat_deg: 47.397742", "lat_deg: 47.388749"))
+    specs = sitl.plan_instances(
+        fw, load_mission(path), tmp_path / "sitl", instance_base=base,
+        start_time_s=sitl.next_start_second(),
+    )  # fmt: skip
+    port = free_tcp_port()
+    conf = tmp_path / "mosquitto.conf"
+    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
+    broker = Mosquitto(port, conf)
+    broker.start()
+    try:
+        async with sitl.SitlFleet(specs) as fleet:
+            await fleet.wait_ready(until="position", timeout_s=100.0)
+            url = fleet.connect_urls["L"]
+            logs = tmp_path / "L"
+            comp = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "companion", "companion", "--mission", str(far),
+                "--vehicle", "L", "--connect", url, "--broker", broker.url, "--log", str(logs),
+                stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
+            )  # fmt: skip
+            async with asyncio.timeout(120):
+                assert await comp.wait() == 1
+            ends = [e for e in read_events(logs) if e["event"] == "end"]
+            outcome = str(ends[-1]["outcome"]) if ends else ""
+            assert outcome.startswith("refused to start: "), outcome
+            assert 990.0 < float(outcome.split()[3]) < 1010.0, outcome
+            async with MavlinkLink(parse_link_url(url), name="watch") as watch:
+                await watch.wait_connected(30.0)
+                await watch.next_kinematics(5.0)
+                st = watch.status()
+                assert st is not None and not st.armed
+    finally:
+        broker.stop()
+
+
+@pytest.mark.timeout(200)
+async def test_a_px4_booted_1_km_from_its_start_is_not_armed(
+    px4: sitl.Firmware, tmp_path: Path
+) -> None:
+    await refuse_far_start(px4, tmp_path, base=8)
