@@ -19,6 +19,7 @@ from companion.core.params import control_params
 from companion.errors import CommandRejected, PeerError, UsageError, WaitTimeout
 from companion.fly.clocks import ClockOffsets
 from companion.fly.control import Balls, Controller, Mode, Setpoint, Shaping, World
+from companion.fly.drag import DragEstimator
 from companion.fly.frames import VehicleFrame, geodetic_to_mission
 from companion.fly.log import VehicleLog
 from companion.fly.phases import (
@@ -78,6 +79,9 @@ class CompanionConfig:
     lost_coast_s: float = 3.0
     lost_growth_m_s: float = 0.2
     lost_radius_max_m: float = 10.0
+    # PX4: the vehicle's drag, measured in flight, sent as acceleration feed-forward
+    # (fly/drag.py, Shaping.drag_ff)
+    drag_feedforward: bool = True
 
 
 @contextlib.asynccontextmanager
@@ -182,6 +186,9 @@ class Companion:
         self.last_setpoint_enu: tuple[np.ndarray, np.ndarray] | None = None
         self.tol = self.mission.tolerances
         self._ff_gain_xy = 1.0
+        self._drag_ff = False
+        self.drag = DragEstimator()
+        self._drag_logged = 0.0
         self.clocks = ClockOffsets()
         self._arrived_since: float | None = None
         self._in_slot = False
@@ -235,9 +242,11 @@ class Companion:
             a_z_m_s2=tighter(eff.a_max_m_s2, ap.a_z_m_s2),
             ff_gain_xy=1.0 + (ap.vel_d_acc_xy or 0.0),
             lead_s=(1.0 + (ap.vel_d_acc_xy or 0.0)) / ap.vel_p_acc_xy if ap.vel_p_acc_xy else 0.0,
+            drag_ff=self.cfg.drag_feedforward and self.link.flavour.name == "px4",
         )
         self.vlog.event(None, "shaping", **dataclasses.asdict(shaping))
         self._ff_gain_xy = shaping.ff_gain_xy
+        self._drag_ff = shaping.drag_ff
         if eff != p:
             log.warning(
                 "%s: the autopilot's limits are tighter than the mission's: flying with "
@@ -295,6 +304,7 @@ class Companion:
             "ticks": self.ticks,
             "overruns": self.overruns,
             "resyncs": self.controller.resyncs,
+            "drag_per_s": round(self.drag.per_s, 3),
             "latency_ms_median": float(np.median(lat)),
             "latency_ms_p99": float(np.percentile(lat, 99)),
             "cpu_s": time.process_time(),
@@ -334,6 +344,7 @@ class Companion:
         m = self.machine
         while not m.finished:
             kin = await self.link.next_kinematics(timeout_s=5.0)
+            self.drag.update(kin, self.link.attitude())
             if (
                 self._next_tick is not None
                 and kin.time_boot_s < self._next_tick - self._tick_slack_s
@@ -681,7 +692,15 @@ class Companion:
         sp = self.controller.step(world, mode, leader_axis, self._silent_balls(now))
         vel_ned = self._frame.vector_to_ned(sp.vel_m_s)
         g = self._ff_gain_xy
-        acc_ned = self._frame.vector_to_ned(sp.acc_m_s2 * np.array([g, g, 1.0]))
+        acc = sp.acc_m_s2 * np.array([g, g, 1.0])
+        c = self.drag.per_s
+        if abs(c - self._drag_logged) > 0.05:
+            self._drag_logged = c
+            self.vlog.event(now, "drag", per_s=round(c, 3), evidence=round(self.drag.evidence, 1))
+        if self._drag_ff:
+            # what holds the setpoint's horizontal speed against the measured drag
+            acc = acc + c * np.array([sp.vel_m_s[0], sp.vel_m_s[1], 0.0])
+        acc_ned = self._frame.vector_to_ned(acc)
         self.link.send_setpoint(
             (float(vel_ned[0]), float(vel_ned[1]), float(vel_ned[2])),
             (float(acc_ned[0]), float(acc_ned[1]), float(acc_ned[2])),

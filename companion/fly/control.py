@@ -73,9 +73,17 @@ class Shaping:
     # the velocity setpoint leads the reference by this much (v_ref + lead * a_ref): PX4's
     # velocity loop, with no position loop behind it in OFFBOARD, follows its setpoint like a
     # first-order lag of (1 + D) / P = 0.67 s (SITL: 0.58 s on a step), which made the leader
-    # overshoot the target by 4.5 m instead of the ideal 2.7 m (3.4 m with the lead).
-    # ArduCopter holds the path it shapes: 0.
+    # overshoot the target by 4.5 m instead of the ideal 2.7 m (3.4 m with the lead; the rest
+    # was drag, which the runtime now feeds forward: fly/drag.py). ArduCopter holds the path it
+    # shapes: 0.
     lead_s: float = 0.0
+    # the measured drag (fly/drag.py) goes into the acceleration feed-forward: PX4 adds the
+    # feed-forward to its velocity loop's output as a force, so c * v_sp there holds the speed
+    # against drag instead of its slow integrator. ArduCopter integrates the feed-forward into
+    # the path it shapes (input_vel_accel_NE: the target velocity advances by it), so a drag
+    # term there runs the path ahead (tried on SITL: 3 collisions, 8.8 m overshoot); its position
+    # loop on the shaped path takes up drag by itself: False.
+    drag_ff: bool = False
 
 
 @dataclass(frozen=True, slots=True)

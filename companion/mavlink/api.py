@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Protocol
 
 from companion.mavlink.flavour import Flavour
-from companion.mavlink.types import GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
+from companion.mavlink.types import Attitude, GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
 
 
 class VehicleLink(Protocol):
@@ -29,6 +29,10 @@ class VehicleLink(Protocol):
     def kinematics(self) -> Kinematics | None: ...
 
     def global_fix(self) -> GlobalFix | None: ...
+
+    def attitude(self) -> Attitude | None:
+        """The latest ATTITUDE, None until the vehicle has sent one."""
+        ...
 
     def origin(self) -> GeoPoint | None:
         """The EKF origin (GPS_GLOBAL_ORIGIN), None until the vehicle has sent it."""

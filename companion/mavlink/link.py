@@ -16,7 +16,7 @@ from companion.errors import CommandRejected, UsageError, WaitTimeout
 from companion.mavlink.codec import MavCodec, MAVLinkMessage
 from companion.mavlink.flavour import Flavour, ModeRequest, flavour_from_heartbeat
 from companion.mavlink.transport import Transport, open_transport
-from companion.mavlink.types import GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
+from companion.mavlink.types import Attitude, GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
 from companion.mavlink.url import LinkUrl
 
 log = logging.getLogger(__name__)
@@ -78,6 +78,7 @@ class MavlinkLink:
         self._home: GeoPoint | None = None
         self._origin: GeoPoint | None = None
         self._kin: Kinematics | None = None
+        self._att: Attitude | None = None
         self._kin_returned_t = -1.0
         self._kin_event = asyncio.Event()
         self._hb_event = asyncio.Event()
@@ -140,6 +141,9 @@ class MavlinkLink:
 
     def kinematics(self) -> Kinematics | None:
         return self._kin
+
+    def attitude(self) -> Attitude | None:
+        return self._att
 
     def global_fix(self) -> GlobalFix | None:
         return self._global
@@ -390,7 +394,7 @@ class MavlinkLink:
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
             mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE: 5.0,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: 10.0,  # the drag estimate (fly/drag.py)
             mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
             # not used by the companion: off on this link (-1), to save both ends' CPU
             mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: -1.0,
@@ -482,6 +486,9 @@ class MavlinkLink:
         if prev is None or int(t) != int(prev.time_boot_s):
             self._second_event.set()
 
+    def _on_attitude(self, msg: Any, rx: float) -> None:
+        self._att = Attitude(msg.time_boot_ms / 1000.0, msg.roll, msg.pitch, msg.yaw)
+
     def _on_global_position(self, msg: Any, rx: float) -> None:
         self._global = GlobalFix(
             msg.time_boot_ms / 1000.0,
@@ -561,6 +568,7 @@ _HANDLERS = {
     "HEARTBEAT": MavlinkLink._on_heartbeat,
     "LOCAL_POSITION_NED": MavlinkLink._on_local_position,
     "GLOBAL_POSITION_INT": MavlinkLink._on_global_position,
+    "ATTITUDE": MavlinkLink._on_attitude,
     "GPS_GLOBAL_ORIGIN": MavlinkLink._on_origin,
     "HOME_POSITION": MavlinkLink._on_home,
     "SYS_STATUS": MavlinkLink._on_sys_status,

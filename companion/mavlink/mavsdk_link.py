@@ -15,7 +15,7 @@ from typing import Any, Self
 from companion.errors import CommandRejected, UsageError, WaitTimeout
 from companion.mavlink.flavour import Flavour
 from companion.mavlink.link import TYPE_MASK_VEL_ACC, _result_name
-from companion.mavlink.types import GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
+from companion.mavlink.types import Attitude, GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
 from companion.mavlink.url import LinkUrl
 
 log = logging.getLogger(__name__)
@@ -55,6 +55,7 @@ class MavsdkLink:
         self._direct: Any = None
         self._sysid = 0
         self._kin: Kinematics | None = None
+        self._att: Attitude | None = None
         self._kin_returned = -1.0
         self._kin_event = asyncio.Event()
         self._mode_event = asyncio.Event()
@@ -127,6 +128,7 @@ class MavsdkLink:
         assert self._tg is not None
         subs: list[Callable[[], Coroutine[Any, Any, None]]] = [
             self._sub_raw_local,
+            self._sub_raw_attitude,
             self._sub_raw_origin,
             self._sub_raw_time,
             self._sub_armed,
@@ -138,7 +140,7 @@ class MavsdkLink:
         ]
         for sub in subs:
             self._tasks.append(self._tg.create_task(sub()))
-        for msg_id, hz in ((32, self._hz), (242, 1.0), (2, 1.0)):
+        for msg_id, hz in ((32, self._hz), (30, 10.0), (242, 1.0), (2, 1.0)):
             with contextlib.suppress(CommandRejected, WaitTimeout):
                 await self._command(511, float(msg_id), 1e6 / hz)
         try:
@@ -183,6 +185,10 @@ class MavsdkLink:
                 rx,
             )
             self._kin_event.set()
+
+    async def _sub_raw_attitude(self) -> None:
+        async for f in self._raw("ATTITUDE"):
+            self._att = Attitude(f["time_boot_ms"] / 1000.0, f["roll"], f["pitch"], f["yaw"])
 
     async def _sub_raw_origin(self) -> None:
         async for f in self._raw("GPS_GLOBAL_ORIGIN"):
@@ -257,6 +263,9 @@ class MavsdkLink:
 
     def kinematics(self) -> Kinematics | None:
         return self._kin
+
+    def attitude(self) -> Attitude | None:
+        return self._att
 
     def global_fix(self) -> GlobalFix | None:
         return None

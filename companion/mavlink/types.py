@@ -22,6 +22,16 @@ class Kinematics:
 
 
 @dataclass(frozen=True, slots=True)
+class Attitude:
+    """One ATTITUDE sample: vehicle clock [s] and roll, pitch, yaw [rad] (body FRD to NED)."""
+
+    time_boot_s: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True)
 class GlobalFix:
     """One GLOBAL_POSITION_INT sample: WGS84 position, AMSL altitude, NED velocity."""
 
