@@ -10,6 +10,7 @@ from typing import Literal
 
 from companion.cli.common import load_or_report
 from companion.errors import IapfError, UsageError
+from companion.mission import Mission
 
 # The firmware's environment variables (companion.fly.sitl.ENV_VARS; imported lazily, it is heavy)
 ENV_VARS = {"arducopter": "IAPF_ARDUCOPTER_SITL", "px4": "IAPF_PX4_SITL"}
@@ -93,7 +94,59 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--timeout", type=float, default=None, help="give up after this many wall s")
+    f = p.add_argument_group(
+        "faults (emulator only; each overrides the mission's sim.faults, docs/missions.md)"
+    )
+    for name, metavar, what in FAULT_OPTIONS:
+        f.add_argument(f"--{name.replace('_', '-')}", type=float, default=None, metavar=metavar,
+                       dest=f"fault_{name}", help=what)  # fmt: skip
     p.set_defaults(func=run)
+
+
+# iapf emulate's fault options, as the mission's sim.faults names them
+FAULT_OPTIONS: tuple[tuple[str, str, str], ...] = (
+    ("loss", "P", "drop each datagram with probability P, both ways [0..1)"),
+    ("latency_ms", "MS", "one-way link latency [ms]"),
+    ("jitter_ms", "MS", "extra uniform latency 0..J [ms]"),
+    ("gps_noise_m", "M", "white noise on GPS_RAW_INT positions, 1 sigma [m]"),
+    ("pos_drift_m", "M", "slowly wandering error of the reported positions, 1 sigma [m]"),
+    ("wind_m_s", "M/S", "mean wind [m/s]"),
+    ("wind_from_deg", "DEG", "where the wind blows from [deg, 270 = west]"),
+    ("gust_m_s", "M/S", "gust intensity, 1 sigma [m/s]"),
+)
+
+
+def emulator_fault_args(args: argparse.Namespace, mission: Mission) -> tuple[str, ...] | str:
+    """The emulator's command-line fault options: the mission's sim.faults with the command
+    line's on top; a one-line problem when one is out of range (as the mission's would be)."""
+    from pydantic import ValidationError
+
+    from companion.mission.schema import Faults
+
+    given = {n: getattr(args, f"fault_{n}") for n, _, _ in FAULT_OPTIONS}
+    given = {n: v for n, v in given.items() if v is not None}
+    try:
+        faults = Faults.model_validate({**mission.sim.faults.model_dump(), **given})
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        name = str(err["loc"][0])
+        return f"--{name.replace('_', '-')} {err['input']}: {err['msg']}"
+    if args.sim != "emulator" and faults != Faults():
+        return f"faults ({', '.join(sorted(given) or ['sim.faults'])}) are emulator options"
+    out: list[str] = []
+    for opt, value in (
+        ("--loss", faults.loss),
+        ("--latency-ms", faults.latency_ms),
+        ("--jitter-ms", faults.jitter_ms),
+        ("--gps-noise-m", faults.gps_noise_m),
+        ("--pos-drift-m", faults.pos_drift_m),
+        ("--gust-m-s", faults.gust_m_s),
+    ):
+        if value:
+            out += [opt, f"{value:g}"]
+    if faults.wind_m_s:
+        out += ["--wind", f"{faults.wind_m_s:g},{faults.wind_from_deg:g}"]
+    return tuple(out)
 
 
 Autopilot = Literal["px4", "ardupilot"]
@@ -135,6 +188,10 @@ def run(args: argparse.Namespace) -> int:
     if args.link == "mavsdk" and autopilot != "px4":
         print("iapf run: --link mavsdk drives PX4 only (use --autopilot px4)", file=sys.stderr)
         return 2
+    faults = emulator_fault_args(args, mission)
+    if isinstance(faults, str):
+        print(f"iapf run: {faults}", file=sys.stderr)
+        return 2
     if not 0.1 <= args.speedup <= 50:
         print(f"iapf run: --speedup {args.speedup:g}: expected 0.1..50", file=sys.stderr)
         return 2
@@ -173,6 +230,7 @@ def run(args: argparse.Namespace) -> int:
             sim=args.sim,
             firmware=firmware,
             sitl_instance_base=args.sitl_instance_base,
+            emulator_faults=faults,
             fidelity=args.fidelity,
         )
         return asyncio.run(Supervisor(mission, opts).run())

@@ -65,6 +65,7 @@ class RunOptions:
     sitl_instance_base: int = 0
     fidelity: Literal["firmware", "ideal"] = "firmware"  # the emulator's
     sitl_ready_timeout_s: float = 150.0
+    emulator_faults: tuple[str, ...] = ()  # iapf emulate's fault options, e.g. --latency-ms 250
 
 
 def free_tcp_port() -> int:
@@ -364,6 +365,7 @@ class Supervisor:
                 "--speedup", f"{opts.speedup:g}",
                 "--fidelity", opts.fidelity,
                 *(["--gcs-port", str(opts.gcs_port)] if opts.gcs_port else []),
+                *opts.emulator_faults,
             ],
             opts.out_dir / "emulator.log",
         )  # fmt: skip
@@ -433,6 +435,7 @@ class Supervisor:
             "link": opts.link,
             "escape": opts.escape,
             "speedup": opts.speedup,
+            "emulator_faults": list(opts.emulator_faults),
             "sitl_instance_base": opts.sitl_instance_base if opts.sim != "emulator" else None,
             "firmware": str(opts.firmware.binary) if opts.firmware else None,
             "started_unix_s": time.time(),

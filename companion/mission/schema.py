@@ -175,12 +175,27 @@ class Tolerances(_Model):
     start_m: PosNum = 3.0  # on the ground, horizontally this close to start_m, or no arming
 
 
+class Faults(_Model):
+    """What the emulator does to the vehicles and their links (`iapf emulate`'s fault options;
+    `iapf run` passes them on, its own options override these). Emulator only."""
+
+    loss: Annotated[float, Strict(), Field(ge=0.0, lt=1.0)] = 0.0  # per datagram, both ways
+    latency_ms: Annotated[float, Strict(), Field(ge=0.0, le=10_000.0)] = 0.0  # one way
+    jitter_ms: Annotated[float, Strict(), Field(ge=0.0, le=10_000.0)] = 0.0  # uniform 0..J extra
+    gps_noise_m: Annotated[float, Strict(), Field(ge=0.0, le=100.0)] = 0.0  # GPS_RAW_INT, 1 sigma
+    pos_drift_m: Annotated[float, Strict(), Field(ge=0.0, le=100.0)] = 0.0  # reported pos, 1 sigma
+    wind_m_s: Annotated[float, Strict(), Field(ge=0.0, le=50.0)] = 0.0
+    wind_from_deg: Annotated[float, Strict(), Field(ge=0.0, le=360.0)] = 270.0
+    gust_m_s: Annotated[float, Strict(), Field(ge=0.0, le=50.0)] = 0.0  # 1 sigma
+
+
 class Sim(_Model):
     dt_s: PosNum = 0.01
     t_max_s: PosNum = 300.0
     sample_hz: PosNum = 20.0
     stall_stop_s: PosNum = 30.0
     max_substeps: Annotated[int, Strict(), Field(ge=1)] = 64
+    faults: Faults = Faults()
 
 
 class Mission(_Model):

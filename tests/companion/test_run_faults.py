@@ -1,0 +1,57 @@
+"""`iapf run` takes `iapf emulate`'s fault options, from its command line or the mission's
+sim.faults, and passes them to the emulator it starts."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from companion.cli import build_parser
+from companion.cli.run import emulator_fault_args
+from companion.mission import load_mission
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "missions" / "demo.yaml"
+
+
+def faults_of(argv: list[str], mission_text: str | None, tmp_path: Path) -> tuple[str, ...] | str:
+    path = DEMO
+    if mission_text is not None:
+        path = tmp_path / "m.yaml"
+        path.write_text(DEMO.read_text() + mission_text)
+    args = build_parser().parse_args(["run", str(path), *argv])
+    return emulator_fault_args(args, load_mission(path))
+
+
+def test_no_faults_pass_nothing(tmp_path: Path) -> None:
+    assert faults_of([], None, tmp_path) == ()
+
+
+def test_the_command_line_overrides_the_mission(tmp_path: Path) -> None:
+    text = "sim:\n  faults: {latency_ms: 100, jitter_ms: 20, wind_m_s: 10, gust_m_s: 4}\n"
+    out = faults_of(["--latency-ms", "250", "--loss", "0.2"], text, tmp_path)
+    assert out == (
+        "--loss", "0.2", "--latency-ms", "250", "--jitter-ms", "20", "--gust-m-s", "4",
+        "--wind", "10,270",
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--loss", "1.5"], "--loss 1.5: Input should be less than 1"),
+        (["--latency-ms", "-1"], "--latency-ms -1.0: Input should be greater than or equal to 0"),
+        (["--sim", "px4", "--px4", "/nonexistent", "--wind-m-s", "3"], "are emulator options"),
+    ],
+)
+def test_bad_faults_are_one_line_and_exit_2(argv: list[str], expected: str) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "companion", "run", str(DEMO), *argv],
+        capture_output=True, text=True, cwd=ROOT, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], proc.stderr
