@@ -22,6 +22,7 @@ from companion.fly.control import Balls, Controller, Mode, Setpoint, Shaping, Wo
 from companion.fly.drag import DragEstimator
 from companion.fly.frames import VehicleFrame, geodetic_to_mission
 from companion.fly.log import VehicleLog
+from companion.fly.lost import CoastModel, LostTrack, lost_ball, predict
 from companion.fly.phases import (
     SWARM_READY_PHASES,
     Action,
@@ -40,6 +41,8 @@ from companion.swarm.codec import StateMsg, StatusMsg
 from companion.swarm.topics import Topics
 
 log = logging.getLogger(__name__)
+
+MAX_AHEAD_S = 1.0  # a longer command delay is not predicted over (the governor slows down)
 
 LinkKind = Literal["pymavlink", "mavsdk"]
 ARRIVAL_MARGIN = 0.8  # a companion's own arrival test uses 80 % of the mission's tolerances
@@ -73,10 +76,8 @@ class CompanionConfig:
     raise_limits: bool = False  # configure the autopilot's speed/accel limits for the mission
     arm_retry_s: float = 20.0  # an arming refusal that says "not yet" is retried this long
     lost_grace_s: float = 2.0  # offline this long (vehicle time) before a vehicle counts as lost
-    # a silent vehicle stays an obstacle at its last known position: the ball covers half its
-    # coast at the last velocity (ArduCopter keeps a velocity target GUID_TIMEOUT = 3 s) and
-    # grows with the state's age
-    lost_coast_s: float = 3.0
+    # a silent vehicle stays an obstacle where its autopilot takes it without setpoints
+    # (fly/lost.py), a ball that grows with the state's age
     lost_growth_m_s: float = 0.2
     lost_radius_max_m: float = 10.0
     # PX4: the vehicle's drag, measured in flight, sent as acceleration feed-forward
@@ -111,8 +112,8 @@ def extrapolate(
     """A neighbour's position and velocity at ``now_s`` from its last state (constant
     commanded acceleration over the message's age, capped at ``max_age_s``); with
     ``reference`` its reference state when it sent one (else its measured state)."""
-    age = min(max(now_s - st.t_s, 0.0), max_age_s)
     ref = reference and st.q_ref_m is not None and st.v_ref_m_s is not None
+    age = min(max(now_s - st.t_s - (st.ref_ahead_s if ref else 0.0), 0.0), max_age_s)
     q = np.asarray(st.q_ref_m if ref else st.q_m, dtype=float)
     v = np.asarray(st.v_ref_m_s if ref else st.v_m_s, dtype=float)
     if st.a_m_s2 is None:
@@ -189,6 +190,8 @@ class Companion:
         self._drag_ff = False
         self.drag = DragEstimator()
         self._drag_logged = 0.0
+        self._ahead_logged = 0.0
+        self._lost_tracks: dict[str, tuple[int, LostTrack]] = {}
         self.clocks = ClockOffsets()
         self._arrived_since: float | None = None
         self._in_slot = False
@@ -305,6 +308,7 @@ class Companion:
             "overruns": self.overruns,
             "resyncs": self.controller.resyncs,
             "drag_per_s": round(self.drag.per_s, 3),
+            "command_delay_s": self.link.command_delay_s() if hasattr(self, "link") else None,
             "latency_ms_median": float(np.median(lat)),
             "latency_ms_p99": float(np.percentile(lat, 99)),
             "cpu_s": time.process_time(),
@@ -688,8 +692,13 @@ class Companion:
         else:
             self._next_tick += period
         now = self._swarm_t(t)
-        world, leader_axis = self._world(now, q, v)
-        sp = self.controller.step(world, mode, leader_axis, self._silent_balls(now))
+        # how long after this measurement the setpoint acts (TIMESYNC; 0 when unknown)
+        ahead = min(max(self.link.command_delay_s() or 0.0, 0.0), MAX_AHEAD_S)
+        if abs(ahead - self._ahead_logged) > 0.02:
+            self._ahead_logged = ahead
+            self.vlog.event(now, "command_delay", s=round(ahead, 3))
+        world, leader_axis = self._world(now, q, v, ahead_s=ahead)
+        sp = self.controller.step(world, mode, leader_axis, self._silent_balls(now), ahead_s=ahead)
         vel_ned = self._frame.vector_to_ned(sp.vel_m_s)
         g = self._ff_gain_xy
         acc = sp.acc_m_s2 * np.array([g, g, 1.0])
@@ -743,12 +752,14 @@ class Companion:
                 a_m_s2=None if sp is None else vec(sp.acc_m_s2),
                 q_ref_m=None if sp is None else vec(sp.q_ref_m),
                 v_ref_m_s=None if sp is None else vec(sp.v_ref_m_s),
+                ref_ahead_s=0.0 if sp is None else sp.ref_ahead_s,
             )
         )
 
     def _silent_balls(self, now: float) -> Balls | None:
-        """Neighbours that flew and went silent, as balls at their last known position: the
-        ball covers half their coast at the last velocity and grows with the state's age."""
+        """Neighbours that flew and went silent, as balls moving along what their autopilot
+        does without setpoints (fly/lost.py, the same autopilot as ours assumed) and growing
+        with the state's age."""
         cfg = self.cfg
         if not self.bus.connected:
             return None  # our own outage: everyone is silent, nobody is known to be lost
@@ -758,19 +769,31 @@ class Companion:
             return None  # all silent at once: more likely our link than all of them
         centers, radii = [], []
         for vid, st in self.bus.neighbours.items():
-            age = ages[vid]
             if vid not in silent or st.phase not in _AIRBORNE_PHASES:
                 continue
-            age_s = min(age, 1e3)
-            coast = min(age_s, cfg.lost_coast_s)
-            v = np.asarray(st.v_m_s, dtype=float)
-            radius = (
-                self.mission.limits.vehicle_radius_m
-                + 0.5 * float(np.linalg.norm(v)) * coast
-                + cfg.lost_growth_m_s * age_s
+            track = self._lost_tracks.get(vid)
+            if track is None or track[0] != st.seq:
+                model = CoastModel.for_autopilot(self.link.flavour.name, self.params.a_max_m_s2)
+                track = (
+                    st.seq,
+                    predict(
+                        np.asarray(st.q_m, dtype=float),
+                        np.asarray(st.v_m_s, dtype=float),
+                        None if st.a_m_s2 is None else np.asarray(st.a_m_s2, dtype=float),
+                        model,
+                        self.params.v_max_m_s,
+                    ),
+                )
+                self._lost_tracks[vid] = track
+            centre, radius = lost_ball(
+                track[1],
+                min(ages[vid], 1e3),
+                vehicle_radius_m=self.mission.limits.vehicle_radius_m,
+                growth_m_s=cfg.lost_growth_m_s,
+                radius_max_m=cfg.lost_radius_max_m,
             )
-            centers.append(np.asarray(st.q_m, dtype=float) + 0.5 * coast * v)
-            radii.append(min(radius, cfg.lost_radius_max_m))
+            centers.append(centre)
+            radii.append(radius)
         if not centers:
             return None
         return np.asarray(centers), np.round(np.asarray(radii), 1)
@@ -792,10 +815,17 @@ class Companion:
         )
 
     def _world(
-        self, now: float, q: np.ndarray, v: np.ndarray, *, reference: bool = True
+        self,
+        now: float,
+        q: np.ndarray,
+        v: np.ndarray,
+        *,
+        reference: bool = True,
+        ahead_s: float = 0.0,
     ) -> tuple[World, tuple[np.ndarray, bool] | None]:
-        """The swarm at ``now``: this vehicle at ``q, v`` and the fresh neighbours at their
-        reference states (``reference``, what the formation law runs on) or measured ones."""
+        """The swarm at ``now``: this vehicle at ``q, v`` and the neighbours fresh at ``now``
+        at their reference states (``reference``, what the formation law runs on) or measured
+        ones, extrapolated to ``now + ahead_s`` (when this tick's setpoint acts)."""
         n = self.params.n
         qs = np.zeros((n, 3))
         vs = np.zeros((n, 3))
@@ -809,7 +839,10 @@ class Companion:
         for vid, st in fresh.items():
             j = self.ids.index(vid)
             qs[j], vs[j] = extrapolate(
-                st, now - self.clocks.correction(vid), reference=reference
+                st,
+                now + ahead_s - self.clocks.correction(vid),
+                0.5 + ahead_s,
+                reference=reference,
             )
             present[j] = True
             if vid == lead_id:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -14,6 +15,12 @@ from companion.core.params import with_extra_balls
 from companion.core.types import BoolArray, ControlParams, EscapeState, FloatArray
 
 Mode = Literal["hold_point", "assemble", "go"]
+DELAY_OK_S = 0.2  # command delay up to which the position correction keeps its full gain
+# the governor: above this command delay the reference's speed and acceleration limits fall
+# as GOVERNOR_DELAY_S / delay (not below GOVERNOR_MIN), so what the vehicle does in the time
+# it is blind (speed x delay, acceleration x delay^2 / 2) stays what it is at this delay
+GOVERNOR_DELAY_S = 0.3
+GOVERNOR_MIN = 0.3
 Balls = tuple[FloatArray, FloatArray]  # centres (K, 3) [m], radii (K,) [m]
 
 
@@ -40,11 +47,12 @@ class Setpoint:
     tracking_error_m: float
     clearance_m: float
     resynced: bool
-    # the reference at this tick's time, before it is advanced (what the neighbours see, with
-    # the tick's timestamp: the advanced one is dt in the future, and neighbours that see the
-    # leader dt ahead made it overshoot the target by twice the ideal model's 2.7 m)
+    # the reference at this tick's time (+ ahead_s), before it is advanced (what the neighbours
+    # see, with the tick's timestamp: the advanced one is dt in the future, and neighbours that
+    # see the leader dt ahead made it overshoot the target by twice the ideal model's 2.7 m)
     q_ref_m: FloatArray
     v_ref_m_s: FloatArray
+    ref_ahead_s: float = 0.0  # q_ref_m / v_ref_m_s are at the tick's time + this
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,13 +149,34 @@ class Controller:
         self.hold_point: FloatArray | None = None  # None: hold where the vehicle is
         self._brake_point: FloatArray | None = None
         self.resyncs = 0
+        self.governor = 1.0  # the last tick's speed/acceleration factor (1: not limited)
         self._balls_key: tuple[int, bytes, bytes] | None = None
         self._balls_params: ControlParams | None = None
+        # (time, q_ref, v_ref) of the last second: what the reference was when a (late)
+        # measurement was taken
+        self._history: deque[tuple[float, FloatArray, FloatArray]] = deque()
 
     def reset_reference(self) -> None:
         self._q_ref = None
         self._v_ref = None
         self._t_prev = None
+        self._history.clear()
+
+    def _reference_at(self, t: float) -> tuple[FloatArray, FloatArray] | None:
+        """The reference at time ``t`` (linear between the ticks around it), None when ``t``
+        is older than the history."""
+        h = self._history
+        if not h or t < h[0][0] - 1e-9:
+            return None
+        for k in range(len(h) - 1, -1, -1):
+            tk, qk, vk = h[k]
+            if tk <= t + 1e-9:
+                if k + 1 < len(h):
+                    t1, q1, v1 = h[k + 1]
+                    w = (t - tk) / (t1 - tk) if t1 > tk else 0.0
+                    return qk + w * (q1 - qk), vk + w * (v1 - vk)
+                return qk + (t - tk) * vk, vk
+        return None
 
     def _with_balls(self, params: ControlParams, balls: Balls | None) -> ControlParams:
         """``params`` with the extra balls (cached: they change about once a second)."""
@@ -166,13 +195,22 @@ class Controller:
         mode: Mode,
         leader_axis: tuple[FloatArray, bool] | None = None,
         extra_balls: Balls | None = None,
+        ahead_s: float = 0.0,
     ) -> Setpoint:
         """One tick; ``extra_balls`` (centres (K, 3), radii (K,)) are obstacles beyond the
-        mission's, e.g. vehicles that went silent."""
+        mission's, e.g. vehicles that went silent.
+
+        ``ahead_s``: how long after the measurement (taken at ``world.t_s``) this setpoint
+        takes effect on the vehicle (the link's round trip). The reference runs that far
+        ahead of the measurement, the neighbours in ``world`` are expected at that time too,
+        and the measurement is compared with the reference as it was when it was taken, so
+        a late link neither looks like a lagging vehicle nor delays the reference."""
         i, p = self.i, self.p
         q_i, v_i = world.q_m[i], world.v_m_s[i]
-        dt = 0.0 if self._t_prev is None else min(max(0.0, world.t_s - self._t_prev), 0.2)
-        self._t_prev = world.t_s
+        ahead = max(0.0, ahead_s)
+        t_eff = world.t_s + ahead
+        dt = 0.0 if self._t_prev is None else min(max(0.0, t_eff - self._t_prev), 0.2)
+        self._t_prev = t_eff
         zero = np.zeros(3)
         leader_present = bool(world.present[p.leader])
         err = float("nan")
@@ -181,18 +219,28 @@ class Controller:
             err = float(np.linalg.norm(q_i - slot))
         # the reference: the ideal vehicle q'' = u, seeded from (and re-synced to) the measurement
         resynced = False
+        then = self._reference_at(world.t_s) if self._q_ref is not None else None
         if (
             self._q_ref is None
             or self._v_ref is None
-            or float(np.linalg.norm(self._q_ref - q_i)) > self._resync_pos
-            or float(np.linalg.norm(self._v_ref - v_i)) > self._resync
+            or then is None
+            or float(np.linalg.norm(then[0] - q_i)) > self._resync_pos
+            or float(np.linalg.norm(then[1] - v_i)) > self._resync
         ):
-            # (re)seed on the measurement: a reference the vehicle does not follow (a gust, a
-            # pilot, an autopilot slower than the mission's limits) must not pull it along
+            # (re)seed on the measurement, carried forward to when the setpoint acts: a
+            # reference the vehicle does not follow (a gust, a pilot, an autopilot slower than
+            # the mission's limits) must not pull it along
             resynced = self._q_ref is not None
             self.resyncs += int(resynced)
-            self._q_ref, self._v_ref = q_i.copy(), v_i.copy()
+            # (as the state one tick before t_eff: this tick advances it to t_eff)
+            self._q_ref, self._v_ref = q_i + (ahead - dt) * v_i, v_i.copy()
+            self._history.clear()
+            if t_eff - dt > world.t_s:  # the measurement is part of the seeded reference
+                self._history.append((world.t_s, q_i.copy(), v_i.copy()))
+            self._history.append((t_eff - dt, self._q_ref.copy(), self._v_ref.copy()))
+            then = (q_i.copy(), v_i.copy())
         q_r, v_r = self._q_ref, self._v_ref
+        q_then = then[0]
         leaderless = mode != "hold_point" and not self.is_leader and not leader_present
         if not leaderless:
             self._brake_point = None
@@ -235,18 +283,30 @@ class Controller:
             axis = out.escape.axis[i].copy() if esc_active else None
             clearance = float(out.clearance_m[i])
         # semi-implicit Euler of the reference: its acceleration is u within the autopilot's
-        # acceleration limits, its velocity within the speed limits and the geofence
-        a_cmd = self._shape(u)
-        v_new = self._limit(v_r + a_cmd * dt, q_r)
+        # acceleration limits, its velocity within the speed limits and the geofence, both
+        # lowered by the governor on a late link
+        self.governor = (
+            max(GOVERNOR_MIN, min(1.0, GOVERNOR_DELAY_S / ahead)) if ahead > 0.0 else 1.0
+        )
+        a_cmd = self._shape(u) * self.governor
+        v_new = self._limit(v_r + a_cmd * dt, q_r, self.governor)
         acc = (v_new - v_r) / dt if dt > 0 else a_cmd
         self._q_ref = q_r + v_new * dt
         self._v_ref = v_new
+        if dt > 0.0:
+            self._history.append((t_eff, self._q_ref.copy(), v_new.copy()))
+            while len(self._history) > 2 and self._history[1][0] < t_eff - ahead - 1.0:
+                self._history.popleft()
         # what the autopilot tracks: the reference velocity, corrected toward the reference
         # position, plus the reference acceleration as feed-forward. (An integral of the
         # position error against PX4's steady velocity deficit, 10-25 % below the setpoint in
         # SIH, was tried: with PX4's own lag it made a 15 s oscillation around the target.)
         lead = self._shaping.lead_s * np.array([acc[0], acc[1], 0.0])  # horizontal loop's
-        v_sp = self._limit(v_new + lead + self._k_pos * (q_r - q_i), q_i)
+        # the position correction closes a loop through the link: a round trip longer than
+        # DELAY_OK_S gets a proportionally softer gain, so the loop stays damped (k T const.;
+        # at 0.6 s and k_pos 1 it rang with a 5 s period, 70-210 re-seeds per vehicle)
+        k_pos = self._k_pos * min(1.0, DELAY_OK_S / ahead) if ahead > 0.0 else self._k_pos
+        v_sp = self._limit(v_new + lead + k_pos * (q_then - q_i), q_i)
         return Setpoint(
             vel_m_s=v_sp,
             acc_m_s2=acc,
@@ -263,6 +323,7 @@ class Controller:
             resynced=resynced,
             q_ref_m=q_r,
             v_ref_m_s=v_r,
+            ref_ahead_s=ahead,
         )
 
     def _shape(self, u: FloatArray) -> FloatArray:
@@ -277,9 +338,11 @@ class Controller:
         out: FloatArray = u * scale
         return out
 
-    def _limit(self, v: FloatArray, q: FloatArray) -> FloatArray:
+    def _limit(self, v: FloatArray, q: FloatArray, scale: float = 1.0) -> FloatArray:
         p = self.p
-        v = limit_velocity(v[None, :], p.v_max_m_s, p.climb_m_s, p.descent_m_s)[0]
+        v = limit_velocity(
+            v[None, :], p.v_max_m_s * scale, p.climb_m_s * scale, p.descent_m_s * scale
+        )[0]
         if self._fence is not None:
             lo, hi = self._fence
             a = p.a_max_m_s2

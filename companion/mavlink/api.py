@@ -34,6 +34,11 @@ class VehicleLink(Protocol):
         """The latest ATTITUDE, None until the vehicle has sent one."""
         ...
 
+    def command_delay_s(self) -> float | None:
+        """How long after a measurement a setpoint sent on it takes effect (telemetry age +
+        both link directions, from TIMESYNC on the vehicle's clock) [s]; None when unknown."""
+        ...
+
     def origin(self) -> GeoPoint | None:
         """The EKF origin (GPS_GLOBAL_ORIGIN), None until the vehicle has sent it."""
         ...

@@ -6,7 +6,9 @@ import asyncio
 import contextlib
 import logging
 import math
+import statistics
 import time
+from collections import deque
 from types import TracebackType
 from typing import Any, Self
 
@@ -90,6 +92,9 @@ class MavlinkLink:
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._params: dict[str, asyncio.Future[float]] = {}
         self._count: dict[str, int] = {"foreign": 0, "setpoints": 0, "statustext": 0}
+        # TIMESYNC requests in flight: our ts1 -> the freshest telemetry's time_boot at sending
+        self._timesync_sent: dict[int, float] = {}
+        self._delays: deque[float] = deque(maxlen=9)
 
     # -- lifetime -----------------------------------------------------------------------
 
@@ -436,6 +441,32 @@ class MavlinkLink:
             self._send_heartbeat()
             if self._target is not None and self._flavour is not None:
                 self._request_missing()
+                self._send_timesync()
+
+    def _send_timesync(self) -> None:
+        """A TIMESYNC request; the answer's tc1 is the vehicle's boot clock when it answered,
+        so tc1 - (the freshest telemetry's time when we asked) is how long after a measurement
+        a command sent on it reaches the vehicle: telemetry age + downlink + uplink, measured
+        on the vehicle's clock (right at any emulator speed-up, and without our own clock)."""
+        if self._kin is None:
+            return
+        ts1 = time.monotonic_ns()
+        if len(self._timesync_sent) > 16:
+            self._timesync_sent.pop(next(iter(self._timesync_sent)))
+        self._timesync_sent[ts1] = self._kin.time_boot_s
+        self._send(self._codec.mav.timesync_encode(0, ts1))
+
+    def _on_timesync(self, msg: Any, rx: float) -> None:
+        t_asked = self._timesync_sent.pop(msg.ts1, None) if msg.tc1 != 0 else None
+        if t_asked is None:  # the autopilot's own request, or not an answer to us
+            return
+        delay = msg.tc1 / 1e9 - t_asked
+        if 0.0 <= delay < 5.0:
+            self._delays.append(delay)
+
+    def command_delay_s(self) -> float | None:
+        """Median of the last TIMESYNC delays (see ``_send_timesync``) [s], None before one."""
+        return statistics.median(self._delays) if self._delays else None
 
     def _on_data(self, data: bytes, source: object) -> None:
         rx = time.perf_counter()
@@ -569,6 +600,7 @@ _HANDLERS = {
     "LOCAL_POSITION_NED": MavlinkLink._on_local_position,
     "GLOBAL_POSITION_INT": MavlinkLink._on_global_position,
     "ATTITUDE": MavlinkLink._on_attitude,
+    "TIMESYNC": MavlinkLink._on_timesync,
     "GPS_GLOBAL_ORIGIN": MavlinkLink._on_origin,
     "HOME_POSITION": MavlinkLink._on_home,
     "SYS_STATUS": MavlinkLink._on_sys_status,

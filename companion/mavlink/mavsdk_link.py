@@ -267,6 +267,9 @@ class MavsdkLink:
     def attitude(self) -> Attitude | None:
         return self._att
 
+    def command_delay_s(self) -> float | None:
+        return None  # MAVSDK keeps TIMESYNC to itself; the companion flies uncompensated
+
     def global_fix(self) -> GlobalFix | None:
         return None
 

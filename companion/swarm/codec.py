@@ -41,6 +41,10 @@ class StateMsg:
     a_m_s2: Vec3 | None = None  # the acceleration it is commanding (mission ENU) [m/s^2]
     q_ref_m: Vec3 | None = None
     v_ref_m_s: Vec3 | None = None
+    # the reference is the one at t_s + ref_ahead_s: a sender on a late link flies its
+    # reference that far ahead of its measurement (the command delay), and receivers that
+    # extrapolated it from t_s would couple the formation through a prediction of that length
+    ref_ahead_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,6 +90,7 @@ def encode_state(m: StateMsg) -> bytes:
             "a": _vec(m.a_m_s2),
             "qr": _vec(m.q_ref_m),
             "vr": _vec(m.v_ref_m_s),
+            "ra": round(m.ref_ahead_s, 4),
         },
         separators=(",", ":"),
     ).encode()
@@ -176,7 +181,20 @@ def decode_state(payload: bytes) -> StateMsg:
         a_m_s2=_vec3(obj, "a", optional=True),
         q_ref_m=_vec3(obj, "qr", optional=True),
         v_ref_m_s=_vec3(obj, "vr", optional=True),
+        ref_ahead_s=_ref_ahead(obj),
     )
+
+
+MAX_REF_AHEAD_S = 5.0
+
+
+def _ref_ahead(obj: dict[str, Any]) -> float:
+    ra = _num(obj, "ra", optional=True)
+    if ra is None:
+        return 0.0
+    if not 0.0 <= ra <= MAX_REF_AHEAD_S:
+        raise MalformedMessage(f"ra: expected 0..{MAX_REF_AHEAD_S:g} s (got {ra!r})")
+    return ra
 
 
 def decode_status(payload: bytes) -> StatusMsg:

@@ -104,3 +104,39 @@ def test_follower_uses_the_leader_axis_heard_on_the_bus() -> None:
     sp = c.step(world(0.0, q, v, present), "go", leader_axis=(axis, True))
     assert sp.tracking_error_m < 1e-6, "starts in its slot"
     assert np.array_equal(c.escape.axis[0], axis), "the leader row carries the bus axis"
+
+
+def fly_delayed(c: Controller, q: np.ndarray, ahead_s: float, delay_s: float) -> list[float]:
+    """The leader alone, its vehicle a first-order velocity lag (0.3 s) behind a link whose
+    measurements arrive ``delay_s`` / 2 late and whose setpoints act ``delay_s`` / 2 later;
+    the controller is told ``ahead_s``. Returns the vehicle's distance past x = 40 m per tick."""
+    dt = 0.04
+    n_late = round(delay_s / 2 / dt)
+    present = np.array([True, False, False])
+    pos, vel = q[0].copy(), np.zeros(3)
+    seen: list[tuple[float, np.ndarray, np.ndarray]] = []
+    pending: list[np.ndarray] = [np.zeros(3)] * n_late
+    past = []
+    for k in range(600):
+        seen.append((k * dt, pos.copy(), vel.copy()))
+        if len(seen) > n_late:
+            t, qm, vm = seen[-1 - n_late]
+            qs, vs = q.copy(), np.zeros_like(q)
+            qs[0], vs[0] = qm, vm
+            pending.append(c.step(World(t, qs, vs, present), "go", ahead_s=ahead_s).vel_m_s)
+        v_sp = pending.pop(0) if len(pending) > n_late else np.zeros(3)
+        vel = vel + (v_sp - vel) * dt / 0.3
+        pos = pos + vel * dt
+        past.append(float(pos[0]))
+    return past
+
+
+def test_a_late_link_is_flown_ahead_of_the_measurement_without_resyncs() -> None:
+    """0.6 s round trip: told the delay, the reference runs ahead and is compared with the
+    measurement as it was, so it is never re-seeded; not told, the vehicle seems to lag."""
+    m, p, q, told = setup(0)
+    fly_delayed(told, q, ahead_s=0.6, delay_s=0.6)
+    _, _, q2, blind = setup(0)
+    fly_delayed(blind, q2, ahead_s=0.0, delay_s=0.6)
+    assert told.resyncs == 0
+    assert blind.resyncs > told.resyncs
