@@ -40,8 +40,9 @@ from tests.support import wait_until
 pytestmark = pytest.mark.sitl
 
 ORIGIN = (47.397742, 8.545594, 488.0)
-# L ahead, F1 8 m behind it, F2 8 m behind F1, all on one line to the target. F2's slot lies
-# 20 m beyond where F1 stops when it is killed, so F2 has to pass it.
+# L ahead, F1 8 m behind it, F2 8 m behind F1, all on one line to the target. F2's slot
+# (x = 29) lies about 17 m beyond where a killed ArduCopter F1 comes to a stop (x = 12), so F2
+# has to pass it.
 LINE = """\
 schema_version: 1
 name: sitl_line
@@ -336,6 +337,11 @@ async def kill_the_middle_one(
 async def test_a_killed_arducopter_follower_is_flown_round_by_the_one_behind(
     arducopter: sitl.Firmware, tmp_path: Path
 ) -> None:
+    """ArduCopter keeps F1's last velocity target, advanced by its last acceleration target,
+    for GUID_TIMEOUT (3 s), then brakes and hovers in GUIDED. Measured (3 flights): killed at
+    x = -2.8 m and 2.8 m/s, it sped up to 3.9 m/s and stopped 14.7-15.0 m further on, 5.5 s
+    after the kill; the leader, held back by the formation, came within 3.05 / 2.81 / 2.41 m
+    of it, F2 within 6.5-6.8 m while flying round it. Wall time about 100 s."""
     base = 6
     port = sitl.ARDUCOPTER_TCP_BASE + 10 * (base + KILLED_INDEX) + ARDUCOPTER_SERIAL2_OFFSET
     await kill_the_middle_one(arducopter, tmp_path, base, tcp_client(port), stops_in_place=True)
@@ -345,6 +351,10 @@ async def test_a_killed_arducopter_follower_is_flown_round_by_the_one_behind(
 async def test_a_killed_px4_follower_is_avoided_by_the_others(
     px4: sitl.Firmware, tmp_path: Path
 ) -> None:
+    """PX4 brakes after COM_OF_LOSS_T (1 s; coast 4.3-5.9 m), then its offboard-loss action
+    (RTL here) flies F1 back at 10 m to its home, 8 m behind its start, through where F2
+    flies. Measured (2 flights): F2 came within 3.09 / 5.55 m of it, 5.7-6.8 s after the
+    kill, while going round where F1 had stopped. Wall time 60-80 s."""
     base = 6
     port = PX4_GCS_LOCAL_BASE + base + KILLED_INDEX
     await kill_the_middle_one(px4, tmp_path, base, udp_client(port), stops_in_place=False)
