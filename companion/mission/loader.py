@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import re
+import reprlib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -14,45 +15,64 @@ from pydantic import BaseModel, ValidationError
 from companion.errors import MissionError
 from companion.mission.obstacles import GenerationError, generate_balls
 from companion.mission.schema import Mission
+from companion.mission.yamlread import YamlRefused, compose, construct, read_text
+
+MAX_PROBLEMS = 20  # lines reported per file; the rest are counted
 
 
 def load_mission(path: str | Path) -> Mission:
-    """Read, parse and validate a mission file; raise MissionError listing every problem."""
+    """Read, parse and validate a mission file; raise MissionError listing every problem.
+
+    The file is hostile input (see companion.mission.yamlread for the YAML limits): whatever it
+    holds, the answer is a Mission or a MissionError, quickly.
+    """
     source = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        text = read_text(Path(path))
     except FileNotFoundError:
         raise MissionError(
             source, ["file not found (expected a readable mission YAML file)"]
         ) from None
     except IsADirectoryError:
         raise MissionError(source, ["is a directory (expected a mission YAML file)"]) from None
+    except YamlRefused as exc:
+        raise MissionError(source, [str(exc)]) from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise MissionError(source, [f"cannot read file: {exc}"]) from None
+        raise MissionError(source, [f"cannot read file: {_short_text(str(exc))}"]) from None
     try:
-        data = yaml.safe_load(text)
+        root = compose(text)
+        data = construct(root)
+    except YamlRefused as exc:
+        raise MissionError(source, [str(exc)]) from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
         what = exc.problem or exc.context or "syntax error"
-        raise MissionError(source, [f"{where}YAML syntax error: {what}"]) from None
+        what = what.removeprefix("did not find ")  # libyaml's wording -> PyYAML's
+        raise MissionError(source, [f"{where}YAML syntax error: {_short_text(what)}"]) from None
     except yaml.YAMLError as exc:
-        raise MissionError(source, [f"YAML error: {exc}"]) from None
+        raise MissionError(source, [f"YAML error: {_short_text(str(exc))}"]) from None
+    except (ValueError, OverflowError) as exc:  # e.g. a timestamp with month 13
+        raise MissionError(source, [f"bad YAML value: {_short_text(str(exc))}"]) from None
     try:
         return parse_mission(data, source=source)
     except MissionError as exc:
-        raise MissionError(source, _with_lines(text, exc.problems)) from None
+        raise MissionError(source, _bounded(_with_lines(root, exc.problems))) from None
+
+
+def _bounded(problems: list[str]) -> list[str]:
+    if len(problems) <= MAX_PROBLEMS:
+        return problems
+    rest = len(problems) - MAX_PROBLEMS
+    return [*problems[:MAX_PROBLEMS], f"... and {rest} more problems"]
 
 
 _PATH_PART = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
+_PLAIN_KEY = re.compile(r"[A-Za-z0-9_-]{1,40}")
 
 
-def _with_lines(text: str, problems: list[str]) -> list[str]:
-    """Append ' (line N)' to each problem whose field path is found in the YAML text."""
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError:
-        return problems
+def _with_lines(root: yaml.Node | None, problems: list[str]) -> list[str]:
+    """Append ' (line N)' to each problem whose field path is found in the YAML node tree."""
     out = []
     for problem in problems:
         path = problem.split(": ", 1)[0]
@@ -128,7 +148,10 @@ def loc_path(loc: Sequence[int | str]) -> str:
         if isinstance(part, int):
             out += f"[{part}]"
         else:
-            out += ("." if out else "") + str(part)
+            name = str(part)
+            if not _PLAIN_KEY.fullmatch(name):  # a hostile key: quoted, one line, short
+                name = _short(name)
+            out += ("." if out else "") + name
     return out or "(top level)"
 
 
@@ -157,8 +180,27 @@ def _first_model(annotation: Any) -> Any:
     return None
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel = 2
+_REPR.maxstring = _REPR.maxother = _REPR.maxlong = 40
+_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 4
+
+
 def _short(value: Any) -> str:
-    text = repr(value)
+    """A bad value for an error line: shortened before it is rendered, never more than 60 chars.
+
+    reprlib stops at depth 2 and a few items, so a huge or deeply nested value costs nothing.
+    """
+    try:
+        text = _REPR.repr(value)
+    except (ValueError, RecursionError):  # e.g. an int too long for str()
+        text = f"<{type(value).__name__}>"
+    return _short_text(text)
+
+
+def _short_text(text: str) -> str:
+    """One line of at most 60 characters."""
+    text = " ".join(text.split())
     return text if len(text) <= 60 else text[:57] + "..."
 
 
@@ -176,6 +218,11 @@ def format_error(err: Mapping[str, Any]) -> str:
         return f"{path}: unknown field{allowed}"
     if kind == "tuple_type":  # YAML has lists, not tuples
         msg = "expected a list"
+    elif kind == "too_long":  # without the input: it may be a huge list
+        ctx = err.get("ctx", {})
+        return f"{path}: expected at most {ctx.get('max_length')} items"
+    elif kind == "finite_number":
+        msg = "expected a finite number"
     elif msg.startswith("Input should be "):
         msg = "expected " + msg[len("Input should be ") :]
     elif msg.startswith("Value error, "):

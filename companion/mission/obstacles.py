@@ -30,8 +30,13 @@ def generate_balls(
     hi = np.asarray(spec.region_max_m, dtype=float)
     r_lo, r_hi = spec.radius_range_m
     keep = np.asarray(keep_clear_m, dtype=float).reshape(-1, 3)
-    centres: list[np.ndarray] = [np.asarray(b.center_m, dtype=float) for b in existing]
-    radii: list[float] = [b.radius_m for b in existing]
+    # placed balls (the existing ones first) in preallocated arrays: a try costs one norm
+    n = len(existing)
+    centres = np.empty((n + spec.count, 3))
+    radii = np.empty(n + spec.count)
+    for k, b in enumerate(existing):
+        centres[k] = b.center_m
+        radii[k] = b.radius_m
     placed: list[Ball] = []
     tries = 0
     while len(placed) < spec.count:
@@ -40,16 +45,45 @@ def generate_balls(
                 f"placed only {len(placed)} of {spec.count} balls in {spec.max_tries} tries "
                 "(expected a larger region, fewer or smaller balls, or a smaller gap)"
             )
-        tries += 1
-        c = rng.uniform(lo, hi)
-        r = float(rng.uniform(r_lo, r_hi))
-        if keep.size and np.min(np.linalg.norm(keep - c, axis=1)) - r < spec.min_gap_m:
-            continue
-        if centres:
-            gaps = np.linalg.norm(np.asarray(centres) - c, axis=1) - np.asarray(radii) - r
-            if np.min(gaps) < spec.min_spacing_m:
+        # a batch of candidates, the same draws as one rng.uniform(lo, hi) then one
+        # rng.uniform(r_lo, r_hi) per candidate; those that clear the starts, the target and
+        # the balls placed before the batch are then checked in order against the batch's own
+        batch = min(_BATCH, spec.max_tries - tries)
+        u = rng.random((batch, 4))
+        cs = lo + (hi - lo) * u[:, :3]
+        rs = r_lo + (r_hi - r_lo) * u[:, 3]
+        ok = np.ones(batch, dtype=bool)
+        if keep.size:
+            ok &= _distances(cs, keep).min(axis=1) - rs >= spec.min_gap_m
+        n0 = n
+        if n0:
+            gaps = _distances(cs, centres[:n0]) - radii[:n0]
+            ok &= gaps.min(axis=1) - rs >= spec.min_spacing_m
+        for k in range(batch):
+            tries += 1
+            if not ok[k]:
                 continue
-        centres.append(c)
-        radii.append(r)
-        placed.append(Ball(center_m=(float(c[0]), float(c[1]), float(c[2])), radius_m=r))
+            c, r = cs[k], float(rs[k])
+            if n > n0:
+                gaps_new = np.linalg.norm(centres[n0:n] - c, axis=1) - radii[n0:n] - r
+                if np.min(gaps_new) < spec.min_spacing_m:
+                    continue
+            centres[n] = c
+            radii[n] = r
+            n += 1
+            placed.append(Ball(center_m=(float(c[0]), float(c[1]), float(c[2])), radius_m=r))
+            if len(placed) == spec.count:
+                break
     return tuple(placed)
+
+
+_BATCH = 256  # candidates drawn and tested together
+
+
+def _distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) Euclidean distances between rows, bit for bit np.linalg.norm(a - b)."""
+    d2 = np.square(a[:, None, 0] - b[None, :, 0])
+    d2 += np.square(a[:, None, 1] - b[None, :, 1])
+    d2 += np.square(a[:, None, 2] - b[None, :, 2])
+    out: np.ndarray = np.sqrt(d2, out=d2)
+    return out

@@ -11,16 +11,28 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, Strict, model_validator
 
-Num = Annotated[float, Strict()]
-PosNum = Annotated[float, Strict(), Field(gt=0)]
-NonNegNum = Annotated[float, Strict(), Field(ge=0)]
-Count = Annotated[int, Strict(), Field(ge=0)]
-Vec3 = tuple[Num, Num, Num]
+# A mission file is hostile input: every number is finite (``allow_inf_nan=False`` below) and
+# bounded, every list and count has a ceiling, so that checking any file is quick and what passes
+# cannot overflow the control law. The bounds are far beyond any real mission.
+BIG = 1e6  # ceiling of gains, distances and times without a tighter physical bound
+COORD_MAX_M = 1e5  # |x|, |y|, |z| in the mission ENU frame: 100 km from the origin
+MAX_VEHICLES = 64  # one emulator UDP port and MAVLink sysid (1..255) per vehicle
+MAX_BALLS = 500  # explicit balls, and again generated ones
+MAX_RANDOM_TRIES = 20_000  # candidates the random-obstacle generator may draw
+
+Num = Annotated[float, Strict(), Field(ge=-BIG, le=BIG)]
+PosNum = Annotated[float, Strict(), Field(gt=0, le=BIG)]
+NonNegNum = Annotated[float, Strict(), Field(ge=0, le=BIG)]
+Deg = Annotated[float, Strict(), Field(ge=-360, le=360)]
+Count = Annotated[int, Strict(), Field(ge=0, le=1_000_000)]
+Coord = Annotated[float, Strict(), Field(ge=-COORD_MAX_M, le=COORD_MAX_M)]
+Vec3 = tuple[Coord, Coord, Coord]
 Ident = Annotated[str, Strict(), Field(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+Speed = Annotated[float, Strict(), Field(gt=0, le=100)]  # [m/s]
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class Origin(_Model):
@@ -28,7 +40,7 @@ class Origin(_Model):
 
     lat_deg: Annotated[float, Strict(), Field(ge=-90, le=90)]
     lon_deg: Annotated[float, Strict(), Field(ge=-180, le=180)]
-    alt_m: Num
+    alt_m: Annotated[float, Strict(), Field(ge=-1000, le=20000)]  # AMSL [m]
 
 
 class Vehicle(_Model):
@@ -49,8 +61,8 @@ class Slot(_Model):
 
     vehicle: Ident
     distance_m: PosNum | None = None
-    bearing_deg: Num | None = None
-    elevation_deg: Num = 0.0
+    bearing_deg: Deg | None = None
+    elevation_deg: Deg = 0.0
     offset_m: Vec3 | None = None
 
     @model_validator(mode="after")
@@ -69,32 +81,35 @@ class Formation(_Model):
     """Formation geometry and the rule that fixes its heading psi."""
 
     heading: Literal["start_to_target", "fixed"] = "start_to_target"
-    heading_deg: Num | None = None  # CCW from east (x axis), used when heading is "fixed"
-    slots: tuple[Slot, ...] = ()
+    heading_deg: Deg | None = None  # CCW from east (x axis), used when heading is "fixed"
+    slots: Annotated[tuple[Slot, ...], Field(max_length=MAX_VEHICLES - 1)] = ()
 
 
 class Ball(_Model):
     """A ball obstacle."""
 
     center_m: Vec3
-    radius_m: PosNum
+    radius_m: Annotated[float, Strict(), Field(gt=0, le=COORD_MAX_M)]
 
 
 class RandomObstacles(_Model):
     """Seeded random ball field (deterministic for a given seed)."""
 
-    count: Count
+    count: Annotated[int, Strict(), Field(ge=0, le=MAX_BALLS)]
     region_min_m: Vec3
     region_max_m: Vec3
-    radius_range_m: tuple[PosNum, PosNum]
-    seed: Count
+    radius_range_m: tuple[
+        Annotated[float, Strict(), Field(gt=0, le=COORD_MAX_M)],
+        Annotated[float, Strict(), Field(gt=0, le=COORD_MAX_M)],
+    ]
+    seed: Annotated[int, Strict(), Field(ge=0, lt=2**63)]
     min_gap_m: NonNegNum = 5.0  # surface to every start, and to the target
     min_spacing_m: NonNegNum = 0.0  # surface to surface between generated balls
-    max_tries: Annotated[int, Strict(), Field(ge=1)] = 10000
+    max_tries: Annotated[int, Strict(), Field(ge=1, le=MAX_RANDOM_TRIES)] = 10000
 
 
 class Obstacles(_Model):
-    balls: tuple[Ball, ...] = ()
+    balls: Annotated[tuple[Ball, ...], Field(max_length=MAX_BALLS)] = ()
     random: RandomObstacles | None = None
 
 
@@ -102,13 +117,15 @@ class Graph(_Model):
     """Who exchanges state with whom (eq. 2): formation forces act along these edges."""
 
     kind: Literal["complete", "leader_star", "explicit"] = "complete"
-    edges: tuple[tuple[Ident, Ident], ...] = ()
+    edges: Annotated[
+        tuple[tuple[Ident, Ident], ...], Field(max_length=MAX_VEHICLES * (MAX_VEHICLES - 1) // 2)
+    ] = ()
 
 
 class Gnron(_Model):
     """Bounded Ge-Cui goal factor sigma(s) = s^n / (s^n + s0^n), s = distance to goal."""
 
-    n: Annotated[float, Strict(), Field(ge=1)] = 2.0
+    n: Annotated[float, Strict(), Field(ge=1, le=8)] = 2.0
     s0_m: PosNum = 5.0
 
 
@@ -131,10 +148,10 @@ class Box(_Model):
 
 
 class Limits(_Model):
-    v_max_m_s: PosNum = 5.0
-    a_max_m_s2: PosNum = 4.0
-    climb_m_s: PosNum = 3.0
-    descent_m_s: PosNum = 2.0
+    v_max_m_s: Speed = 5.0
+    a_max_m_s2: Annotated[float, Strict(), Field(gt=0, le=1000)] = 4.0
+    climb_m_s: Speed = 3.0
+    descent_m_s: Speed = 2.0
     min_separation_m: NonNegNum = 2.0
     vehicle_radius_m: NonNegNum = 0.5
     geofence: Box | None = None
@@ -176,21 +193,21 @@ class Tolerances(_Model):
 
 
 class Sim(_Model):
-    dt_s: PosNum = 0.01
-    t_max_s: PosNum = 300.0
-    sample_hz: PosNum = 20.0
-    stall_stop_s: PosNum = 30.0
-    max_substeps: Annotated[int, Strict(), Field(ge=1)] = 64
+    dt_s: Annotated[float, Strict(), Field(ge=1e-4, le=1.0)] = 0.01
+    t_max_s: Annotated[float, Strict(), Field(gt=0, le=86_400)] = 300.0
+    sample_hz: Annotated[float, Strict(), Field(gt=0, le=1000)] = 20.0
+    stall_stop_s: Annotated[float, Strict(), Field(gt=0, le=86_400)] = 30.0
+    max_substeps: Annotated[int, Strict(), Field(ge=1, le=10_000)] = 64
 
 
 class Mission(_Model):
     """A whole mission file. ``balls`` holds the explicit and the generated obstacles."""
 
     schema_version: Literal[1]
-    name: Annotated[str, Strict(), Field(pattern=r"^[A-Za-z0-9_-]+$")]
-    description: Annotated[str, Strict()] = ""
+    name: Annotated[str, Strict(), Field(pattern=r"^[A-Za-z0-9_-]+$", max_length=64)]
+    description: Annotated[str, Strict(), Field(max_length=10_000)] = ""
     origin: Origin
-    vehicles: Annotated[tuple[Vehicle, ...], Field(min_length=1)]
+    vehicles: Annotated[tuple[Vehicle, ...], Field(min_length=1, max_length=MAX_VEHICLES)]
     leader: Ident
     target_m: Vec3
     on_arrival: Literal["hold", "land"] = "hold"
