@@ -38,12 +38,20 @@ class MavCodec:
         """The pymavlink object, for its ``*_encode`` message constructors."""
         return self._mav
 
-    def decode(self, data: bytes) -> list[MAVLinkMessage]:
+    def decode(self, data: bytes, *, datagram: bool = False) -> list[MAVLinkMessage]:
+        """The messages in ``data``. ``datagram``: ``data`` is one whole UDP datagram, which
+        holds whole frames only, so a partial frame left at its end is garbage (counted) and
+        must not swallow the start of the next datagram (from whoever sends it)."""
         try:
             parsed = self._mav.parse_buffer(data)
         except Exception:  # pymavlink raises bare MAVError/struct.error on some garbage
             self.counters.bad_frames += 1
+            self._reset()
             return []
+        finally:
+            if datagram and self._mav.buf_len() > 0:
+                self.counters.bad_frames += 1
+                self._reset()
         out: list[MAVLinkMessage] = []
         for msg in parsed or ():
             kind = msg.get_type()
@@ -54,6 +62,14 @@ class MavCodec:
             self.counters.by_type[kind] = self.counters.by_type.get(kind, 0) + 1
             out.append(msg)
         return out
+
+    def _reset(self) -> None:
+        """Forget a partial frame (pymavlink keeps it to complete it with the next bytes)."""
+        mav = self._mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
 
     def encode(self, msg: MAVLinkMessage) -> bytes:
         buf: bytes = msg.pack(self._mav)

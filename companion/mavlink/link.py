@@ -15,6 +15,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.errors import CommandRejected, UsageError, WaitTimeout
 from companion.mavlink.codec import MavCodec, MAVLinkMessage
 from companion.mavlink.flavour import Flavour, ModeRequest, flavour_from_heartbeat
+from companion.mavlink.gate import ClockJump, TelemetryGate
 from companion.mavlink.transport import Transport, open_transport
 from companion.mavlink.types import GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
 from companion.mavlink.url import LinkUrl
@@ -38,9 +39,12 @@ def _command_name(command: int) -> str:
 class MavlinkLink:
     """One autopilot over one transport, pymavlink used as the codec only.
 
-    The link locks onto the first system whose HEARTBEAT names an autopilot (PX4 or ArduPilot)
-    and ignores (counts) everything from other systems. It sends its own HEARTBEAT as an
-    onboard controller (same sysid as the vehicle, compid 191) once per second of vehicle time.
+    The link locks onto the first system whose HEARTBEAT names an autopilot (PX4 or ArduPilot):
+    that sysid, that component and (UDP) that address. Everything else, and telemetry with a
+    non-finite number or a ``time_boot_ms`` off the vehicle's timeline, is dropped and counted
+    by reason (companion.mavlink.gate); a confirmed jump back of the clock is a reboot, logged,
+    and the link re-syncs. It sends its own HEARTBEAT as an onboard controller (same sysid as
+    the vehicle, compid 191) once per second of vehicle time.
     """
 
     def __init__(
@@ -61,10 +65,10 @@ class MavlinkLink:
         self._compid = component_id
         self._codec = MavCodec(0, component_id)
         self._transport: Transport | None = None
-        self._source: object = None
         self._stack: contextlib.AsyncExitStack | None = None
         self._tg: asyncio.TaskGroup | None = None
         self._hb_task: asyncio.Task[None] | None = None
+        self._resync_task: asyncio.Task[None] | None = None
         self._entered = False
         self._flavour: Flavour | None = None
         self._target: tuple[int, int] | None = None
@@ -77,6 +81,7 @@ class MavlinkLink:
         self._prearm_ok = False
         self._home: GeoPoint | None = None
         self._origin: GeoPoint | None = None
+        self._origin_before_reboot: GeoPoint | None = None
         self._kin: Kinematics | None = None
         self._kin_returned_t = -1.0
         self._kin_event = asyncio.Event()
@@ -88,7 +93,8 @@ class MavlinkLink:
         self._unix_minus_boot: float | None = None
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._params: dict[str, asyncio.Future[float]] = {}
-        self._count: dict[str, int] = {"foreign": 0, "setpoints": 0, "statustext": 0}
+        self._count: dict[str, int] = {"setpoints": 0, "statustext": 0}
+        self._gate = TelemetryGate()
 
     # -- lifetime -----------------------------------------------------------------------
 
@@ -102,6 +108,7 @@ class MavlinkLink:
             self._transport = await self._stack.enter_async_context(
                 open_transport(self._url, self._on_data)
             )
+            self._gate.expect_address(self._transport.fixed_remote)
             self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
             self._hb_task = self._tg.create_task(self._heartbeat_loop())
         except BaseException:
@@ -113,8 +120,9 @@ class MavlinkLink:
         self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
     ) -> None:
         assert self._stack is not None
-        if self._hb_task is not None:
-            self._hb_task.cancel()
+        for task in (self._hb_task, self._resync_task):
+            if task is not None:
+                task.cancel()
         # the body's own exception propagates as it is (not wrapped in an ExceptionGroup)
         await self._stack.__aexit__(None, None, None)
 
@@ -155,7 +163,13 @@ class MavlinkLink:
 
     def counters(self) -> dict[str, int]:
         c = self._codec.counters
-        return {"rx": c.received, "bad_frames": c.bad_frames, "tx": c.sent, **self._count}
+        return {
+            "rx": c.received,
+            "bad_frames": c.bad_frames,
+            "tx": c.sent,
+            **self._count,
+            **self._gate.counts,
+        }
 
     async def wait_connected(self, timeout_s: float) -> None:
         """Wait for an autopilot's HEARTBEAT, request the streams the companion needs, then
@@ -183,7 +197,9 @@ class MavlinkLink:
                         async with asyncio.timeout(2.0):
                             await event.wait()
         except TimeoutError:
-            what = "EKF origin (GPS_GLOBAL_ORIGIN)" if self._origin is None else "LOCAL_POSITION_NED"
+            what = (
+                "EKF origin (GPS_GLOBAL_ORIGIN)" if self._origin is None else "LOCAL_POSITION_NED"
+            )
             raise WaitTimeout(
                 f"no {what} from {self.peer} within {timeout_s:g} s of connecting (no GPS "
                 "fix yet, or the estimator is not using GPS: ArduCopter SITL takes ~40 s)"
@@ -434,15 +450,14 @@ class MavlinkLink:
                 self._request_missing()
 
     def _on_data(self, data: bytes, source: object) -> None:
+        if not self._gate.admit_source(source):
+            return  # not even decoded: a stranger's bytes cannot disturb the parser's state
         rx = time.perf_counter()
-        for msg in self._codec.decode(data):
-            if self._handle(msg, rx) and source is not None and source != self._source:
-                self._source = source
-                if self._transport is not None:
-                    self._transport.accept_peer(source)
+        for msg in self._codec.decode(data, datagram=source is not None):
+            self._handle(msg, rx, source)
 
-    def _handle(self, msg: MAVLinkMessage, rx: float) -> bool:
-        """Dispatch ``msg``; True when it came from our autopilot."""
+    def _handle(self, msg: MAVLinkMessage, rx: float, source: object = None) -> bool:
+        """Dispatch ``msg``; True when it came from our autopilot and passed the gate."""
         kind = msg.get_type()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if self._target is None:
@@ -454,17 +469,46 @@ class MavlinkLink:
             self._target = src
             self._flavour = fl
             self._codec.mav.srcSystem = src[0]
+            self._gate.lock(src, source)
+            if source is not None and self._transport is not None:
+                self._transport.accept_peer(source)  # the reply address, fixed from now on
             log.info(
                 "%s: %s autopilot sysid %d compid %d on %s", self._name, fl.name, *src, self._url
             )
             self._locked.set()
-        if src[0] != self._target[0]:
-            self._count["foreign"] += 1
+        ok, jump = self._gate.admit(msg, rx)
+        if jump is not None:
+            self._on_clock_jump(jump)
+        if not ok:
             return False
         handler = _HANDLERS.get(kind)
         if handler is not None:
             handler(self, msg, rx)
         return True
+
+    def _on_clock_jump(self, jump: ClockJump) -> None:
+        """The vehicle clock moved to a confirmed new timeline: re-sync what depends on it."""
+        if jump.kind == "reboot":
+            log.warning(
+                "%s: autopilot rebooted (time_boot %.3f s -> %.3f s): re-syncing clock, "
+                "origin and streams",
+                self._name, jump.from_s, jump.to_s,
+            )  # fmt: skip
+            self._unix_minus_boot = None  # SYSTEM_TIME gives it again
+            self._origin_before_reboot, self._origin = self._origin, None
+            self._home = None
+            if self._tg is not None and self._flavour is not None:
+                if self._resync_task is not None:
+                    self._resync_task.cancel()
+                # ArduPilot forgets the stream rates across a reboot
+                self._resync_task = self._tg.create_task(self._request_streams())
+        else:
+            log.warning(
+                "%s: autopilot clock jumped ahead (%.3f s -> %.3f s): re-syncing",
+                self._name, jump.from_s, jump.to_s,
+            )  # fmt: skip
+        self._kin = None
+        self._kin_returned_t = -1.0
 
     def _on_heartbeat(self, msg: Any, rx: float) -> None:
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self._target:
@@ -494,6 +538,12 @@ class MavlinkLink:
 
     def _on_origin(self, msg: Any, rx: float) -> None:
         self._origin = GeoPoint(msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+        before, self._origin_before_reboot = self._origin_before_reboot, None
+        if before is not None and before != self._origin:
+            log.warning(
+                "%s: the EKF origin moved across the reboot (%s -> %s)", self._name, before,
+                self._origin,
+            )  # fmt: skip
         self._origin_event.set()
 
     def _on_home(self, msg: Any, rx: float) -> None:

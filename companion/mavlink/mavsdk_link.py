@@ -14,6 +14,7 @@ from typing import Any, Self
 
 from companion.errors import CommandRejected, UsageError, WaitTimeout
 from companion.mavlink.flavour import Flavour
+from companion.mavlink.gate import TelemetryGate
 from companion.mavlink.link import TYPE_MASK_VEL_ACC, _result_name
 from companion.mavlink.types import GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
 from companion.mavlink.url import LinkUrl
@@ -34,6 +35,31 @@ _MODE_NAMES = {
 def mavsdk_url(url: LinkUrl) -> str:
     """Our URL in MAVSDK 2+ syntax (udpin://, udpout://, tcpout://, serial://)."""
     return str(url)
+
+
+_AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1: where PX4 sends its telemetry from
+
+
+class _Fields:
+    """A mavlink_direct message as the gate reads it (the pymavlink message interface)."""
+
+    def __init__(self, name: str, sysid: int, compid: int, fields: dict[str, Any]) -> None:
+        self._name, self._sysid, self._compid, self._fields = name, sysid, compid, fields
+
+    def get_type(self) -> str:
+        return self._name
+
+    def get_srcSystem(self) -> int:  # noqa: N802 - pymavlink's name
+        return self._sysid
+
+    def get_srcComponent(self) -> int:  # noqa: N802 - pymavlink's name
+        return self._compid
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self._fields[name]
+        except KeyError:
+            raise AttributeError(name) from None
 
 
 class MavsdkLink:
@@ -70,6 +96,9 @@ class MavsdkLink:
         self._home_ok = False
         self._armable = False
         self._count = {"rx": 0, "bad_frames": 0, "tx": 0, "setpoints": 0}
+        # MAVSDK has already chosen the system and hides the source address; the gate still
+        # checks the component, the numbers and the clock of the raw messages we read
+        self._gate = TelemetryGate()
 
     async def __aenter__(self) -> Self:
         if self._entered:
@@ -112,6 +141,7 @@ class MavsdkLink:
             raise WaitTimeout(f"no autopilot on {self._url} within {timeout_s:g} s (MAVSDK)")
         self._system = system
         self._sysid = await system.get_system_id()
+        self._gate.lock((self._sysid, _AUTOPILOT_COMPID), None)
         from mavsdk.autopilot import Autopilot
 
         ap = await system.autopilot_type()
@@ -163,12 +193,27 @@ class MavsdkLink:
 
     async def _raw(self, name: str) -> AsyncIterator[dict[str, Any]]:
         async for m in self._direct.subscribe_message(name):
-            if m.system_id != self._sysid:
-                continue
             try:
                 fields = json.loads(m.fields_json)
             except ValueError:
                 self._count["bad_frames"] += 1
+                continue
+            if not isinstance(fields, dict):
+                self._count["bad_frames"] += 1
+                continue
+            ok, jump = self._gate.admit(
+                _Fields(name, m.system_id, m.component_id, fields), time.perf_counter()
+            )
+            if jump is not None:
+                log.warning(
+                    "%s: autopilot clock %s (time_boot %.3f s -> %.3f s): re-syncing",
+                    self._name, "jumped back: rebooted" if jump.kind == "reboot" else "jumped ahead",
+                    jump.from_s, jump.to_s,
+                )  # fmt: skip
+                self._kin = None
+                self._kin_returned = -1.0
+                self._unix_minus_boot = None
+            if not ok:
                 continue
             self._count["rx"] += 1
             yield fields
@@ -271,7 +316,7 @@ class MavsdkLink:
         return self._unix_minus_boot
 
     def counters(self) -> dict[str, int]:
-        return dict(self._count)
+        return {**self._count, **self._gate.counts}
 
     async def next_kinematics(self, timeout_s: float) -> Kinematics:
         try:

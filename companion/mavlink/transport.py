@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import logging
 import os
+import socket
 import termios
 import tty
 from collections.abc import AsyncIterator, Callable
@@ -30,6 +31,11 @@ class Transport(Protocol):
 
     @property
     def peer(self) -> str: ...
+
+    @property
+    def fixed_remote(self) -> tuple[str, int] | None:
+        """The address given in the URL (udpout, resolved), None where the peer is learned."""
+        ...
 
 
 class _Datagram(asyncio.DatagramProtocol):
@@ -59,6 +65,10 @@ class UdpTransport:
         self._proto = proto
         self._fixed = fixed_remote
 
+    @property
+    def fixed_remote(self) -> tuple[str, int] | None:
+        return self._fixed
+
     def accept_peer(self, source: object) -> None:
         if self._fixed is None and isinstance(source, tuple):
             self._proto.remote = (str(source[0]), int(source[1]))
@@ -82,6 +92,8 @@ class StreamTransport:
         self._writer = writer
         self._name = name
 
+    fixed_remote = None
+
     def accept_peer(self, source: object) -> None:
         pass
 
@@ -102,6 +114,8 @@ class SerialTransport:
         self._name = name
         self._pending = bytearray()
         self._loop = asyncio.get_running_loop()
+
+    fixed_remote = None
 
     def accept_peer(self, source: object) -> None:
         pass
@@ -154,8 +168,14 @@ async def open_transport(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transpo
                 raise UsageError(f"{url}: cannot listen ({exc.strerror})") from exc
             fixed = None
         else:
+            try:  # resolved, to compare with datagram sources
+                info = await loop.getaddrinfo(
+                    url.host, url.port, family=socket.AF_INET, type=socket.SOCK_DGRAM
+                )
+            except OSError as exc:
+                raise UsageError(f"{url}: cannot resolve {url.host} ({exc})") from exc
+            fixed = (str(info[0][4][0]), int(info[0][4][1]))
             dtr, _ = await loop.create_datagram_endpoint(lambda: proto, local_addr=("127.0.0.1", 0))
-            fixed = (url.host, url.port)
         try:
             yield UdpTransport(proto, fixed)
         finally:
