@@ -495,8 +495,13 @@ class MavlinkLink:
                 self._name, jump.from_s, jump.to_s,
             )  # fmt: skip
             self._unix_minus_boot = None  # SYSTEM_TIME gives it again
-            self._origin_before_reboot, self._origin = self._origin, None
-            self._home = None
+            self._origin_before_reboot, self._origin = self._origin, None  # asked for again
+            if self._target is not None:  # home stays set (health) but is asked for again
+                self._send(
+                    self._command_long(
+                        mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION
+                    )
+                )
             if self._tg is not None and self._flavour is not None:
                 if self._resync_task is not None:
                     self._resync_task.cancel()
