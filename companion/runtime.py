@@ -78,13 +78,23 @@ class CompanionConfig:
     lost_coast_s: float = 3.0
     lost_growth_m_s: float = 0.2
     lost_radius_max_m: float = 10.0
+    signing_key_path: Path | None = None  # MAVLink 2 signing with the autopilot
+    provision_signing: bool = False  # send the key over SETUP_SIGNING first
 
 
 @contextlib.asynccontextmanager
 async def open_link(cfg: CompanionConfig, name: str) -> AsyncIterator[VehicleLink]:
     url = parse_link_url(cfg.connect)
+    key = None
+    if cfg.signing_key_path is not None:
+        from companion.mavlink.signing import load_key
+
+        key = load_key(cfg.signing_key_path)
     if cfg.link == "mavsdk":
         from companion.mavlink.mavsdk_link import MavsdkLink
+
+        if key is not None:
+            raise UsageError("--signing-key: not available with --link mavsdk (use pymavlink)")
 
         async with MavsdkLink(
             url, name=name, telemetry_hz=cfg.telemetry_hz or cfg.rate_hz
@@ -95,7 +105,11 @@ async def open_link(cfg: CompanionConfig, name: str) -> AsyncIterator[VehicleLin
         from companion.mavlink.link import MavlinkLink
 
         async with MavlinkLink(
-            url, name=name, telemetry_hz=cfg.telemetry_hz or cfg.rate_hz
+            url,
+            name=name,
+            telemetry_hz=cfg.telemetry_hz or cfg.rate_hz,
+            signing_key=None if cfg.provision_signing else key,
+            provision_signing_key=key if cfg.provision_signing else None,
         ) as plink:
             await plink.wait_connected(cfg.connect_timeout_s)
             yield plink

@@ -29,6 +29,8 @@ class Config:
     world: Geodetic
     base_port: int = 14540
     gcs_port: int | None = None
+    #: MAVLink 2 signing key (32 bytes): start provisioned, as if SETUP_SIGNING had been sent
+    signing_key: bytes | None = None
     speedup: float = 1.0
     seed: int = 0
     faults: FaultConfig = FaultConfig()
@@ -76,6 +78,23 @@ def _number(doc: dict[str, Any], key: str, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ConfigError(f"{where}.{key}: expected a number (got {value!r})")
     return float(value)
+
+
+def _signing_key(path: Path) -> bytes:
+    """A 32-byte key from a file of 32 raw bytes or 64 hex digits."""
+    try:
+        data = path.read_bytes()[:256]
+    except OSError as exc:
+        raise ConfigError(f"--signing-key {path}: cannot read ({exc.strerror})") from None
+    if len(data) == 32:
+        return data
+    try:
+        key = bytes.fromhex(data.decode("ascii").strip())
+    except (UnicodeDecodeError, ValueError):
+        key = b""
+    if len(key) != 32:
+        raise ConfigError(f"--signing-key {path}: expected 32 bytes or 64 hex digits")
+    return key
 
 
 def load_mission(path: Path) -> tuple[Geodetic, tuple[str, ...], F64]:
@@ -164,6 +183,14 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--speedup", type=float, default=1.0, help="simulated seconds per wall second (default 1)"
+    )
+    p.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="start with MAVLink 2 signing set up with this key (64 hex digits or 32 bytes): "
+        "unsigned messages are refused, as by a provisioned PX4 / ArduPilot",
     )
     p.add_argument(
         "--origin",
@@ -375,6 +402,7 @@ def from_args(ns: argparse.Namespace) -> Config:
         world=world,
         base_port=ns.base_port,
         gcs_port=ns.gcs_port,
+        signing_key=_signing_key(ns.signing_key) if ns.signing_key is not None else None,
         speedup=ns.speedup,
         seed=ns.seed,
         faults=faults,

@@ -296,6 +296,7 @@ class Counters:
     setpoints: int = 0
     setpoints_rejected: int = 0
     unknown_params: int = 0
+    signature_rejected: int = 0  # MAVLink 2 signing set up: unsigned / wrong key / replayed
     by_type: dict[str, int] = field(default_factory=dict)
 
     def summary(self) -> str:
@@ -303,7 +304,8 @@ class Counters:
             f"rx={self.rx} bad={self.bad_data} other_sysid={self.other_system} "
             f"other_compid={self.other_component} ignored={self.ignored} "
             f"unsupported_cmds={self.unsupported_commands} setpoints={self.setpoints} "
-            f"setpoints_rejected={self.setpoints_rejected} unknown_params={self.unknown_params}"
+            f"setpoints_rejected={self.setpoints_rejected} unknown_params={self.unknown_params} "
+            f"signature_rejected={self.signature_rejected}"
         )
 
 

@@ -38,6 +38,7 @@ from .geo import Layout, layout, ned_to_geodetic
 from .params import ParamStore
 from .physics import Physics
 from .protocol import PERSONALITIES, VehicleLink
+from .signing import VehicleSigning
 from .telemetry import Schedule, Snapshot
 from .vehicle import Flavour, Timing, Vehicle
 
@@ -136,6 +137,7 @@ class Emulator:
                     self.schedule.set_rate(i, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0.0, 0.0)
         self.links: list[VehicleLink] = []
         self.encoders: list[mav.MAVLink] = []
+        self.signing = [VehicleSigning(cfg.autopilot, cfg.signing_key) for _ in range(n)]
         for i in range(n):
             self.phys.place(i, self.layout.start_ned[i])
             params = ParamStore(personality.params, personality.encoding)
@@ -159,6 +161,7 @@ class Emulator:
                 )
             )
             enc = mav.MAVLink(_Writer(self, i), srcSystem=i + 1, srcComponent=1)
+            self.signing[i].attach(enc)
             self.encoders.append(enc)
         self.clock = SimClock(cfg.speedup, wall)
         self._wall = wall
@@ -339,6 +342,7 @@ class Emulator:
         if parser is None:
             parser = mav.MAVLink(None, srcSystem=i + 1, srcComponent=1)
             parser.robust_parsing = True
+            self.signing[i].attach(parser)
             self._parsers[i][addr] = parser
         self._handle_bytes(i, data, parser, addr)
 
@@ -355,6 +359,17 @@ class Emulator:
             return
         link, enc = self.links[i], self.encoders[i]
         for msg in msgs:
+            if msg.get_type() == "BAD_DATA" and "signature" in str(getattr(msg, "reason", "")):
+                link.counters.signature_rejected += 1  # unsigned, another key, or replayed
+                continue
+            if msg.get_type() == "SETUP_SIGNING":
+                if msg.target_system in (0, link.sysid):
+                    ok = self.signing[i].setup(msg)
+                    log.info(
+                        "vehicle %d: SETUP_SIGNING from %s:%d %s", i, *addr,
+                        "applied" if ok else "refused",
+                    )  # fmt: skip
+                continue
             try:
                 replies = link.handle(msg, self.phys.t_s, self.snapshot)
             except (ValueError, OverflowError, TypeError, struct_error) as exc:
@@ -403,7 +418,9 @@ class Emulator:
                 dests.append(addr)
         for addr in stale:
             del peers[addr]
-            self._parsers[i].pop(addr, None)
+            gone = self._parsers[i].pop(addr, None)
+            if gone is not None:
+                self.signing[i].detach(gone)
         return dests
 
     def _delay(self, inbound: bool, i: int, data: bytes, addr: Addr) -> None:

@@ -16,7 +16,9 @@ from collections.abc import Sequence
 from companion import __version__
 
 # Module names under companion.cli, in the order `iapf --help` lists them.
-SUBCOMMANDS = ("check", "simulate", "emulate", "companion", "run", "homes", "report")
+SUBCOMMANDS = (
+    "check", "simulate", "emulate", "companion", "run", "homes", "report", "signing_key",
+)  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -28,6 +28,19 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--broker", required=True, help="swarm broker, mqtt://HOST:PORT")
     p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
     p.add_argument("--no-arm", action="store_true", help="wait for a pilot to arm and take off")
+    p.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="MAVLink 2 signing with the autopilot: sign every message, refuse unsigned ones "
+        "(a 32-byte key: `iapf signing-key --out FILE`; docs/security-mavlink.md)",
+    )
+    p.add_argument(
+        "--provision-signing",
+        action="store_true",
+        help="first send the --signing-key to the autopilot over SETUP_SIGNING",
+    )
     p.add_argument("--log", type=Path, default=None, help="folder for this vehicle's logs")
     p.add_argument("--rate", type=float, default=25.0, help="control rate [Hz of vehicle time]")
     p.add_argument(
@@ -79,7 +92,12 @@ def run(args: argparse.Namespace) -> int:
         escape=args.escape,
         stop_action=args.on_stop,
         swarm_timeout_s=args.swarm_timeout,
+        signing_key_path=args.signing_key,
+        provision_signing=args.provision_signing,
     )
+    if args.provision_signing and args.signing_key is None:
+        print("iapf companion: --provision-signing needs --signing-key FILE", file=sys.stderr)
+        return 2
     try:
         return asyncio.run(_main(cfg))
     except MissionError as exc:

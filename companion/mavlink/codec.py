@@ -63,6 +63,20 @@ class MavCodec:
             out.append(msg)
         return out
 
+    def enable_signing(self, key: bytes, *, link_id: int, unix_s: float) -> None:
+        """MAVLink 2 signing with ``key``: outgoing frames signed, unsigned ones refused."""
+        from companion.mavlink.signing import enable_signing
+
+        enable_signing(self._mav, key, link_id=link_id, unix_s=unix_s)
+
+    def signing_counts(self) -> dict[str, int]:
+        """Frames refused for their signature: wrong or replayed (``bad_signature``), and all
+        refused ones, unsigned included (``signature_rejected``); empty without signing."""
+        sig = self._mav.signing
+        if sig.secret_key is None:
+            return {}
+        return {"bad_signature": sig.badsig_count, "signature_rejected": sig.reject_count}
+
     def _reset(self) -> None:
         """Forget a partial frame (pymavlink keeps it to complete it with the next bytes)."""
         mav = self._mav

@@ -24,6 +24,7 @@ log = logging.getLogger(__name__)
 
 TYPE_MASK_VEL_ACC = 3079  # 0x0C07: ignore position, yaw, yaw rate (DESIGN.md §4)
 _NAN = float("nan")
+SIGNING_LINK_ID = 1  # this companion's link id in its signed frames (0 is the autopilot's)
 
 
 def _result_name(result: int) -> str:
@@ -56,6 +57,8 @@ class MavlinkLink:
         command_retries: int = 3,
         name: str = "vehicle",
         component_id: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
+        signing_key: bytes | None = None,
+        provision_signing_key: bytes | None = None,
     ) -> None:
         self._url = url
         self._name = name
@@ -64,6 +67,9 @@ class MavlinkLink:
         self._cmd_retries = command_retries
         self._compid = component_id
         self._codec = MavCodec(0, component_id)
+        if signing_key is not None:  # MAVLink 2 signing: the HEARTBEAT that locks must be signed
+            self._codec.enable_signing(signing_key, link_id=SIGNING_LINK_ID, unix_s=time.time())
+        self._provision_key = provision_signing_key
         self._transport: Transport | None = None
         self._stack: contextlib.AsyncExitStack | None = None
         self._tg: asyncio.TaskGroup | None = None
@@ -169,6 +175,7 @@ class MavlinkLink:
             "tx": c.sent,
             **self._count,
             **self._gate.counts,
+            **self._codec.signing_counts(),
         }
 
     async def wait_connected(self, timeout_s: float) -> None:
@@ -185,6 +192,8 @@ class MavlinkLink:
             raise WaitTimeout(
                 f"no autopilot HEARTBEAT on {self._url} within {timeout_s:g} s"
             ) from None
+        if self._provision_key is not None:
+            self._provision_signing(self._provision_key)
         self._send_heartbeat()
         await self._request_streams()
         try:
@@ -204,6 +213,21 @@ class MavlinkLink:
                 f"no {what} from {self.peer} within {timeout_s:g} s of connecting (no GPS "
                 "fix yet, or the estimator is not using GPS: ArduCopter SITL takes ~40 s)"
             ) from None
+
+    def _provision_signing(self, key: bytes) -> None:
+        """SETUP_SIGNING to the autopilot (which has no key yet, or this one), then sign and
+        verify everything from now on. SETUP_SIGNING has no acknowledgement: if the autopilot
+        refuses it, its frames fail verification and the waits below name what is missing."""
+        from companion.mavlink.signing import signing_timestamp
+
+        assert self._target is not None
+        msg = self._codec.mav.setup_signing_encode(
+            self._target[0], self._target[1], list(key), signing_timestamp(time.time())
+        )
+        for _ in range(3):  # UDP may lose one; the autopilot applies the same key again
+            self._send(msg)
+        self._codec.enable_signing(key, link_id=SIGNING_LINK_ID, unix_s=time.time())
+        log.info("%s: MAVLink 2 signing key sent to %s (SETUP_SIGNING)", self._name, self.peer)
 
     def _request_missing(self) -> None:
         """MAV_CMD_REQUEST_MESSAGE for the EKF origin and home while we lack them (PX4 sends
