@@ -83,13 +83,23 @@ class CompanionConfig:
     # PX4: the vehicle's drag, measured in flight, sent as acceleration feed-forward
     # (fly/drag.py, Shaping.drag_ff)
     drag_feedforward: bool = True
+    signing_key_path: Path | None = None  # MAVLink 2 signing with the autopilot
+    provision_signing: bool = False  # send the key over SETUP_SIGNING first
 
 
 @contextlib.asynccontextmanager
 async def open_link(cfg: CompanionConfig, name: str) -> AsyncIterator[VehicleLink]:
     url = parse_link_url(cfg.connect)
+    key = None
+    if cfg.signing_key_path is not None:
+        from companion.mavlink.signing import load_key
+
+        key = load_key(cfg.signing_key_path)
     if cfg.link == "mavsdk":
         from companion.mavlink.mavsdk_link import MavsdkLink
+
+        if key is not None:
+            raise UsageError("--signing-key: not available with --link mavsdk (use pymavlink)")
 
         async with MavsdkLink(
             url, name=name, telemetry_hz=cfg.telemetry_hz or cfg.rate_hz
@@ -100,7 +110,11 @@ async def open_link(cfg: CompanionConfig, name: str) -> AsyncIterator[VehicleLin
         from companion.mavlink.link import MavlinkLink
 
         async with MavlinkLink(
-            url, name=name, telemetry_hz=cfg.telemetry_hz or cfg.rate_hz
+            url,
+            name=name,
+            telemetry_hz=cfg.telemetry_hz or cfg.rate_hz,
+            signing_key=None if cfg.provision_signing else key,
+            provision_signing_key=key if cfg.provision_signing else None,
         ) as plink:
             await plink.wait_connected(cfg.connect_timeout_s)
             yield plink

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from companion.cli import build_parser
 from companion.cli.run import emulator_fault_args
@@ -17,11 +18,15 @@ ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "missions" / "demo.yaml"
 
 
-def faults_of(argv: list[str], mission_text: str | None, tmp_path: Path) -> tuple[str, ...] | str:
+def faults_of(
+    argv: list[str], faults: dict[str, float] | None, tmp_path: Path
+) -> tuple[str, ...] | str:
     path = DEMO
-    if mission_text is not None:
+    if faults is not None:
+        doc = yaml.safe_load(DEMO.read_text())
+        doc.setdefault("sim", {})["faults"] = faults
         path = tmp_path / "m.yaml"
-        path.write_text(DEMO.read_text() + mission_text)
+        path.write_text(yaml.safe_dump(doc))
     args = build_parser().parse_args(["run", str(path), *argv])
     return emulator_fault_args(args, load_mission(path))
 
@@ -31,8 +36,8 @@ def test_no_faults_pass_nothing(tmp_path: Path) -> None:
 
 
 def test_the_command_line_overrides_the_mission(tmp_path: Path) -> None:
-    text = "sim:\n  faults: {latency_ms: 100, jitter_ms: 20, wind_m_s: 10, gust_m_s: 4}\n"
-    out = faults_of(["--latency-ms", "250", "--loss", "0.2"], text, tmp_path)
+    faults = {"latency_ms": 100.0, "jitter_ms": 20.0, "wind_m_s": 10.0, "gust_m_s": 4.0}
+    out = faults_of(["--latency-ms", "250", "--loss", "0.2"], faults, tmp_path)
     assert out == (
         "--loss", "0.2", "--latency-ms", "250", "--jitter-ms", "20", "--gust-m-s", "4",
         "--wind", "10,270",
