@@ -34,7 +34,13 @@ class PeerError(IapfError):
 
 
 class MalformedMessage(PeerError):
-    """Bytes from a peer that do not decode as the expected message."""
+    """Bytes from a peer that do not decode as the expected message (or are not signed by whom
+    they must be). ``reason`` is a short counter name: ``invalid`` (a field), ``not_json``,
+    ``too_large``, ``too_deep``, or one of the signature checks' (``unsigned``, ...)."""
+
+    def __init__(self, message: str, *, reason: str = "invalid") -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 class CommandRejected(IapfError):

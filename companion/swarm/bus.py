@@ -5,47 +5,29 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import re
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
 from types import TracebackType
-from typing import Self
+from typing import Any, Self
 
 import aiomqtt
 
-from companion.errors import MalformedMessage, UsageError
-from companion.swarm.codec import (
-    CommandMsg,
-    StateMsg,
-    StatusMsg,
-    decode_command,
-    decode_state,
-    decode_status,
-    encode_command,
-    encode_state,
-    encode_status,
-)
+from companion.errors import MalformedMessage
+from companion.security.envelope import BusAuth
+from companion.security.keys import OPERATOR
+from companion.swarm import codec
+from companion.swarm.codec import CommandMsg, StateMsg, StatusMsg
 from companion.swarm.topics import Topics
+from companion.swarm.url import BrokerUrl, client_id, parse_broker_url
+
+__all__ = ["BrokerUrl", "SwarmBus", "parse_broker_url"]
 
 log = logging.getLogger(__name__)
 
-_BROKER = re.compile(r"^mqtt://(?P<host>[A-Za-z0-9.\-]+):(?P<port>\d{1,5})$")
-
-
-@dataclass(frozen=True, slots=True)
-class BrokerUrl:
-    host: str
-    port: int
-
-    def __str__(self) -> str:
-        return f"mqtt://{self.host}:{self.port}"
-
-
-def parse_broker_url(text: str) -> BrokerUrl:
-    m = _BROKER.match(text)
-    if m is None or not 0 < int(m["port"]) < 65536:
-        raise UsageError(f"broker URL {text!r}: expected mqtt://HOST:PORT")
-    return BrokerUrl(m["host"], int(m["port"]))
+# counted by reason as dropped_<reason>; the sum is "malformed"
+DROP_REASONS = (
+    "invalid", "not_json", "too_large", "too_deep", "unsigned", "bad_signature",
+    "unknown_sender", "replay", "future", "wrong_topic",
+)  # fmt: skip
 
 
 class SwarmBus:
@@ -56,6 +38,13 @@ class SwarmBus:
     the leader), to every vehicle's status and to the command topic. The connection is
     re-established with exponential backoff whenever the broker goes away. Malformed, stale and
     out-of-order messages are dropped and counted, never raised.
+
+    With ``auth`` every message it sends is signed and every message it takes must verify
+    with the key of the vehicle whose topic it is on (commands: the operator's key), and be
+    newer than the last one on that topic (security/envelope.py). ``future_limit(vid)`` is the
+    latest state time to accept from ``vid`` now on our clock (None: no limit known yet); a
+    state stamped later is dropped as ``future`` so it cannot hold back the real ones.
+    ``vehicles`` are the mission's ids: statuses of others are not kept.
     """
 
     def __init__(
@@ -69,6 +58,9 @@ class SwarmBus:
         backoff_max_s: float = 2.0,
         keepalive_s: int = 5,
         client_prefix: str = "iapf",
+        auth: BusAuth | None = None,
+        future_limit: Callable[[str], float | None] | None = None,
+        vehicles: Iterable[str] | None = None,
     ) -> None:
         self._broker = broker
         self._topics = topics
@@ -76,7 +68,10 @@ class SwarmBus:
         self._sources = frozenset(state_sources) - {vehicle_id}
         self._backoff = (backoff_min_s, backoff_max_s)
         self._keepalive = keepalive_s
-        self._client_id = f"{client_prefix}-{topics.mission}-{vehicle_id}"
+        self._client_id = client_id(client_prefix, topics.mission, vehicle_id)
+        self._auth = auth
+        self._future_limit = future_limit
+        self._vehicles = None if vehicles is None else frozenset(vehicles)
         self._entered = False
         self._task: asyncio.Task[None] | None = None
         self._tg: asyncio.TaskGroup | None = None
@@ -99,6 +94,7 @@ class SwarmBus:
             "unexpected": 0,
             "connects": 0,
             "disconnects": 0,
+            **{f"dropped_{r}": 0 for r in DROP_REASONS},
         }
 
     @property
@@ -178,18 +174,27 @@ class SwarmBus:
         """Publish a swarm command (QoS 1) once connected."""
         await self._connected.wait()
         assert self._client is not None
-        await self._client.publish(self._topics.cmd, encode_command(cmd), qos=1)
+        await self._client.publish(
+            self._topics.cmd, self._seal(self._topics.cmd, codec.command_body(cmd)), qos=1
+        )
 
     # -- the connection -------------------------------------------------------------------
 
     _client: aiomqtt.Client | None = None
 
+    def _seal(self, topic: str, body: dict[str, Any], *, will: bool = False) -> bytes:
+        if self._auth is None or self._auth.signer is None:
+            return codec.dumps(body)
+        return self._auth.signer.seal(topic, body, will=will)
+
     async def _run(self) -> None:
         delay = self._backoff[0]
         while True:
+            status_topic = self._topics.status(self._id)
+            lost = StatusMsg(self._id, False, self._status.phase, None, "lost")
             will = aiomqtt.Will(
-                self._topics.status(self._id),
-                encode_status(StatusMsg(self._id, False, self._status.phase, None, "lost")),
+                status_topic,
+                self._seal(status_topic, codec.status_body(lost), will=True),
                 qos=1,
                 retain=True,
             )
@@ -198,6 +203,9 @@ class SwarmBus:
                     self._broker.host,
                     self._broker.port,
                     identifier=self._client_id,
+                    username=self._broker.username,
+                    password=self._broker.password,
+                    tls_context=self._broker.tls_context(),
                     will=will,
                     keepalive=self._keepalive,
                     timeout=2.0,
@@ -238,7 +246,7 @@ class SwarmBus:
             self._out_event.clear()
             msg = self._out_state
             if msg is not None:
-                await client.publish(topic, encode_state(msg), qos=0)
+                await client.publish(topic, self._seal(topic, codec.state_body(msg)), qos=0)
                 self.counters["published"] += 1
 
     async def _status_publisher(self, client: aiomqtt.Client) -> None:
@@ -246,9 +254,15 @@ class SwarmBus:
         while True:
             await self._status_dirty.wait()
             self._status_dirty.clear()
-            await client.publish(topic, encode_status(self._status), qos=1, retain=True)
+            body = codec.status_body(self._status)
+            await client.publish(topic, self._seal(topic, body), qos=1, retain=True)
             if not self._status_dirty.is_set():
                 self._status_sent.set()
+
+    def _load(self, topic: str, key_id: str, payload: bytes, kind: str) -> dict[str, Any]:
+        if self._auth is None:
+            return codec.load(payload, kind)
+        return self._auth.verifier.open(topic, key_id, payload, kind)
 
     def _on_message(self, topic: str, payload: object) -> None:
         self.counters["received"] += 1
@@ -257,29 +271,52 @@ class SwarmBus:
             self.counters["unexpected"] += 1
             return
         vid, kind = parsed
+        if kind != "cmd" and self._vehicles is not None and vid not in self._vehicles:
+            self.counters["unexpected"] += 1  # not a vehicle of this mission
+            return
         try:
             if kind == "state":
-                st = decode_state(bytes(payload))
-                if st.vehicle_id != vid or vid not in self._sources:
-                    raise MalformedMessage(f"state of {st.vehicle_id!r} on {topic}")
-                prev = self.neighbours.get(vid)
-                if prev is not None and st.t_s <= prev.t_s:
-                    self.counters["out_of_order"] += 1
-                    return
-                self.neighbours[vid] = st
+                self._on_state(topic, vid, bytes(payload))
             elif kind == "status":
                 if not payload:
                     self.statuses.pop(vid, None)  # retained value cleared
                     return
-                su = decode_status(bytes(payload))
+                su = codec.status_from(self._load(topic, vid, bytes(payload), "status"))
                 if su.vehicle_id != vid:
-                    raise MalformedMessage(f"status of {su.vehicle_id!r} on {topic}")
+                    raise MalformedMessage(f"status of {su.vehicle_id!r} on {topic}",
+                                           reason="wrong_topic")  # fmt: skip
                 before = self.statuses.get(vid)
                 if not su.online and before is not None and before.detail.startswith("exited"):
                     return  # a last-will racing a clean exit (some brokers send both)
                 self.statuses[vid] = su
             else:
-                self._commands.append(decode_command(bytes(payload)))
+                obj = self._load(topic, OPERATOR, bytes(payload), "cmd")
+                cmd = codec.command_from(obj)
+                if self._auth is not None and cmd.sender != OPERATOR:
+                    raise MalformedMessage(f"command from {cmd.sender!r}", reason="wrong_topic")
+                self._commands.append(cmd)
         except MalformedMessage as exc:
             self.counters["malformed"] += 1
-            log.debug("%s: dropped message on %s: %s", self._id, topic, exc)
+            self.counters[f"dropped_{exc.reason}"] = (
+                self.counters.get(f"dropped_{exc.reason}", 0) + 1
+            )
+            log.debug("%s: dropped message on %s (%s): %s", self._id, topic, exc.reason, exc)
+
+    def _on_state(self, topic: str, vid: str, payload: bytes) -> None:
+        if vid not in self._sources:
+            self.counters["unexpected"] += 1  # e.g. our own state, or a non-neighbour's
+            return
+        st = codec.state_from(self._load(topic, vid, payload, "state"))
+        if st.vehicle_id != vid:
+            raise MalformedMessage(f"state of {st.vehicle_id!r} on {topic}", reason="wrong_topic")
+        limit = self._future_limit(vid) if self._future_limit is not None else None
+        if limit is not None and st.t_s > limit:
+            raise MalformedMessage(
+                f"{vid}'s state stamped {st.t_s - limit:.1f} s past what its clock offset allows",
+                reason="future",
+            )
+        prev = self.neighbours.get(vid)
+        if prev is not None and st.t_s <= prev.t_s:
+            self.counters["out_of_order"] += 1
+            return
+        self.neighbours[vid] = st

@@ -1,15 +1,26 @@
-"""Swarm bus messages and their versioned JSON encoding; decoding validates every field."""
+"""Swarm bus messages and their versioned JSON encoding; decoding validates every field.
+
+Decoding is hostile-input safe: a payload larger than ``MAX_PAYLOAD`` bytes or nested deeper
+than ``MAX_DEPTH`` is refused before the JSON parser sees it, and every failure (bad UTF-8,
+bad JSON, a number too long to convert, a missing or ill-typed field) raises
+``MalformedMessage`` with a ``reason`` the bus counts by. Nothing else escapes a decoder.
+"""
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 from typing import Any, Literal
 
 from companion.errors import MalformedMessage
 
 VERSION = 1
+MAX_PAYLOAD = 4096  # bytes; a signed state is about 450
+MAX_DEPTH = 3  # our messages nest an object holding arrays: depth 2
+# a JSON string (skipped whole, so brackets inside it do not count) or one bracket
+_TOKENS = re.compile(rb'"(?:[^"\\]|\\.)*"|[\[\]{}]')
 Vec3 = tuple[float, float, float]
 Command = Literal["abort", "hold", "land"]
 COMMANDS: tuple[Command, ...] = ("abort", "hold", "land")
@@ -69,60 +80,126 @@ def _vec(v: Vec3 | None) -> list[float] | None:
     return None if v is None else [round(float(x), 4) for x in v]
 
 
+def dumps(body: dict[str, Any]) -> bytes:
+    """The wire form of a message object (compact JSON, no newline anywhere in it)."""
+    return json.dumps(body, separators=(",", ":")).encode()
+
+
 def encode_state(m: StateMsg) -> bytes:
-    return json.dumps(
-        {
-            "ver": VERSION,
-            "kind": "state",
-            "id": m.vehicle_id,
-            "seq": m.seq,
-            "t": m.t_s,
-            "q": _vec(m.q_m),
-            "v": _vec(m.v_m_s),
-            "phase": m.phase,
-            "healthy": m.healthy,
-            "esc": m.escape_active,
-            "axis": _vec(m.escape_axis),
-            "a": _vec(m.a_m_s2),
-            "qr": _vec(m.q_ref_m),
-            "vr": _vec(m.v_ref_m_s),
-        },
-        separators=(",", ":"),
-    ).encode()
+    return dumps(state_body(m))
 
 
 def encode_status(m: StatusMsg) -> bytes:
-    body = {"ver": VERSION, "kind": "status", "id": m.vehicle_id, "online": m.online}
-    body.update({"phase": m.phase, "t": m.t_s, "detail": m.detail, "in_slot": m.in_slot})
-    body["obstructed"] = m.obstructed
-    return json.dumps(body, separators=(",", ":")).encode()
+    return dumps(status_body(m))
 
 
 def encode_command(m: CommandMsg) -> bytes:
-    body = {"ver": VERSION, "kind": "cmd", "cmd": m.command, "from": m.sender, "t": m.t_s}
-    return json.dumps(body, separators=(",", ":")).encode()
+    return dumps(command_body(m))
 
 
-def _load(payload: bytes, kind: str) -> dict[str, Any]:
+def state_body(m: StateMsg) -> dict[str, Any]:
+    return {
+        "ver": VERSION,
+        "kind": "state",
+        "id": m.vehicle_id,
+        "seq": m.seq,
+        "t": m.t_s,
+        "q": _vec(m.q_m),
+        "v": _vec(m.v_m_s),
+        "phase": m.phase,
+        "healthy": m.healthy,
+        "esc": m.escape_active,
+        "axis": _vec(m.escape_axis),
+        "a": _vec(m.a_m_s2),
+        "qr": _vec(m.q_ref_m),
+        "vr": _vec(m.v_ref_m_s),
+    }
+
+
+def status_body(m: StatusMsg) -> dict[str, Any]:
+    body: dict[str, Any] = {
+        "ver": VERSION,
+        "kind": "status",
+        "id": m.vehicle_id,
+        "online": m.online,
+    }
+    body.update({"phase": m.phase, "t": m.t_s, "detail": m.detail, "in_slot": m.in_slot})
+    body["obstructed"] = m.obstructed
+    return body
+
+
+def command_body(m: CommandMsg) -> dict[str, Any]:
+    return {"ver": VERSION, "kind": "cmd", "cmd": m.command, "from": m.sender, "t": m.t_s}
+
+
+def nesting_depth(payload: bytes, limit: int) -> int:
+    """How deep ``payload``'s brackets nest outside JSON strings, counting stops past ``limit``
+    (a linear scan done by the regex engine: no recursion, whatever the input)."""
+    depth = deepest = 0
+    for m in _TOKENS.finditer(payload):
+        c = m.group()
+        if c in (b"[", b"{"):
+            depth += 1
+            if depth > deepest:
+                deepest = depth
+                if deepest > limit:
+                    break
+        elif c in (b"]", b"}"):
+            depth -= 1
+    return deepest
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a number")
+
+
+def load(payload: bytes, kind: str) -> dict[str, Any]:
+    """The JSON object of a ``kind`` message, its size, depth, version and kind checked."""
+    if len(payload) > MAX_PAYLOAD:
+        raise MalformedMessage(
+            f"{len(payload)} bytes: expected at most {MAX_PAYLOAD}", reason="too_large"
+        )
+    if nesting_depth(payload, MAX_DEPTH) > MAX_DEPTH:
+        raise MalformedMessage(f"nested deeper than {MAX_DEPTH}", reason="too_deep")
     try:
-        obj = json.loads(payload)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise MalformedMessage(f"not JSON ({exc})") from None
+        text = payload.decode("utf-8")
+        obj = json.loads(text, parse_constant=_reject_constant)
+    except UnicodeDecodeError:
+        raise MalformedMessage("not UTF-8", reason="not_json") from None
+    except (ValueError, RecursionError) as exc:  # RecursionError: belt and braces
+        raise MalformedMessage(f"not JSON ({str(exc)[:80]})", reason="not_json") from None
     if not isinstance(obj, dict):
-        raise MalformedMessage("expected a JSON object")
+        raise MalformedMessage("expected a JSON object", reason="not_json")
     if obj.get("ver") != VERSION:
-        raise MalformedMessage(f"ver: expected {VERSION} (got {obj.get('ver')!r})")
+        raise MalformedMessage(f"ver: expected {VERSION} (got {_short(obj.get('ver'))})")
     if obj.get("kind") != kind:
-        raise MalformedMessage(f"kind: expected {kind!r} (got {obj.get('kind')!r})")
+        raise MalformedMessage(f"kind: expected {kind!r} (got {_short(obj.get('kind'))})")
     return obj
+
+
+def _short(v: object) -> str:
+    """``v`` for an error message, at most about 60 characters (never a whole payload)."""
+    r = repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+def _finite(x: object) -> bool:
+    """A JSON number that converts to a finite float (a 400-digit integer does not)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return False
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
 
 
 def _num(obj: dict[str, Any], key: str, *, optional: bool = False) -> float | None:
     v = obj.get(key)
     if v is None and optional:
         return None
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise MalformedMessage(f"{key}: expected a finite number (got {v!r})")
+    if not _finite(v):
+        raise MalformedMessage(f"{key}: expected a finite number (got {_short(v)})")
+    assert isinstance(v, int | float)
     return float(v)
 
 
@@ -131,11 +208,12 @@ def _vec3(obj: dict[str, Any], key: str, *, optional: bool = False) -> Vec3 | No
     if v is None and optional:
         return None
     if not isinstance(v, list) or len(v) != 3:
-        raise MalformedMessage(f"{key}: expected 3 numbers (got {v!r})")
+        raise MalformedMessage(f"{key}: expected 3 numbers (got {_short(v)})")
     out = []
     for x in v:
-        if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
-            raise MalformedMessage(f"{key}: expected 3 finite numbers (got {v!r})")
+        if not _finite(x):
+            raise MalformedMessage(f"{key}: expected 3 finite numbers (got {_short(v)})")
+        assert isinstance(x, int | float)
         out.append(float(x))
     return (out[0], out[1], out[2])
 
@@ -143,22 +221,26 @@ def _vec3(obj: dict[str, Any], key: str, *, optional: bool = False) -> Vec3 | No
 def _str(obj: dict[str, Any], key: str) -> str:
     v = obj.get(key)
     if not isinstance(v, str) or len(v) > 64:
-        raise MalformedMessage(f"{key}: expected a short string (got {v!r})")
+        raise MalformedMessage(f"{key}: expected a short string (got {_short(v)})")
     return v
 
 
 def _bool(obj: dict[str, Any], key: str) -> bool:
     v = obj.get(key)
     if not isinstance(v, bool):
-        raise MalformedMessage(f"{key}: expected true/false (got {v!r})")
+        raise MalformedMessage(f"{key}: expected true/false (got {_short(v)})")
     return v
 
 
 def decode_state(payload: bytes) -> StateMsg:
-    obj = _load(payload, "state")
+    return state_from(load(payload, "state"))
+
+
+def state_from(obj: dict[str, Any]) -> StateMsg:
+    """The state in a loaded (``load``) message object."""
     seq = obj.get("seq")
     if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
-        raise MalformedMessage(f"seq: expected a non-negative integer (got {seq!r})")
+        raise MalformedMessage(f"seq: expected a non-negative integer (got {_short(seq)})")
     t = _num(obj, "t")
     q = _vec3(obj, "q")
     v = _vec3(obj, "v")
@@ -180,10 +262,14 @@ def decode_state(payload: bytes) -> StateMsg:
 
 
 def decode_status(payload: bytes) -> StatusMsg:
-    obj = _load(payload, "status")
+    return status_from(load(payload, "status"))
+
+
+def status_from(obj: dict[str, Any]) -> StatusMsg:
+    """The status in a loaded (``load``) message object."""
     detail = obj.get("detail", "")
     if not isinstance(detail, str):
-        raise MalformedMessage(f"detail: expected a string (got {detail!r})")
+        raise MalformedMessage(f"detail: expected a string (got {_short(detail)})")
     return StatusMsg(
         vehicle_id=_str(obj, "id"),
         online=_bool(obj, "online"),
@@ -196,8 +282,12 @@ def decode_status(payload: bytes) -> StatusMsg:
 
 
 def decode_command(payload: bytes) -> CommandMsg:
-    obj = _load(payload, "cmd")
+    return command_from(load(payload, "cmd"))
+
+
+def command_from(obj: dict[str, Any]) -> CommandMsg:
+    """The command in a loaded (``load``) message object."""
     cmd = obj.get("cmd")
     if cmd not in COMMANDS:
-        raise MalformedMessage(f"cmd: expected one of {', '.join(COMMANDS)} (got {cmd!r})")
+        raise MalformedMessage(f"cmd: expected one of {', '.join(COMMANDS)} (got {_short(cmd)})")
     return CommandMsg(command=cmd, sender=_str(obj, "from"), t_s=_num(obj, "t", optional=True))
