@@ -34,7 +34,8 @@ from companion.mavlink.limits import AutopilotLimits, raise_limits, read_limits
 from companion.mavlink.types import GeoPoint, Kinematics
 from companion.mavlink.url import parse_link_url
 from companion.mission import Mission, load_mission
-from companion.swarm.bus import SwarmBus, parse_broker_url
+from companion.security.config import BrokerOptions, SecurityOptions, bus_auth
+from companion.swarm.bus import SwarmBus
 from companion.swarm.codec import StateMsg, StatusMsg
 from companion.swarm.topics import Topics
 
@@ -78,6 +79,10 @@ class CompanionConfig:
     lost_coast_s: float = 3.0
     lost_growth_m_s: float = 0.2
     lost_radius_max_m: float = 10.0
+    security: SecurityOptions = SecurityOptions(insecure=True)
+    broker_options: BrokerOptions = BrokerOptions()
+    # a state may be stamped this far past what its sender's measured clock offset predicts
+    future_slack_s: float = 2.0
 
 
 @contextlib.asynccontextmanager
@@ -130,7 +135,9 @@ class Companion:
                 f"(expected one of {', '.join(ids)})"
             )
         parse_link_url(cfg.connect)  # bad URLs are usage errors before anything starts
-        parse_broker_url(cfg.broker)
+        self.broker = cfg.broker_options.parse(cfg.broker)
+        self.auth = bus_auth(cfg.security, cfg.vehicle_id, ids)
+        self._swarm_now: float | None = None  # our swarm clock at the last tick, once on UNIX
         self.id = cfg.vehicle_id
         self.ids = ids
         self.index = ids.index(cfg.vehicle_id)
@@ -254,12 +261,14 @@ class Companion:
         folder = cfg.log_dir
         with VehicleLog(folder, self.id) as vlog:
             self.vlog = vlog
-            vlog.event(None, "start", mission=self.mission.name, connect=cfg.connect, link=cfg.link)
+            vlog.event(None, "start", mission=self.mission.name, connect=cfg.connect, link=cfg.link,
+                       broker=str(self.broker), signed=self.auth is not None)  # fmt: skip
             topics = Topics(self.mission.name)
-            broker = parse_broker_url(cfg.broker)
+            bus = SwarmBus(self.broker, topics, self.id, self.sources, auth=self.auth,
+                           future_limit=self._future_limit, vehicles=self.ids)  # fmt: skip
             try:
                 async with (
-                    SwarmBus(broker, topics, self.id, self.sources) as bus,
+                    bus,
                     open_link(cfg, self.id) as link,
                 ):
                     self.bus, self.link = bus, link
@@ -536,9 +545,18 @@ class Companion:
         depends on its clock agreeing with ours."""
         return self.clocks.receipt_age(vid, now)
 
+    def _future_limit(self, vid: str) -> float | None:
+        """The latest time a state of ``vid`` may carry now: our clock at the last tick (behind
+        by one tick at most) less its measured offset, plus slack. None before our clock is on
+        UNIX time (there is nothing to compare with)."""
+        if self._swarm_now is None:
+            return None
+        return self._swarm_now - self.clocks.offset(vid) + self.cfg.future_slack_s
+
     def _observe_clocks(self, t: float, now: float) -> None:
         # offsets only once our own swarm clock is on UNIX time; receipts always
         unix = self.link.unix_minus_boot_s() is not None
+        self._swarm_now = now if unix else None
         for vid, st in self.bus.neighbours.items():
             if self.clocks.observe(vid, st.seq, st.t_s, now, offset=unix):
                 off = self.clocks.offset(vid)
@@ -789,9 +807,7 @@ class Companion:
         )
         for vid, st in fresh.items():
             j = self.ids.index(vid)
-            qs[j], vs[j] = extrapolate(
-                st, now - self.clocks.correction(vid), reference=reference
-            )
+            qs[j], vs[j] = extrapolate(st, now - self.clocks.correction(vid), reference=reference)
             present[j] = True
             if vid == lead_id:
                 ax = st.escape_axis

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from companion import __version__
 
 # Module names under companion.cli, in the order `iapf --help` lists them.
-SUBCOMMANDS = ("check", "simulate", "emulate", "companion", "run", "homes", "report")
+SUBCOMMANDS = ("check", "simulate", "emulate", "companion", "run", "homes", "report", "security")
 
 
 def build_parser() -> argparse.ArgumentParser:

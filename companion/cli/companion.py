@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from companion.errors import MissionError, UsageError
+from companion.security.config import add_broker_options, broker_options, resolve
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -25,7 +26,34 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="autopilot link: udpin://HOST:PORT, udpout://HOST:PORT, tcpout://HOST:PORT, "
         "serial:///dev/ttyACM0:57600",
     )
-    p.add_argument("--broker", required=True, help="swarm broker, mqtt://HOST:PORT")
+    p.add_argument(
+        "--broker", required=True, help="swarm broker, mqtt://HOST:PORT or mqtts://[USER@]HOST:PORT"
+    )
+    add_broker_options(p)
+    sec = p.add_argument_group("swarm security (docs/security.md)")
+    sec.add_argument(
+        "--keys",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="key folder from `iapf security keys`: DIR/<vehicle>.key, DIR/swarm.keys",
+    )
+    sec.add_argument(
+        "--key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="this vehicle's private key (signs its states and statuses)",
+    )
+    sec.add_argument(
+        "--swarm-keys",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="public keys by id of every vehicle and the operator",
+    )
+    sec.add_argument("--insecure", action="store_true",
+                     help="fly with an unsigned bus: anyone who reaches the broker can steer")  # fmt: skip
     p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
     p.add_argument("--no-arm", action="store_true", help="wait for a pilot to arm and take off")
     p.add_argument("--log", type=Path, default=None, help="folder for this vehicle's logs")
@@ -65,6 +93,11 @@ def run(args: argparse.Namespace) -> int:
     if args.rate < 20.0 or args.rate > 100.0:
         print(f"iapf companion: --rate {args.rate:g}: expected 20..100 Hz", file=sys.stderr)
         return 2
+    try:
+        security = resolve(args.keys, args.key, args.swarm_keys, args.vehicle, args.insecure)
+    except UsageError as exc:
+        print(f"iapf companion: {exc}", file=sys.stderr)
+        return 2
     cfg = CompanionConfig(
         mission_path=args.mission,
         vehicle_id=args.vehicle,
@@ -79,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
         escape=args.escape,
         stop_action=args.on_stop,
         swarm_timeout_s=args.swarm_timeout,
+        security=security,
+        broker_options=broker_options(args),
     )
     try:
         return asyncio.run(_main(cfg))

@@ -10,6 +10,7 @@ from typing import Literal
 
 from companion.cli.common import load_or_report
 from companion.errors import IapfError, UsageError
+from companion.security.config import add_broker_options, broker_options
 
 # The firmware's environment variables (companion.fly.sitl.ENV_VARS; imported lazily, it is heavy)
 ENV_VARS = {"arducopter": "IAPF_ARDUCOPTER_SITL", "px4": "IAPF_PX4_SITL"}
@@ -70,7 +71,23 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=1.0,
         help="simulated time / wall time (emulator only: SITL runs in real time)",
     )
-    p.add_argument("--broker", default=None, help="use this broker (mqtt://HOST:PORT)")
+    p.add_argument(
+        "--broker",
+        default=None,
+        help="use this broker (mqtt://HOST:PORT, mqtts://[USER@]HOST:PORT)",
+    )
+    add_broker_options(p)
+    p.add_argument(
+        "--keys",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="sign the bus with these keys (`iapf security keys`); default: fresh keys in the "
+        "run folder's keys/",
+    )
+    p.add_argument(
+        "--insecure", action="store_true", help="fly with an unsigned swarm bus (no keys)"
+    )
     p.add_argument(
         "--autopilot",
         choices=("px4", "ardupilot"),
@@ -139,10 +156,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"iapf run: --speedup {args.speedup:g}: expected 0.1..50", file=sys.stderr)
         return 2
     try:
-        from companion.swarm.bus import parse_broker_url
-
+        if args.insecure and args.keys is not None:
+            raise UsageError("--insecure does not go with --keys")
+        bopts = broker_options(args)
         if args.broker is not None:
-            parse_broker_url(args.broker)
+            bopts.parse(args.broker)
+        elif bopts.argv():
+            raise UsageError("--broker-* options go with --broker (the embedded one is plain)")
         from companion.fly.sitl import check_instances, find_firmware
         from companion.fly.supervisor import RunOptions, Supervisor
 
@@ -174,6 +194,9 @@ def run(args: argparse.Namespace) -> int:
             firmware=firmware,
             sitl_instance_base=args.sitl_instance_base,
             fidelity=args.fidelity,
+            insecure=args.insecure,
+            keys_dir=args.keys,
+            broker_options=bopts,
         )
         return asyncio.run(Supervisor(mission, opts).run())
     except UsageError as exc:

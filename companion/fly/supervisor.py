@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import shutil
 import signal
 import socket
@@ -30,11 +31,16 @@ from rich.table import Table
 from companion.core.params import control_params
 from companion.errors import MalformedMessage, UsageError
 from companion.fly import sitl
-from companion.fly.merge import flight_stats, merge_logs
+from companion.fly.merge import flight_stats, merge_logs, read_events
 from companion.mission import Mission
-from companion.swarm.bus import parse_broker_url
-from companion.swarm.codec import StateMsg, StatusMsg, decode_state, decode_status
+from companion.security import envelope
+from companion.security.config import BrokerOptions, listener_auth
+from companion.security.envelope import BusAuth
+from companion.security.keys import SWARM_KEYS, generate
+from companion.swarm import codec
+from companion.swarm.codec import StateMsg, StatusMsg
 from companion.swarm.topics import Topics
+from companion.swarm.url import ENV_PASSWORD, ENV_USERNAME, client_id
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +71,10 @@ class RunOptions:
     sitl_instance_base: int = 0
     fidelity: Literal["firmware", "ideal"] = "firmware"  # the emulator's
     sitl_ready_timeout_s: float = 150.0
+    # swarm security: sign with the keys in keys_dir (None: fresh ones in out_dir/keys), or not
+    insecure: bool = False
+    keys_dir: Path | None = None
+    broker_options: BrokerOptions = BrokerOptions()
 
 
 def free_tcp_port() -> int:
@@ -96,12 +106,31 @@ def free_udp_base(count: int) -> int:
     raise UsageError(f"no run of {count} free UDP ports on 127.0.0.1")
 
 
+def bus_security_counters(vehicle_dirs: dict[str, Path]) -> dict[str, Any]:
+    """Per vehicle: whether its bus was signed, and the messages it dropped by reason (from
+    its end event), so an attack on the bus shows in summary.json."""
+    out: dict[str, Any] = {}
+    for vid, d in vehicle_dirs.items():
+        events = read_events(d) if (d / "events.jsonl").exists() else []
+        start = next((e for e in events if e.get("event") == "start"), {})
+        end = next((e for e in reversed(events) if e.get("event") == "end"), {})
+        counters = end.get("counters")
+        bus = counters.get("bus") or {} if isinstance(counters, dict) else {}
+        dropped = {k[len("dropped_") :]: v for k, v in bus.items() if k.startswith("dropped_") and v}
+        out[vid] = {"signed": start.get("signed"), "malformed": bus.get("malformed"),
+                    "dropped": dropped}  # fmt: skip
+    return out
+
+
 class Child:
     """One child process, its log file, and a READY wait on its stdout."""
 
-    def __init__(self, name: str, argv: list[str], log_path: Path) -> None:
+    def __init__(
+        self, name: str, argv: list[str], log_path: Path, env: dict[str, str] | None = None
+    ) -> None:
         self.name = name
         self.argv = argv
+        self.env = env
         self.log_path = log_path
         self.proc: asyncio.subprocess.Process | None = None
         self._log: IO[bytes] | None = None
@@ -117,6 +146,7 @@ class Child:
             stdout=asyncio.subprocess.PIPE,
             stderr=self._log,
             start_new_session=True,  # Ctrl-C in the terminal goes to us; we stop the children
+            env=self.env,
         )
         if wait_ready_s is not None:
             assert self.proc.stdout is not None
@@ -186,17 +216,24 @@ class Progress:
         self.statuses: dict[str, StatusMsg] = {}
         self.d0: float | None = None
 
+    auth: BusAuth | None = None  # set: only messages signed by their vehicle are shown
+
+    def _load(self, topic: str, vid: str, payload: bytes, kind: str) -> dict[str, Any]:
+        if self.auth is None:
+            return codec.load(envelope.split(payload)[0], kind)
+        return self.auth.verifier.open(topic, vid, payload, kind)
+
     def on_message(self, topics: Topics, topic: str, payload: bytes) -> tuple[str, str] | None:
         parsed = topics.parse(topic)
-        if parsed is None or not payload:
+        if parsed is None or not payload or parsed[0] not in self.mission.vehicle_ids:
             return None
         vid, kind = parsed
         try:
             if kind == "state":
-                self.states[vid] = decode_state(payload)
+                self.states[vid] = codec.state_from(self._load(topic, vid, payload, "state"))
             elif kind == "status":
                 prev = self.statuses.get(vid)
-                st = decode_status(payload)
+                st = codec.status_from(self._load(topic, vid, payload, "status"))
                 if not st.online and prev is not None and prev.detail.startswith("exited"):
                     return None  # a last-will racing a clean exit
                 self.statuses[vid] = st
@@ -299,6 +336,7 @@ class Supervisor:
         out = opts.out_dir
         py = sys.executable
         stack = contextlib.AsyncExitStack()  # the SITL fleet: stopped after the companions
+        security = self._security_argv()
         try:
             if opts.broker is None:
                 port = free_tcp_port()
@@ -326,15 +364,16 @@ class Supervisor:
                     "--mission", str(opts.mission_path),
                     "--vehicle", vid,
                     "--connect", urls[vid],
-                    "--broker", broker_url,
+                    "--broker", self._broker_arg(broker_url),
                     "--link", opts.link,
                     "--log", str(vdirs[vid]),
                     "--rate", f"{opts.rate_hz:g}",
                     "--state-rate", f"{opts.state_hz:g}",
                     "--escape", opts.escape,
                     *(["--raise-limits"] if opts.raise_limits else []),
+                    *security,
                 ]  # fmt: skip
-                c = Child(vid, argv, vdirs[vid] / "companion.log")
+                c = Child(vid, argv, vdirs[vid] / "companion.log", env=self._child_env)
                 await c.start(pumps, wait_ready_s=None)
                 companions.append(c)
             return await self._supervise(companions, broker_url, stop, t_start)
@@ -482,14 +521,42 @@ class Supervisor:
                 live.stop()
         return {c.name: c.returncode for c in companions}
 
+    _child_env: dict[str, str] | None = None
+
+    def _security_argv(self) -> list[str]:
+        """The companions' security options; fresh keys in the run folder unless given. Broker
+        credentials go to them in the environment, never on a command line."""
+        opts = self.opts
+        argv = opts.broker_options.argv()
+        if opts.broker is not None:
+            b = opts.broker_options.parse(opts.broker)
+            if b.username is not None:
+                self._child_env = {**os.environ, ENV_USERNAME: b.username,
+                                   ENV_PASSWORD: b.password or ""}  # fmt: skip
+        if opts.insecure:
+            return [*argv, "--insecure"]
+        keys = opts.keys_dir
+        if keys is None:
+            keys = opts.out_dir / "keys"
+            if keys.exists():
+                shutil.rmtree(keys)  # a run folder flown again: its old keys are not reused
+            generate(self.mission.vehicle_ids, keys, mission=self.mission.name)
+        self.progress.auth = listener_auth(keys / SWARM_KEYS)
+        return [*argv, "--keys", str(keys)]
+
+    def _broker_arg(self, url: str) -> str:
+        """``url`` as the companions get it: without credentials (they are in the env)."""
+        return self.opts.broker_options.parse(url).public if self._child_env else url
+
     async def _watch(self, broker_url: str, live: Live | None, t_start: float) -> None:
-        b = parse_broker_url(broker_url)
+        b = self.opts.broker_options.parse(broker_url)
         topics = Topics(self.mission.name)
         while True:
             try:
                 async with aiomqtt.Client(
-                    b.host, b.port, identifier=f"iapf-run-{self.mission.name}-{id(self)}"
-                ) as client:
+                    b.host, b.port, identifier=client_id("iapf-run", self.mission.name, "view"),
+                    username=b.username, password=b.password, tls_context=b.tls_context(),
+                ) as client:  # fmt: skip
                     await client.subscribe(topics.all_state, qos=0)
                     await client.subscribe(topics.all_status, qos=1)
                     last = 0.0
@@ -537,6 +604,7 @@ class Supervisor:
             link=self.opts.link,
             speedup=self.opts.speedup,
             companion_exit_status=rcs,
+            swarm_bus=bus_security_counters(vdirs),
             **flight_stats(mission, vdirs),
         )
         self.console.print(summary_table(summary))

@@ -70,6 +70,7 @@ class SwarmBus:
         self._keepalive = keepalive_s
         self._client_id = client_id(client_prefix, topics.mission, vehicle_id)
         self._auth = auth
+        self._tls = broker.tls_context()  # bad TLS files are a usage error now, not in the loop
         self._future_limit = future_limit
         self._vehicles = None if vehicles is None else frozenset(vehicles)
         self._entered = False
@@ -205,7 +206,7 @@ class SwarmBus:
                     identifier=self._client_id,
                     username=self._broker.username,
                     password=self._broker.password,
-                    tls_context=self._broker.tls_context(),
+                    tls_context=self._tls,
                     will=will,
                     keepalive=self._keepalive,
                     timeout=2.0,

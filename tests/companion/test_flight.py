@@ -21,6 +21,7 @@ import numpy as np
 from companion.fly.merge import read_events
 from companion.mavlink.codec import MavCodec
 from companion.mavlink.flavour import Flavour
+from companion.security.envelope import split
 from companion.swarm.bus import parse_broker_url
 from companion.swarm.codec import decode_status
 from companion.swarm.topics import Topics
@@ -74,7 +75,8 @@ class Watch:
                     async for m in c.messages:
                         parsed = self.topics.parse(str(m.topic))
                         if parsed and isinstance(m.payload, bytes) and m.payload:
-                            self.status[parsed[0]] = decode_status(m.payload)
+                            # an observer: the signature is the companions' to check
+                            self.status[parsed[0]] = decode_status(split(m.payload)[0])
             except aiomqtt.MqttError:
                 await asyncio.sleep(0.2)
 
@@ -274,10 +276,12 @@ async def test_swarm_land_command_lands_every_vehicle(tmp_path: Path, mosquitto:
     async with asyncio.TaskGroup() as tg:
         w = tg.create_task(watch.run())
         await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
-        async with aiomqtt.Client("127.0.0.1", mosquitto.port) as raw:
-            await raw.publish(
-                "iapf/demo/cmd", b'{"ver":1,"kind":"cmd","cmd":"land","from":"operator"}', qos=1
-            )
+        # the operator's signed command, with the key `iapf run` made in the run folder
+        op = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "companion", "security", "command", str(DEMO), "land",
+            "--broker", mosquitto.url, "--keys", str(out / "keys"), cwd=ROOT,
+        )  # fmt: skip
+        assert await op.wait() == 0
         rc, text = await finish(proc)
         w.cancel()
     assert rc == 1, text  # the mission was not completed
