@@ -276,3 +276,24 @@ def test_password_never_shows_in_urls_or_errors() -> None:
     with pytest.raises(UsageError) as info:
         parse_broker_url("mqtts://op:s3cret@broker.example")
     assert "s3cret" not in str(info.value)
+
+
+async def test_embedded_broker_with_password_file_and_tls(tmp_path: Path) -> None:
+    from pwdlib import PasswordHash
+    from pwdlib.hashers.argon2 import Argon2Hasher
+
+    from companion.swarm.broker import embedded_broker
+
+    ca, cert, key = _tls_files(tmp_path)
+    pw = tmp_path / "passwords"
+    pw.write_text(f"L:{PasswordHash((Argon2Hasher(),)).hash('pw-of-L')}\n")
+    port = free_tcp_port()
+    async with embedded_broker(port, password_file=pw, certfile=cert, keyfile=key):
+        good = parse_broker_url(f"mqtts://L:pw-of-L@127.0.0.1:{port}", ca_file=ca)
+        async with SwarmBus(good, TOPICS, "L", []) as bus:
+            assert await bus.wait_connected(10.0)
+        for user, password in ((None, None), ("L", "wrong")):
+            with pytest.raises(aiomqtt.MqttError):
+                async with aiomqtt.Client("127.0.0.1", port, username=user, password=password,
+                                          tls_context=good.tls_context(), timeout=5.0):  # fmt: skip
+                    pass

@@ -7,6 +7,7 @@ a companion killed mid-flight, the broker restarted mid-flight, garbage on both 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -18,6 +19,7 @@ from typing import Any
 import aiomqtt
 import numpy as np
 
+from companion.errors import MalformedMessage
 from companion.fly.merge import read_events
 from companion.mavlink.codec import MavCodec
 from companion.mavlink.flavour import Flavour
@@ -76,7 +78,8 @@ class Watch:
                         parsed = self.topics.parse(str(m.topic))
                         if parsed and isinstance(m.payload, bytes) and m.payload:
                             # an observer: the signature is the companions' to check
-                            self.status[parsed[0]] = decode_status(split(m.payload)[0])
+                            with contextlib.suppress(MalformedMessage):  # attack tests' garbage
+                                self.status[parsed[0]] = decode_status(split(m.payload)[0])
             except aiomqtt.MqttError:
                 await asyncio.sleep(0.2)
 
