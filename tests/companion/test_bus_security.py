@@ -9,6 +9,7 @@ import ipaddress
 import secrets
 import shutil
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -297,3 +298,42 @@ async def test_embedded_broker_with_password_file_and_tls(tmp_path: Path) -> Non
                 async with aiomqtt.Client("127.0.0.1", port, username=user, password=password,
                                           tls_context=good.tls_context(), timeout=5.0):  # fmt: skip
                     pass
+
+
+def test_run_passes_broker_credentials_in_the_environment_only(tmp_path: Path) -> None:
+    from companion.fly.supervisor import RunOptions, Supervisor
+    from companion.mission import load_mission
+
+    root = Path(__file__).resolve().parents[2]
+    mission = load_mission(root / "missions" / "demo.yaml")
+    opts = RunOptions(mission_path=root / "missions" / "demo.yaml", out_dir=tmp_path / "run",
+                      broker="mqtts://op:s3cret@127.0.0.1:8883")  # fmt: skip
+    sup = Supervisor(mission, opts)
+    argv = sup._security_argv()
+    url_arg = sup._broker_arg(opts.broker or "")
+    assert "s3cret" not in " ".join([*argv, url_arg]) and url_arg == "mqtts://127.0.0.1:8883"
+    assert sup._child_env is not None
+    assert sup._child_env["IAPF_BROKER_USERNAME"] == "op"
+    assert sup._child_env["IAPF_BROKER_PASSWORD"] == "s3cret"
+    # and signs by default, with fresh keys in the run folder
+    assert argv[-2:] == ["--keys", str(tmp_path / "run" / "keys")]
+    assert (tmp_path / "run" / "keys" / "swarm.keys").is_file()
+
+
+def test_security_mosquitto_command_writes_hashed_passwords(tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parents[2]
+    r = subprocess.run(
+        [sys.executable, "-m", "companion", "security", "mosquitto",
+         str(root / "missions" / "demo.yaml"), "--out", str(tmp_path / "m")],
+        capture_output=True, text=True, cwd=root, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    creds = {u: (tmp_path / "m" / "credentials" / u).read_text().strip() for u in (*IDS, OPERATOR)}
+    hashed = (tmp_path / "m" / "passwords").read_text()
+    for user, line in creds.items():
+        password = line.split(":", 1)[1]
+        assert len(password) >= 20 and password not in hashed and password not in r.stdout
+        assert f"{user}:$7$101$" in hashed
+        assert (tmp_path / "m" / "credentials" / user).stat().st_mode & 0o077 == 0
+    acl = (tmp_path / "m" / "acl").read_text()
+    assert "user F1\ntopic write iapf/demo/F1/state\ntopic write iapf/demo/F1/status\n" in acl

@@ -69,6 +69,7 @@ async def solo_companion(
             comp = await asyncio.create_subprocess_exec(
                 sys.executable, "-m", "companion", "companion", "--mission", str(path),
                 "--vehicle", "L", "--connect", url, "--broker", broker.url, "--log", str(logs),
+                "--insecure",
                 stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
             )  # fmt: skip
             try:
