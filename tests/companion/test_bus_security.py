@@ -32,7 +32,7 @@ from companion.swarm import codec
 from companion.swarm.bus import SwarmBus, parse_broker_url
 from companion.swarm.codec import StateMsg
 from companion.swarm.topics import Topics
-from tests.companion.conftest import _port_open
+from tests.companion.conftest import Mosquitto, _port_open
 from tests.support import free_tcp_port, wait_until
 
 IDS = ("L", "F1", "F2")
@@ -337,3 +337,30 @@ def test_security_mosquitto_command_writes_hashed_passwords(tmp_path: Path) -> N
         assert (tmp_path / "m" / "credentials" / user).stat().st_mode & 0o077 == 0
     acl = (tmp_path / "m" / "acl").read_text()
     assert "user F1\ntopic write iapf/demo/F1/state\ntopic write iapf/demo/F1/status\n" in acl
+
+
+async def test_future_stamped_state_cannot_freeze_an_unsigned_bus(mosquitto: Mosquitto) -> None:
+    """Even with --insecure, the issue's attack (one leader state 10^6 s ahead, after which
+    every real state was out of order) is dropped as ``future``."""
+    b = parse_broker_url(mosquitto.url)
+    now = {"t": 100.0}
+    async with (
+        SwarmBus(b, TOPICS, "L", ["F1"]) as lead,
+        SwarmBus(b, TOPICS, "F1", ["L"], future_limit=lambda vid: now["t"] + 2.0) as fol,
+    ):
+        assert await lead.wait_connected(10.0) and await fol.wait_connected(10.0)
+
+        def flowing() -> bool:
+            now["t"] += 0.1
+            lead.publish_state(state("L", now["t"]))
+            return "L" in fol.neighbours and fol.neighbours["L"].t_s >= now["t"] - 1.0
+
+        await wait_until(flowing, 10.0, "L's states flow")
+        async with aiomqtt.Client(b.host, b.port) as raw:
+            await raw.publish(
+                TOPICS.state("L"), codec.encode_state(state("L", now["t"] + 1e6)), qos=1
+            )
+        await wait_until(lambda: fol.counters["dropped_future"] == 1, 10.0, "future dropped")
+        start = now["t"]
+        await wait_until(lambda: flowing() and now["t"] > start + 1.0, 10.0, "still flowing")
+        assert fol.counters["out_of_order"] == 0
