@@ -18,6 +18,7 @@ from companion import __version__
 # Module names under companion.cli, in the order `iapf --help` lists them.
 SUBCOMMANDS = (
     "check", "simulate", "emulate", "companion", "run", "homes", "report", "signing_key",
+    "security",
 )  # fmt: skip
 
 
