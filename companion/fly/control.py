@@ -15,7 +15,7 @@ from companion.core.params import with_extra_balls
 from companion.core.types import BoolArray, ControlParams, EscapeState, FloatArray
 
 Mode = Literal["hold_point", "assemble", "go"]
-DELAY_OK_S = 0.2  # command delay up to which the position correction keeps its full gain
+DELAY_OK_S = 0.4  # command delay up to which the position correction keeps its full gain
 # the governor: above this command delay the reference's speed and acceleration limits fall
 # as GOVERNOR_DELAY_S / delay (not below GOVERNOR_MIN), so what the vehicle does in the time
 # it is blind (speed x delay, acceleration x delay^2 / 2) stays what it is at this delay
