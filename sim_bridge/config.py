@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ from .faults import FaultConfig
 from .geo import Geodetic
 from .physics import F64
 
+PROG_ENV = "SIM_BRIDGE_PROG"  # the command name in usage lines (`iapf emulate` sets it)
 DEFAULT_ORIGIN = Geodetic(47.397742, 8.545594, 488.0)  # PX4 SITL's default home
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 
@@ -138,7 +140,7 @@ def _wind(text: str) -> tuple[float, float]:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m sim_bridge",
+        prog=os.environ.get(PROG_ENV, "python -m sim_bridge"),
         description="MAVLink point-mass emulator: N vehicles that speak like PX4 or ArduCopter, "
         "one UDP socket each on 127.0.0.1.",
     )

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import os
+import shutil
 import time
 from collections.abc import Awaitable, Callable
 
@@ -30,3 +32,14 @@ async def wait_until(
 def free_udp_port_range(count: int) -> int:
     """A base port such that base..base+count-1 are all free UDP ports on 127.0.0.1."""
     return free_udp_base(count)
+
+
+# Debian and Ubuntu install the broker in /usr/sbin, which is not on a normal user's PATH.
+MOSQUITTO_DIRS = ("/usr/sbin", "/usr/local/sbin", "/opt/homebrew/sbin")
+
+
+def mosquitto_binary() -> str | None:
+    """The mosquitto executable: on PATH, else where distributions put it; None when absent."""
+    return shutil.which("mosquitto") or shutil.which(
+        "mosquitto", path=os.pathsep.join(MOSQUITTO_DIRS)
+    )

@@ -14,6 +14,7 @@ import sys
 from collections.abc import Sequence
 
 from companion import __version__
+from companion.cli.common import Parser
 
 # Module names under companion.cli, in the order `iapf --help` lists them.
 SUBCOMMANDS = ("check", "simulate", "emulate", "companion", "run", "homes", "report")
@@ -28,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)"
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for name in SUBCOMMANDS:
         try:
             module = importlib.import_module(f"companion.cli.{name}")

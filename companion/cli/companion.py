@@ -26,14 +26,32 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "serial:///dev/ttyACM0:57600",
     )
     p.add_argument("--broker", required=True, help="swarm broker, mqtt://HOST:PORT")
-    p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
-    p.add_argument("--no-arm", action="store_true", help="wait for a pilot to arm and take off")
-    p.add_argument("--log", type=Path, default=None, help="folder for this vehicle's logs")
-    p.add_argument("--rate", type=float, default=25.0, help="control rate [Hz of vehicle time]")
     p.add_argument(
-        "--state-rate", type=float, default=10.0, help="state messages on the bus [Hz], >= 10"
+        "--link",
+        choices=("pymavlink", "mavsdk"),
+        default="pymavlink",
+        help="MAVLink backend (mavsdk: PX4 only)",
     )
-    p.add_argument("--escape", choices=("none", "rotating"), default=None)
+    p.add_argument("--no-arm", action="store_true", help="wait for a pilot to arm and take off")
+    p.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="folder for this vehicle's logs (default: no logs)",
+    )
+    p.add_argument(
+        "--rate", type=float, default=25.0, help="control rate, 20..100 [Hz of vehicle time]"
+    )
+    p.add_argument(
+        "--state-rate", type=float, default=10.0, help="state messages on the bus [Hz], 10..--rate"
+    )
+    p.add_argument(
+        "--escape",
+        choices=("none", "rotating"),
+        default=None,
+        help="local-minimum escape: none = traditional APF, rotating = IAPF (default: the file's)",
+    )
     p.add_argument(
         "--raise-limits",
         action="store_true",

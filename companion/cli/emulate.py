@@ -10,6 +10,8 @@ import argparse
 import os
 import sys
 
+PROG_ENV = "SIM_BRIDGE_PROG"  # = sim_bridge.config.PROG_ENV (no import: they meet on the wire)
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = sub.add_parser(
@@ -26,5 +28,6 @@ def run(args: argparse.Namespace) -> int:
     argv = [sys.executable, "-m", "sim_bridge", *args.args]
     sys.stdout.flush()
     sys.stderr.flush()
-    os.execv(sys.executable, argv)
+    env = {**os.environ, PROG_ENV: "iapf emulate"}  # its usage and errors name this command
+    os.execve(sys.executable, argv, env)
     return 0  # not reached

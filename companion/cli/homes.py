@@ -24,12 +24,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         ),
     )
     p.add_argument("file", type=Path, metavar="MISSION", help="mission YAML file")
-    p.add_argument("--format", choices=FORMATS, default="ardupilot")
+    p.add_argument("--format", choices=FORMATS, default="ardupilot", help="output format")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from companion.fly.sitl import mission_homes
+
     mission = load_or_report(args.file)
     if mission is None:
         return 2

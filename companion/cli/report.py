@@ -29,14 +29,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         ),
     )
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="the run folder")
-    p.add_argument("--mission", type=Path, default=None, metavar="FILE", help="mission YAML file")
+    p.add_argument(
+        "--mission",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="mission YAML file (default: RUN_DIR/mission.yaml, else the one in run.json)",
+    )
     p.add_argument(
         "--escape",
         choices=("none", "rotating"),
         default=None,
         help="escape method flown (default: the recorded one, else the mission's)",
     )
-    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (faster)")
     p.set_defaults(func=run)
 
 

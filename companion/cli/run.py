@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Literal
 
-from companion.cli.common import load_or_report
+from companion.cli.common import load_or_report, out_dir_problem
 from companion.errors import IapfError, UsageError
 
 # The firmware's environment variables (companion.fly.sitl.ENV_VARS; imported lazily, it is heavy)
@@ -41,14 +41,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=None,
         metavar="PATH",
         help=f"ArduCopter SITL: a folder with arducopter + copter.parm, or the binary "
-        f"[env {ENV_VARS['arducopter']}]",
+        f"(default: env {ENV_VARS['arducopter']})",
     )
     p.add_argument(
         "--px4",
         type=Path,
         default=None,
         metavar="PATH",
-        help=f"PX4 SITL: the build folder with bin/px4 and etc/ [env {ENV_VARS['px4']}]",
+        help=f"PX4 SITL: the build folder with bin/px4 and etc/ (default: env {ENV_VARS['px4']})",
     )
     p.add_argument(
         "--fidelity",
@@ -68,31 +68,73 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--speedup",
         type=float,
         default=1.0,
-        help="simulated time / wall time (emulator only: SITL runs in real time)",
+        metavar="S",
+        help="speed-up, 0.1..50 [simulated s / wall s] (emulator only: SITL runs in real time)",
     )
-    p.add_argument("--broker", default=None, help="use this broker (mqtt://HOST:PORT)")
+    p.add_argument(
+        "--broker",
+        default=None,
+        metavar="URL",
+        help="use this broker, mqtt://HOST:PORT (default: start the embedded amqtt broker on a "
+        "free 127.0.0.1 port)",
+    )
     p.add_argument(
         "--autopilot",
         choices=("px4", "ardupilot"),
         default=None,
-        help="emulator personality [px4]; with --sim it follows the firmware",
+        help="the autopilot the emulator speaks like (default: px4); with --sim it follows "
+        "the firmware",
     )
-    p.add_argument("--escape", choices=("none", "rotating"), default=None)
-    p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
-    p.add_argument("--rate", type=float, default=25.0, help="companion control rate [Hz]")
-    p.add_argument("--state-rate", type=float, default=10.0, help="companion state messages [Hz]")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder")
-    p.add_argument("--base-port", type=int, default=None, help="first emulator UDP port")
     p.add_argument(
-        "--gcs-port", type=int, default=None, help="emulator also streams to 127.0.0.1:PORT (QGC)"
+        "--escape",
+        choices=("none", "rotating"),
+        default=None,
+        help="local-minimum escape: none = traditional APF, rotating = IAPF (default: the file's)",
+    )
+    p.add_argument(
+        "--link",
+        choices=("pymavlink", "mavsdk"),
+        default="pymavlink",
+        help="the companions' MAVLink backend (mavsdk: PX4 only)",
+    )
+    p.add_argument("--rate", type=float, default=25.0, help="companion control rate [Hz]")
+    p.add_argument(
+        "--state-rate", type=float, default=10.0, help="companion state messages on the bus [Hz]"
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="run folder (default: runs/<mission>-<run|arducopter|px4>-<escape>/)",
+    )
+    p.add_argument(
+        "--base-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="first emulator UDP port (default: a free run of ports)",
+    )
+    p.add_argument(
+        "--gcs-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="emulator also streams to 127.0.0.1:PORT for QGroundControl (default: none)",
     )
     p.add_argument(
         "--keep-autopilot-limits",
         action="store_true",
         help="do not configure the emulated autopilots' speed/acceleration limits for the mission",
     )
-    p.add_argument("--no-plots", action="store_true")
-    p.add_argument("--timeout", type=float, default=None, help="give up after this many wall s")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (faster)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="give up after this many wall s [s] (default: 120 + (t_max_s + 180) / speedup)",
+    )
     p.set_defaults(func=run)
 
 
@@ -127,7 +169,10 @@ def run(args: argparse.Namespace) -> int:
     mission = load_or_report(args.file)
     if mission is None:
         return 2
-    why = sim_problem(args)
+    escape = args.escape or mission.escape.method
+    kind = "run" if args.sim == "emulator" else args.sim
+    out: Path = args.out or Path("runs") / f"{mission.name}-{kind}-{escape}"
+    why = sim_problem(args) or out_dir_problem(out)
     if why is not None:
         print(f"iapf run: {why}", file=sys.stderr)
         return 2
@@ -151,9 +196,6 @@ def run(args: argparse.Namespace) -> int:
             firmware = find_firmware(args.sim, getattr(args, args.sim))
             check_instances(args.sim, args.sitl_instance_base, len(mission.vehicles))
 
-        escape = args.escape or mission.escape.method
-        kind = "run" if args.sim == "emulator" else args.sim
-        out = args.out or Path("runs") / f"{mission.name}-{kind}-{escape}"
         opts = RunOptions(
             mission_path=args.file,
             out_dir=out,

@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from companion.cli.common import load_or_report
+from companion.cli.common import load_or_report, out_dir_problem
+
+if TYPE_CHECKING:
+    from companion.mission import Mission
+    from companion.report.simrun import SimRun
 
 EscapeMethod = Literal["none", "rotating"]
 
@@ -54,7 +60,6 @@ def succeeded(summary: dict[str, Any]) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.report.simrun import run_simulation
     from companion.report.writer import write_report
 
     mission = load_or_report(args.file)
@@ -62,8 +67,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     escape: EscapeMethod = args.escape or mission.escape.method
     out_dir: Path = args.out or Path("runs") / f"{mission.name}-{escape}"
+    why = out_dir_problem(out_dir)
+    if why is not None:
+        print(f"iapf simulate: {why}", file=sys.stderr)
+        return 2
 
-    run_ = run_simulation(mission, escape)
+    console = Console(highlight=False)
+    run_ = _simulate_with_progress(mission, escape, Console(stderr=True, highlight=False))
     summary = write_report(
         out_dir,
         run_.mission,
@@ -72,12 +82,32 @@ def run(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
         **run_.report_fields(),
     )
-    console = Console(highlight=False)
     console.print(summary_table(summary))
     ok = succeeded(summary)
     verdict = "[bold green]success[/]" if ok else "[bold red]FAILED[/]"
     console.print(f"{verdict}; report in {out_dir}/", soft_wrap=True)
     return 0 if ok else 1
+
+
+def _simulate_with_progress(mission: Mission, escape: EscapeMethod, console: Console) -> SimRun:
+    """The simulation, with a progress bar over t_max_s on a terminal (nothing otherwise)."""
+    from companion.report.simrun import run_simulation
+
+    columns = (
+        TextColumn("simulating {task.description}"),
+        BarColumn(),
+        TextColumn("t = {task.completed:6.1f} / {task.total:.0f} s (simulated)"),
+        TextColumn("leader to target {task.fields[dist]:6.1f} m"),
+        TimeElapsedColumn(),
+    )
+    with Progress(*columns, console=console, transient=True,
+                  disable=not console.is_terminal) as bar:  # fmt: skip
+        task = bar.add_task(mission.name, total=mission.sim.t_max_s, dist=float("nan"))
+
+        def on_sample(t_s: float, dist_m: float) -> None:
+            bar.update(task, completed=t_s, dist=dist_m)
+
+        return run_simulation(mission, escape, progress=on_sample)
 
 
 def _num(value: Any, unit: str, digits: int = 2) -> str:

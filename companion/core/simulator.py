@@ -9,6 +9,7 @@ the leader has made no progress for ``sim.stall_stop_s`` and no escape is left t
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -121,8 +122,20 @@ class _Recorder:
         )
 
 
-def simulate(mission: Mission, *, escape: Literal["none", "rotating"] | None = None) -> SimResult:
-    """Simulate ``mission`` (escape method from the file unless ``escape`` is given)."""
+# Called at every sample with (simulated time [s], leader's distance to the target [m]).
+ProgressFn = Callable[[float, float], None]
+
+
+def simulate(
+    mission: Mission,
+    *,
+    escape: Literal["none", "rotating"] | None = None,
+    progress: ProgressFn | None = None,
+) -> SimResult:
+    """Simulate ``mission`` (escape method from the file unless ``escape`` is given).
+
+    ``progress``, if given, sees every sample (a progress bar; it must not change anything).
+    """
     p = control_params(mission, escape=escape)
     sim = mission.sim
     lead = p.leader
@@ -149,6 +162,8 @@ def simulate(mission: Mission, *, escape: Literal["none", "rotating"] | None = N
         if t >= next_sample - eps:
             rec.add(t, q, v, out)
             next_sample += period
+            if progress is not None:
+                progress(t, float(np.linalg.norm(q[lead] - target)))
         clear = float(out.clearance_m.min())
         sep = float(out.neighbour_m.min()) if p.n > 1 else math.inf
         min_clear = min(min_clear, clear)

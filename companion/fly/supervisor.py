@@ -26,6 +26,7 @@ import numpy as np
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
+from rich.text import Text
 
 from companion.core.params import control_params
 from companion.errors import MalformedMessage, UsageError
@@ -185,6 +186,7 @@ class Progress:
         self.states: dict[str, StateMsg] = {}
         self.statuses: dict[str, StatusMsg] = {}
         self.d0: float | None = None
+        self.broker_url = ""  # shown in the table's title
 
     def on_message(self, topics: Topics, topic: str, payload: bytes) -> tuple[str, str] | None:
         parsed = topics.parse(topic)
@@ -211,7 +213,7 @@ class Progress:
         lead = self.mission.leader_index
         target = np.asarray(self.mission.target_m)
         lead_state = self.states.get(ids[lead])
-        title = f"{self.mission.name}  t={wall_s:5.1f} s wall"
+        title = f"{self.mission.name}  broker {self.broker_url or '-'}  t = {wall_s:5.1f} s (wall)"
         if lead_state is not None:
             d = float(np.linalg.norm(np.asarray(lead_state.q_m) - target))
             if self.d0 is None and lead_state.phase == "go":
@@ -219,9 +221,10 @@ class Progress:
             if self.d0:
                 pct = 100.0 * max(0.0, 1.0 - d / self.d0)
                 title += f"   leader to target: {d:6.1f} m ({pct:3.0f} %)"
-        t = Table(title=title, title_justify="left")
+        t = Table(title=title, title_justify="left", min_width=len(title))  # title on one line
         for col in ("vehicle", "phase", "x [m]", "y [m]", "z [m]", "|v| [m/s]", "slot err [m]"):
-            t.add_column(col, justify="right" if "[" in col else "left")
+            # plain text: "[m]" would be read as markup and vanish; never wrapped
+            t.add_column(Text(col), justify="right" if "[" in col else "left", min_width=len(col))
         for j, vid in enumerate(ids):
             st = self.states.get(vid)
             su = self.statuses.get(vid)
@@ -451,6 +454,8 @@ class Supervisor:
             for c in companions:
                 await c.wait()
 
+        self.progress.broker_url = broker_url
+        self.console.print(f"swarm broker: {broker_url} (mission {self.mission.name})")
         live: Live | None = None
         if self.console.is_terminal:
             live = Live(self.progress.table(0.0), console=self.console, refresh_per_second=4)
@@ -507,6 +512,18 @@ class Supervisor:
 
     timed_out = False
 
+    def stop_reason(self) -> str:
+        """Why the run ended: "interrupted", "timeout", else the leader's outcome ("success"
+        or its one-line reason) as its companion published it."""
+        if self.interrupted:
+            return "interrupted"
+        if self.timed_out:
+            return "timeout"
+        lead = self.progress.statuses.get(self.mission.vehicle_ids[self.mission.leader_index])
+        if lead is not None and lead.detail:
+            return lead.detail.removeprefix("exited: ")
+        return "companions exited"
+
     def _report(self, vdirs: dict[str, Path], rcs: dict[str, int | None], wall: float) -> int:
         from companion.cli.simulate import succeeded, summary_table
         from companion.report.writer import write_report
@@ -521,9 +538,8 @@ class Supervisor:
                     f"(log: {vdirs[vid] / 'companion.log'})"
                 )
         if traj is None:
-            self.console.print(
-                f"[bold red]FAILED[/]: the swarm never reached the go phase; logs in {out}/"
-            )
+            verdict = "[bold yellow]interrupted[/]" if self.interrupted else "[bold red]FAILED[/]"
+            self.console.print(f"{verdict}: the swarm never reached the go phase; logs in {out}/")
             return 130 if self.interrupted else 1
         summary = write_report(
             out,
@@ -537,11 +553,14 @@ class Supervisor:
             link=self.opts.link,
             speedup=self.opts.speedup,
             companion_exit_status=rcs,
+            stop_reason=self.stop_reason(),
             **flight_stats(mission, vdirs),
         )
         self.console.print(summary_table(summary))
         ok = succeeded(summary) and all(rc == 0 for rc in rcs.values())
         verdict = "[bold green]success[/]" if ok else "[bold red]FAILED[/]"
+        if self.interrupted:
+            verdict = "[bold yellow]interrupted[/]"
         self.console.print(f"{verdict}; report in {out}/", soft_wrap=True)
         if self.interrupted:
             return 130

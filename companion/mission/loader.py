@@ -176,6 +176,8 @@ def format_error(err: Mapping[str, Any]) -> str:
         return f"{path}: unknown field{allowed}"
     if kind == "tuple_type":  # YAML has lists, not tuples
         msg = "expected a list"
+    elif kind in ("model_type", "model_attributes_type", "dict_type"):  # not pydantic's class
+        msg = "expected a mapping"
     elif msg.startswith("Input should be "):
         msg = "expected " + msg[len("Input should be ") :]
     elif msg.startswith("Value error, "):

@@ -94,8 +94,15 @@ class RandomObstacles(_Model):
 
 
 class Obstacles(_Model):
+    """``obstacles: []`` (none) and ``obstacles: [BALL, ...]`` are short for ``balls:``."""
+
     balls: tuple[Ball, ...] = ()
     random: RandomObstacles | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _list_is_balls(cls, data: object) -> object:
+        return {"balls": data} if isinstance(data, list) else data
 
 
 class Graph(_Model):
@@ -143,7 +150,7 @@ class Limits(_Model):
 class Escape(_Model):
     """The local-minimum escape: ``none`` is traditional APF, ``rotating`` the paper's IAPF."""
 
-    method: Literal["none", "rotating"] = "rotating"
+    method: Literal["none", "rotating"] = "rotating"  # ``escape: none`` is short for this
     stall_speed_m_s: NonNegNum = 0.3
     confirm_s: NonNegNum = 0.5
     progress_window_s: PosNum = 4.0
@@ -156,6 +163,11 @@ class Escape(_Model):
     magnitude_ratio: NonNegNum = 1.0
     magnitude_cap_m_s2: PosNum = 10.0
     follower_min_error_m: NonNegNum = 6.0  # a follower closer than this to its slot never triggers
+
+    @model_validator(mode="before")
+    @classmethod
+    def _name_is_method(cls, data: object) -> object:
+        return {"method": data} if isinstance(data, str) else data
 
 
 class Tolerances(_Model):

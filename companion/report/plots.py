@@ -1,8 +1,13 @@
 """PNG plots of a run in the style of the paper's Fig. 3-5 (matplotlib, Agg backend, no display).
 
-- trajectories_3d.png: 3-D paths of all vehicles among the shaded obstacle balls (equal scale)
+- trajectories_3d.png: 3-D paths of all vehicles among the shaded obstacle balls (equal
+                       horizontal scale, height stretched when it is flat so climbs show)
 - tracking_errors.png: each follower's formation tracking error ||q_i - s_i|| over time
 - top_view.png:        the same paths seen from above, obstacles as discs
+- side_view.png:       altitude against distance along the leader's start -> target line
+
+Legends sit outside the axes, so they never cover a path. Followers alternate solid and
+dashed lines, so two mirrored followers whose paths coincide in a view stay apart.
 - escape.png:          when each vehicle's rotating field was on (only if it ever was)
 """
 
@@ -30,6 +35,11 @@ OBSTACLE_COLOUR = "#8fa3b8"
 DPI = 120
 # Above this many balls the 3-D plot draws markers instead of shaded spheres (speed).
 MAX_SHADED_BALLS = 150
+# The 3-D box is at least this tall relative to its longest side: a 15 m climb over 200 m
+# would otherwise be a flat line.
+MIN_HEIGHT_ASPECT = 0.3
+FOLLOWER_STYLES = ("-", "--")
+LEGEND_ROWS = 24  # entries per legend column
 
 
 def _follower_colours(n: int) -> list[Any]:
@@ -41,6 +51,30 @@ def _follower_colours(n: int) -> list[Any]:
 def _colours(tr: Trajectory) -> list[Any]:
     followers = iter(_follower_colours(tr.n_vehicles))
     return [LEADER_COLOUR if i == tr.leader else next(followers) for i in range(tr.n_vehicles)]
+
+
+def _styles(tr: Trajectory) -> list[str]:
+    """Line style per vehicle: the leader solid, followers alternating solid / dashed."""
+    out, k = [], 0
+    for i in range(tr.n_vehicles):
+        if i == tr.leader:
+            out.append("-")
+        else:
+            out.append(FOLLOWER_STYLES[k % len(FOLLOWER_STYLES)])
+            k += 1
+    return out
+
+
+def _legend(ax: Any, entries: int) -> None:
+    """The legend to the right of the axes, one column per LEGEND_ROWS entries."""
+    ax.legend(
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0.0,
+        fontsize=8,
+        ncol=max(1, -(-entries // LEGEND_ROWS)),
+        framealpha=0.85,
+    )
 
 
 def _bounds(tr: Trajectory, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
@@ -87,7 +121,7 @@ def plot_trajectories_3d(
     ax: Any = fig.add_subplot(projection="3d")
     lo, hi = _bounds(tr, scene)
     _draw_balls(ax, scene, lo, hi)
-    colours = _colours(tr)
+    colours, styles = _colours(tr), _styles(tr)
     for i, vid in enumerate(tr.vehicle_ids):
         q = tr.q_m[:, i]
         lead = i == tr.leader
@@ -96,6 +130,7 @@ def plot_trajectories_3d(
             q[:, 1],
             q[:, 2],
             color=colours[i],
+            ls=styles[i],
             lw=2.4 if lead else 1.2,
             zorder=10 if lead else 5,
             label=f"{vid} (leader)" if lead else vid,
@@ -132,14 +167,18 @@ def plot_trajectories_3d(
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])
     span = np.maximum(hi - lo, 1e-6)
-    ax.set_box_aspect(tuple(span / span.max()), zoom=1.15)
+    aspect = span / span.max()
+    stretch = max(1.0, MIN_HEIGHT_ASPECT / aspect[2])
+    aspect[2] *= stretch
+    ax.set_box_aspect(tuple(aspect), zoom=1.15)
     ax.set_xlabel("x east [m]", labelpad=10)
     ax.set_ylabel("y north [m]", labelpad=8)
-    ax.set_zlabel("z up [m]", labelpad=6)
-    for axis, extent in zip((ax.xaxis, ax.yaxis, ax.zaxis), span / span.max(), strict=True):
+    zlabel = "z up [m]" if stretch == 1.0 else f"z up [m] (x{stretch:.1f})"
+    ax.set_zlabel(zlabel, labelpad=6)
+    for axis, extent in zip((ax.xaxis, ax.yaxis, ax.zaxis), aspect, strict=True):
         axis.set_major_locator(MaxNLocator(nbins=max(2, round(7 * float(extent))), integer=True))
     ax.view_init(elev=28, azim=-60)
-    ax.legend(loc="upper left", fontsize=8, ncol=2, framealpha=0.85)
+    _legend(ax, tr.n_vehicles + 1 + bool(contacts))
     _title(ax, title)
     fig.savefig(path, bbox_inches="tight", pad_inches=0.15)
     plt.close(fig)
@@ -199,12 +238,14 @@ def plot_top_view(
                     color=OBSTACLE_COLOUR,
                 )
             )
-    colours = _colours(tr)
+    colours, styles = _colours(tr), _styles(tr)
     for i, vid in enumerate(tr.vehicle_ids):
         q = tr.q_m[:, i]
         lead = i == tr.leader
         label = f"{vid} (leader)" if lead else vid
-        ax.plot(q[:, 0], q[:, 1], color=colours[i], lw=2.2 if lead else 1.0, label=label)
+        ax.plot(
+            q[:, 0], q[:, 1], color=colours[i], ls=styles[i], lw=2.2 if lead else 1.0, label=label
+        )
         seen = np.flatnonzero(np.all(np.isfinite(q), axis=1))
         if seen.size:
             ax.plot(*q[seen[0], :2], "o", color=colours[i], ms=4)
@@ -219,7 +260,63 @@ def plot_top_view(
     ax.set_xlabel("x east [m]")
     ax.set_ylabel("y north [m]")
     ax.grid(True, lw=0.3)
-    ax.legend(loc="best", fontsize=8, ncol=2, framealpha=0.85)
+    _legend(ax, tr.n_vehicles + 1 + bool(contacts))
+    _title(ax, title)
+    fig.savefig(path, bbox_inches="tight", pad_inches=0.1)
+    plt.close(fig)
+
+
+def _track_axis(tr: Trajectory, scene: Scene) -> np.ndarray:
+    """Unit horizontal vector from the leader's first seen position to the target."""
+    q = tr.q_m[:, tr.leader]
+    seen = np.flatnonzero(np.all(np.isfinite(q), axis=1))
+    start = q[seen[0]] if seen.size else np.zeros(3)
+    d = scene.target_m - start
+    d[2] = 0.0
+    n = float(np.linalg.norm(d))
+    return d / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+
+
+def plot_side_view(
+    path: Path,
+    tr: Trajectory,
+    scene: Scene,
+    *,
+    title: str = "",
+    contacts: Sequence[Contact] = (),
+) -> None:
+    """Altitude over the distance along the leader's start -> target line (horizontal)."""
+    axis = _track_axis(tr, scene)
+    q0 = tr.q_m[:, tr.leader]
+    seen = np.flatnonzero(np.all(np.isfinite(q0), axis=1))
+    origin = q0[seen[0]] if seen.size else np.zeros(3)
+
+    def along(p: np.ndarray) -> np.ndarray:
+        return np.asarray((p - origin) @ axis)
+
+    fig, ax = plt.subplots(figsize=(9.0, 3.8), dpi=DPI)
+    for centre, radius in zip(scene.obstacle_centres_m, scene.obstacle_radii_m, strict=True):
+        ax.add_patch(Circle((float(along(centre)), centre[2]), radius, color=OBSTACLE_COLOUR,
+                            alpha=0.35))  # fmt: skip
+    colours, styles = _colours(tr), _styles(tr)
+    for i, vid in enumerate(tr.vehicle_ids):
+        q = tr.q_m[:, i]
+        lead = i == tr.leader
+        ax.plot(along(q), q[:, 2], color=colours[i], ls=styles[i], lw=2.2 if lead else 1.0,
+                label=f"{vid} (leader)" if lead else vid)  # fmt: skip
+    ax.plot(along(scene.target_m), scene.target_m[2], "*", color="gold", mec="black", ms=15,
+            label="target")  # fmt: skip
+    if contacts:
+        c = np.asarray(contacts, dtype=float)
+        ax.plot(along(c), c[:, 2], "x", color="red", ms=9, mew=2, label="collision")
+    z = tr.q_m[..., 2][np.isfinite(tr.q_m[..., 2])]
+    top = max(float(z.max()) if z.size else 0.0, float(scene.target_m[2])) * 1.15 + 1.0
+    ax.set_ylim(min(0.0, float(z.min()) if z.size else 0.0), top)
+    ax.axhline(0.0, color="#8b6f47", lw=1.0)
+    ax.set_xlabel("distance along start -> target [m]")
+    ax.set_ylabel("z up [m]")
+    ax.grid(True, lw=0.3)
+    _legend(ax, tr.n_vehicles + 1 + bool(contacts))
     _title(ax, title)
     fig.savefig(path, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
@@ -228,11 +325,10 @@ def plot_top_view(
 def plot_tracking_errors(path: Path, tr: Trajectory, *, title: str = "") -> None:
     fig, ax = plt.subplots(figsize=(8.0, 4.2), dpi=DPI)
     followers = [i for i in range(tr.n_vehicles) if i != tr.leader]
-    colours = _colours(tr)
+    colours, styles = _colours(tr), _styles(tr)
     for i in followers:
-        ax.plot(
-            tr.t_s, tr.tracking_error_m[:, i], color=colours[i], lw=1.2, label=tr.vehicle_ids[i]
-        )
+        ax.plot(tr.t_s, tr.tracking_error_m[:, i], color=colours[i], ls=styles[i], lw=1.2,
+                label=tr.vehicle_ids[i])  # fmt: skip
     if tr.escape_active[:, tr.leader].any():
         _shade_active(ax, tr.t_s, tr.escape_active[:, tr.leader], "leader's rotating field on")
     ax.set_xlabel("time [s]")
@@ -241,12 +337,11 @@ def plot_tracking_errors(path: Path, tr: Trajectory, *, title: str = "") -> None
     ax.set_ylim(bottom=0.0)
     ax.grid(True, lw=0.3)
     if followers:
-        ax.legend(loc="upper right", fontsize=8, ncol=min(5, len(followers) + 1))
+        _legend(ax, len(followers) + 1)
     else:
         ax.text(0.5, 0.5, "no followers", ha="center", transform=ax.transAxes)
     _title(ax, title)
-    fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
 
 
@@ -297,11 +392,12 @@ def write_plots(
 
     ``contacts``: positions where collision events began, marked with a red x.
     """
-    names = ["trajectories_3d.png", "top_view.png", "tracking_errors.png"]
+    names = ["trajectories_3d.png", "top_view.png", "side_view.png", "tracking_errors.png"]
     plot_trajectories_3d(out_dir / names[0], tr, scene, title=title, contacts=contacts)
     plot_top_view(out_dir / names[1], tr, scene, title=title, contacts=contacts)
-    plot_tracking_errors(out_dir / names[2], tr, title=title)
+    plot_side_view(out_dir / names[2], tr, scene, title=title, contacts=contacts)
+    plot_tracking_errors(out_dir / names[3], tr, title=title)
     if tr.escape_active.any():
         names.append("escape.png")
-        plot_escape(out_dir / names[3], tr, title=title)
+        plot_escape(out_dir / names[4], tr, title=title)
     return names

@@ -7,7 +7,7 @@ import time
 from dataclasses import dataclass, replace
 from typing import Any, Literal
 
-from companion.core.simulator import SimResult, simulate
+from companion.core.simulator import ProgressFn, SimResult, simulate
 from companion.mission.schema import Mission
 from companion.report.trajectory import Trajectory
 
@@ -36,12 +36,17 @@ def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def run_simulation(mission: Mission, escape: Literal["none", "rotating"] | None = None) -> SimRun:
-    """Simulate ``mission`` (escape from the file unless given) and time it on the wall clock."""
+def run_simulation(
+    mission: Mission,
+    escape: Literal["none", "rotating"] | None = None,
+    progress: ProgressFn | None = None,
+) -> SimRun:
+    """Simulate ``mission`` (escape from the file unless given) and time it on the wall clock;
+    ``progress`` sees every sample (companion.core.simulator.simulate)."""
     if escape is not None:
         mission = mission.with_escape(escape)
     started = time.perf_counter()
-    result = simulate(mission)
+    result = simulate(mission, progress=progress)
     wall = time.perf_counter() - started
     # The simulator tracks minima at every integration step, finer than it samples. Its
     # separation is between graph neighbours only: exact for all pairs when the graph is complete.

@@ -17,6 +17,7 @@ from companion.report.plots import write_plots
 from companion.report.trajectory import BoolArray, Trajectory
 
 SUMMARY_VERSION = 1
+SIGNIFICANT_DIGITS = 6  # of every float in summary.json (mm on km, 1e-6 of a ratio)
 # Every file a report folder can hold (others in the folder are left alone).
 REPORT_FILES = frozenset(
     {
@@ -25,6 +26,7 @@ REPORT_FILES = frozenset(
         "trajectory.csv",
         "trajectories_3d.png",
         "top_view.png",
+        "side_view.png",
         "tracking_errors.png",
         "escape.png",
     }
@@ -189,13 +191,13 @@ def _plot_title(summary: dict[str, Any]) -> str:
 
 
 def _jsonable(value: Any) -> Any:
-    """Plain JSON types: numpy scalars unwrapped, non-finite floats as null."""
+    """Plain JSON types: numpy scalars unwrapped, floats rounded, non-finite floats as null."""
     if isinstance(value, dict):
         return {str(k): _jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [_jsonable(v) for v in value]
     if isinstance(value, np.generic):
         value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
+    if isinstance(value, float):
+        return float(f"{value:.{SIGNIFICANT_DIGITS}g}") if math.isfinite(value) else None
     return value

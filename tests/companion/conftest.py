@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import asyncio
-import shutil
+import os
 import socket
 import subprocess
 import time
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.support import free_tcp_port
+from tests.support import free_tcp_port, mosquitto_binary
 
 
 def _port_open(port: int) -> bool:
@@ -28,6 +28,7 @@ class Mosquitto:
 
     port: int
     conf: Path
+    binary: str = "mosquitto"
     proc: subprocess.Popen[bytes] | None = None
 
     @property
@@ -36,7 +37,7 @@ class Mosquitto:
 
     def start(self) -> None:
         self.proc = subprocess.Popen(
-            ["mosquitto", "-c", str(self.conf)],
+            [self.binary, "-c", str(self.conf)],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -55,12 +56,19 @@ class Mosquitto:
 
 @pytest.fixture(scope="module")
 def mosquitto(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Mosquitto]:
-    if shutil.which("mosquitto") is None:
-        pytest.fail("mosquitto is not installed (.ci/run installs it)")
+    binary = mosquitto_binary()
+    if binary is None:
+        why = (
+            "mosquitto not found (PATH, /usr/sbin): this test needs a second, independent "
+            "broker; install it (apt install mosquitto) to run it"
+        )
+        if os.environ.get("IAPF_REQUIRE_MOSQUITTO"):  # CI installs it: a skip there is a failure
+            pytest.fail(why)
+        pytest.skip(why)
     port = free_tcp_port()
     conf = tmp_path_factory.mktemp("mosquitto") / "mosquitto.conf"
     conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
-    m = Mosquitto(port, conf)
+    m = Mosquitto(port, conf, binary)
     m.start()
     try:
         yield m

@@ -258,6 +258,7 @@ async def test_sigint_holds_every_vehicle_stops_children_and_flushes_logs(tmp_pa
     finally:
         tr.close()
     assert rc == 130, text
+    assert "interrupted" in text and "FAILED" not in text
     assert len(kids) == 5  # broker, emulator, three companions
     assert not any(alive(pid) for pid in kids), "every child process stopped"
     for vid in ("L", "F1", "F2"):
@@ -286,6 +287,7 @@ async def test_swarm_land_command_lands_every_vehicle(tmp_path: Path, mosquitto:
         phases = [e["phase"] for e in events if e["event"] == "phase"]
         assert "land" in phases and phases[-1] == "done", (vid, phases)
         assert end_event(out, vid)["outcome"] == "swarm command land"
+    assert summary(out)["stop_reason"] == "swarm command land"
 
 
 async def test_obstructed_slot_arrives_on_the_stack_as_in_the_ideal_model(tmp_path: Path) -> None:

@@ -32,7 +32,9 @@ def test_plots_are_valid_pngs(tmp_path: Path) -> None:
         min_separation_m=2.0,
     )
     names = write_plots(tmp_path, detour_swarm(120), scene, title="unit")
-    assert names == ["trajectories_3d.png", "top_view.png", "tracking_errors.png", "escape.png"]
+    assert names == [
+        "trajectories_3d.png", "top_view.png", "side_view.png", "tracking_errors.png", "escape.png"
+    ]  # fmt: skip
     for name in names:
         w, h = png_size(tmp_path / name)
         assert 300 <= w <= 3000 and 100 <= h <= 3000, (name, w, h)

@@ -72,6 +72,7 @@ def test_write_report_files_and_verdict(tmp_path: Path) -> None:
         "trajectory.csv",
         "trajectories_3d.png",
         "top_view.png",
+        "side_view.png",
         "tracking_errors.png",
     }
     assert all((tmp_path / f).exists() for f in s["files"])
