@@ -46,7 +46,8 @@ ARRIVAL_MARGIN = 0.8  # a companion's own arrival test uses 80 % of the mission'
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
 # a silent neighbour last seen in one of these may still be in the air: an obstacle
 _AIRBORNE_PHASES = frozenset(
-    p.value for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
+    p.value
+    for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD, Phase.PAUSED, Phase.RTL)
 )
 
 
@@ -318,7 +319,8 @@ class Companion:
     async def _safe_stop(self, why: str) -> None:
         """Leave the vehicle in the autopilot's own hold (or land) when we stop mid-flight."""
         st = self.link.status() if hasattr(self, "link") else None
-        if st is None or not st.armed or self.machine.phase in (Phase.DONE, Phase.HOLD, Phase.LAND):
+        ended = (Phase.DONE, Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL)
+        if st is None or not st.armed or self.machine.phase in ended:
             return
         action = self.cfg.stop_action
         self.vlog.event(None, "safe_stop", why=why, action=action)
@@ -345,7 +347,7 @@ class Companion:
             prev = m.phase
             action = m.update(obs)
             if m.phase is not prev:
-                self._on_phase(prev, m.phase, obs.t_s)
+                self._on_phase(prev, m.phase, obs.t_s, q)
             if action is not None:
                 tg.create_task(self._run_action(action))
             self._maybe_control(kin, obs, q, v)
@@ -378,7 +380,7 @@ class Companion:
         self._observe_clocks(t, now)
         for severity, text in link.take_statustexts():
             self.vlog.event(t, "statustext", severity=severity, text=text)
-        commands = bus.take_commands()
+        commands = [c for c in bus.take_commands() if c.vehicle in (None, self.id)]
         statuses = bus.statuses
         for vid, su in statuses.items():
             if su.online:
@@ -577,7 +579,7 @@ class Companion:
         q_l, _ = extrapolate(lead, now - self.clocks.correction(lead_id))
         return float(np.linalg.norm(q - (q_l + self.params.offsets_m[self.index])))
 
-    def _on_phase(self, prev: Phase, new: Phase, t: float) -> None:
+    def _on_phase(self, prev: Phase, new: Phase, t: float, q: np.ndarray) -> None:
         why = self.machine.history[-1][2] if self.machine.history else ""
         log.info("%s: phase %s -> %s %s", self.id, prev.value, new.value, why)
         self.vlog.event(
@@ -585,11 +587,13 @@ class Companion:
         )
         if new in (Phase.ASSEMBLE, Phase.GO):
             self.controller.reset_reference()
-        if new in (Phase.ARRIVED, Phase.HOLD, Phase.LAND):
+        if new in (Phase.ARRIVED, Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL):
             self.controller.hold_point = None  # hold here until the autopilot mode is in
         if new is Phase.OFFBOARD:
-            # hold at the mission start point (straight above the takeoff spot)
-            self.controller.hold_point = self.start_m.copy()
+            # hold at the mission start point (straight above the takeoff spot), or where a
+            # resumed vehicle is paused
+            resumed = prev is Phase.PAUSED
+            self.controller.hold_point = q.copy() if resumed else self.start_m.copy()
         if new is Phase.GO:
             self.controller.escape = self.controller.escape.__class__.initial(self.params.n, t)
             self._best_dist, self._best_t = float("inf"), t
@@ -604,6 +608,8 @@ class Companion:
                 await link.enter_offboard()
             elif action == "hold":
                 await link.hold()
+            elif action == "rtl":
+                await link.rtl()
             else:
                 await link.land()
         except (CommandRejected, WaitTimeout) as exc:
@@ -649,7 +655,7 @@ class Companion:
             return "go"
         st = self.link.status()
         if (
-            ph in (Phase.ARRIVED, Phase.HOLD, Phase.LAND)
+            ph in (Phase.ARRIVED, Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL)
             and st is not None
             and st.mode == self.link.flavour.offboard.name
             and (self.machine.pending is not None or ph is Phase.ARRIVED)

@@ -3,7 +3,9 @@
 connect -> healthy -> takeoff (or operator, with --no-arm) -> offboard -> wait_swarm
 -> assemble -> ready -> go -> arrived -> hold | land -> done.
 A failed phase ends in a defined outcome (hold in the air, land, or stay on the ground),
-never in silence; swarm commands (abort, hold, land) end the mission the same way.
+never in silence; swarm commands abort, land and rtl end the mission the same way. The swarm
+command hold pauses a flying vehicle in the autopilot's hold (phase paused) until resume takes
+it back (offboard again, then the phase it left) or land / rtl / abort end it.
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ class Phase(StrEnum):
     GO = "go"  # the leader flies to the target
     ARRIVED = "arrived"
     HOLD = "hold"  # autopilot hold (PX4 AUTO.LOITER / ArduCopter BRAKE)
+    PAUSED = "paused"  # autopilot hold on a swarm command, waiting for resume
     LAND = "land"
+    RTL = "rtl"  # autopilot return to launch (PX4 AUTO.RTL / ArduCopter RTL)
     DONE = "done"
     FAILED = "failed"  # ended without a vehicle action (e.g. never left the ground)
 
@@ -36,7 +40,10 @@ SWARM_READY_PHASES = frozenset(
     {Phase.WAIT_SWARM, Phase.ASSEMBLE, Phase.READY, Phase.GO, Phase.ARRIVED}
 )
 
-Action = Literal["arm_takeoff", "enter_offboard", "hold", "land"]
+Action = Literal["arm_takeoff", "enter_offboard", "hold", "land", "rtl"]
+SwarmCommand = Literal["abort", "hold", "land", "rtl", "resume"]  # = swarm.codec.Command
+# where the swarm command hold pauses (and resume returns); elsewhere it ends the mission
+PAUSABLE_PHASES = FLYING_PHASES
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,6 +59,8 @@ class Timeouts:
     assemble_s: float = 60.0
     go_s: float = 300.0
     land_s: float = 120.0
+    rtl_s: float = 600.0  # return, descent and landing
+    paused_s: float = 600.0  # a pause longer than this ends the mission in the hold
     arrived_linger_s: float = 1.0  # leader: publish "arrived" this long before hold/land
     offboard_stream_s: float = 1.2  # setpoints streamed before asking for OFFBOARD (PX4 wants ~1 s)
 
@@ -77,7 +86,7 @@ class Observation:
     arrived: bool = False  # leader: the core's arrived test holds
     landed: bool = False
     preflight_error: str | None = None  # why this vehicle must not arm (far from its start...)
-    command: Literal["abort", "hold", "land"] | None = None
+    command: SwarmCommand | None = None
     action_done: Action | None = None
     action_failed: tuple[Action, str] | None = None
 
@@ -98,6 +107,7 @@ class PhaseMachine:
     outcome: str | None = None
     success: bool = False
     pending: Action | None = None
+    resume_to: Phase | None = None  # paused: the phase a resume returns to (after offboard)
     history: list[tuple[float, Phase, str]] = field(default_factory=list)
 
     def _to(self, phase: Phase, t_s: float, why: str = "") -> None:
@@ -125,6 +135,35 @@ class PhaseMachine:
     def finished(self) -> bool:
         return self.phase in (Phase.DONE, Phase.FAILED)
 
+    def _on_command(self, obs: Observation, cmd: SwarmCommand) -> tuple[bool, Action | None]:
+        """A swarm command: (whether it applied here, the action to start).
+
+        hold pauses a flying vehicle (resume returns it); a resume that finds nothing paused,
+        a hold of a paused vehicle and anything but land during rtl are ignored.
+        """
+        p = self.phase
+        if cmd == "resume":
+            if p is not Phase.PAUSED or self.pending is not None:
+                return False, None
+            self._to(Phase.OFFBOARD, obs.t_s, "swarm command resume")
+            return True, None  # the OFFBOARD phase streams, then asks for the mode
+        if p is Phase.PAUSED and cmd == "hold":
+            return False, None
+        if p is Phase.RTL and cmd != "land":
+            return False, None
+        if cmd == "hold" and p in PAUSABLE_PHASES:
+            self.resume_to = Phase.WAIT_SWARM if p is Phase.OFFBOARD else p
+            self._to(Phase.PAUSED, obs.t_s, "swarm command hold")
+            return True, self._act("hold")
+        self.resume_to = None
+        airborne = obs.armed and p not in (Phase.CONNECT, Phase.HEALTHY)
+        if cmd == "rtl" and airborne:
+            self.outcome, self.success = "swarm command rtl", False
+            self._to(Phase.RTL, obs.t_s, "swarm command rtl")
+            return True, self._act("rtl")
+        then: Literal["hold", "land"] = "hold" if cmd == "hold" else "land"
+        return True, self._fail(obs, f"swarm command {cmd}", airborne, then)
+
     def update(self, obs: Observation) -> Action | None:
         """Advance on ``obs``; return the vehicle action to start now (at most one)."""
         if self.since_s is None:
@@ -134,7 +173,7 @@ class PhaseMachine:
         if obs.action_failed is not None:
             action, why = obs.action_failed
             self.pending = None
-            if action in ("hold", "land"):
+            if action in ("hold", "land", "rtl"):
                 self.outcome = self.outcome or f"{action} failed: {why}"
                 self._to(Phase.FAILED, obs.t_s, f"{action} failed: {why}")
                 return None
@@ -147,9 +186,9 @@ class PhaseMachine:
         age = obs.t_s - self.since_s
         flying = self.phase in FLYING_PHASES
         if obs.command is not None and self.phase not in (Phase.HOLD, Phase.LAND):
-            airborne = obs.armed and self.phase not in (Phase.CONNECT, Phase.HEALTHY)
-            cmd_then: Literal["hold", "land"] = "hold" if obs.command == "hold" else "land"
-            return self._fail(obs, f"swarm command {obs.command}", airborne, cmd_then)
+            handled, started = self._on_command(obs, obs.command)
+            if handled:
+                return started
         if flying and not self.is_leader:
             if obs.leader_success and self.phase is Phase.GO:
                 self._to(Phase.ARRIVED, obs.t_s, "leader arrived")
@@ -158,7 +197,7 @@ class PhaseMachine:
                 return None
             elif obs.leader_lost:
                 return self._fail(obs, "leader lost: holding", True)
-            elif obs.leader_phase in ("hold", "land", "failed"):
+            elif obs.leader_phase in ("hold", "land", "failed", "rtl"):
                 then: Literal["hold", "land"] = "land" if obs.leader_phase == "land" else "hold"
                 return self._fail(obs, f"leader ended the mission ({obs.leader_phase})", True, then)
         p = self.phase
@@ -191,7 +230,8 @@ class PhaseMachine:
                 return self._fail(obs, "operator did not take off", obs.armed)
         elif p is Phase.OFFBOARD:
             if obs.offboard_mode and self.pending is None:
-                self._to(Phase.WAIT_SWARM, obs.t_s)
+                back, self.resume_to = self.resume_to, None
+                self._to(back or Phase.WAIT_SWARM, obs.t_s, "resumed" if back else "")
             elif (
                 self.pending is None
                 and obs.streaming_since_s is not None
@@ -241,6 +281,17 @@ class PhaseMachine:
         elif p is Phase.HOLD:
             if self.pending is None:
                 self._to(Phase.DONE, obs.t_s)
+        elif p is Phase.PAUSED:
+            if age > t.paused_s and self.pending is None:
+                self.resume_to = None
+                self.outcome = "paused too long: left in the autopilot's hold"
+                self._to(Phase.DONE, obs.t_s, self.outcome)
+        elif p is Phase.RTL:
+            if self.pending is None and obs.landed:
+                self._to(Phase.DONE, obs.t_s)
+            elif age > t.rtl_s:
+                self.outcome = "return to launch not confirmed"
+                self._to(Phase.FAILED, obs.t_s, self.outcome)
         elif p is Phase.LAND:
             if self.pending is None and obs.landed:
                 self._to(Phase.DONE, obs.t_s)

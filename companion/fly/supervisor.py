@@ -11,11 +11,14 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import shutil
 import signal
 import socket
 import sys
+import termios
 import time
+import tty
 from collections.abc import Coroutine
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,9 +32,10 @@ from rich.table import Table
 from rich.text import Text
 
 from companion.core.params import control_params
-from companion.errors import MalformedMessage, UsageError
+from companion.errors import MalformedMessage, PeerError, UsageError
 from companion.fly import sitl
 from companion.fly.merge import flight_stats, merge_logs
+from companion.fly.operator import KEYS, key_help, operator_command, send_command
 from companion.mission import Mission
 from companion.swarm.bus import parse_broker_url
 from companion.swarm.codec import StateMsg, StatusMsg, decode_state, decode_status
@@ -187,6 +191,8 @@ class Progress:
         self.statuses: dict[str, StatusMsg] = {}
         self.d0: float | None = None
         self.broker_url = ""  # shown in the table's title
+        self.keys = ""  # the live view's keys, shown under the table when they work
+        self.note = ""  # what the last key did
 
     def on_message(self, topics: Topics, topic: str, payload: bytes) -> tuple[str, str] | None:
         parsed = topics.parse(topic)
@@ -221,7 +227,14 @@ class Progress:
             if self.d0:
                 pct = 100.0 * max(0.0, 1.0 - d / self.d0)
                 title += f"   leader to target: {d:6.1f} m ({pct:3.0f} %)"
-        t = Table(title=title, title_justify="left", min_width=len(title))  # title on one line
+        caption = "   ".join(x for x in (self.keys, self.note) if x) or None
+        t = Table(
+            title=title,
+            title_justify="left",
+            min_width=len(title),  # the title on one line
+            caption=caption,
+            caption_justify="left",
+        )
         for col in ("vehicle", "phase", "x [m]", "y [m]", "z [m]", "|v| [m/s]", "slot err [m]"):
             # plain text: "[m]" would be read as markup and vanish; never wrapped
             t.add_column(Text(col), justify="right" if "[" in col else "left", min_width=len(col))
@@ -460,9 +473,11 @@ class Supervisor:
         if self.console.is_terminal:
             live = Live(self.progress.table(0.0), console=self.console, refresh_per_second=4)
             live.start()
+        keys_fd = sys.stdin.fileno() if live is not None and sys.stdin.isatty() else None
         try:
             async with asyncio.TaskGroup() as tg:
                 watcher = tg.create_task(self._watch(broker_url, live, t_start))
+                keys = tg.create_task(self._keys(keys_fd, broker_url))
                 children = tg.create_task(wait_children())
                 stopped = tg.create_task(stop.wait())
                 done, _ = await asyncio.wait(
@@ -481,11 +496,41 @@ class Supervisor:
                 children.cancel()
                 stopped.cancel()
                 watcher.cancel()
+                keys.cancel()
         finally:
             if live is not None:
                 live.update(self.progress.table(time.perf_counter() - t_start))
                 live.stop()
         return {c.name: c.returncode for c in companions}
+
+    async def _keys(self, fd: int | None, broker_url: str) -> None:
+        """The live view's keys (companion.fly.operator.KEYS) -> swarm commands to every
+        vehicle; ``fd`` is the terminal (None: no keys, nothing to do)."""
+        if fd is None:
+            return
+        broker = parse_broker_url(broker_url)
+        pressed: asyncio.Queue[bytes] = asyncio.Queue()
+        loop = asyncio.get_running_loop()
+        saved = termios.tcgetattr(fd)
+        tty.setcbreak(fd)  # one key at a time, no echo; Ctrl-C still signals
+        loop.add_reader(fd, lambda: pressed.put_nowait(os.read(fd, 32)))
+        self.progress.keys = key_help()
+        try:
+            while True:
+                for key in (await pressed.get()).decode(errors="replace").lower():
+                    cmd = KEYS.get(key)
+                    if cmd is None:
+                        continue
+                    self.progress.note = f"[{key}] sending {cmd}..."
+                    try:
+                        await send_command(broker, self.mission.name, operator_command(cmd))
+                        self.progress.note = f"[{key}] {cmd} sent to every vehicle"
+                    except PeerError as exc:
+                        self.progress.note = f"[{key}] {cmd} NOT sent: {exc}"
+                    log.warning("live view: %s", self.progress.note)
+        finally:
+            loop.remove_reader(fd)
+            termios.tcsetattr(fd, termios.TCSADRAIN, saved)
 
     async def _watch(self, broker_url: str, live: Live | None, t_start: float) -> None:
         b = parse_broker_url(broker_url)

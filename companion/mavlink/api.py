@@ -60,6 +60,10 @@ class VehicleLink(Protocol):
 
     async def land(self) -> None: ...
 
+    async def rtl(self) -> None:
+        """Return to launch (the flavour's RTL mode)."""
+        ...
+
     def send_setpoint(self, vel_ned_m_s: Vec3, acc_ned_m_s2: Vec3) -> None:
         """SET_POSITION_TARGET_LOCAL_NED, frame LOCAL_NED, type_mask 3079 (velocity + accel)."""
         ...

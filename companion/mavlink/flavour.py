@@ -55,6 +55,13 @@ class Flavour:
         return ModeRequest("BRAKE", 1, 17, 0)
 
     @property
+    def rtl(self) -> ModeRequest:
+        """Return to launch: PX4 AUTO.RTL, ArduCopter RTL."""
+        if self.name == "px4":
+            return ModeRequest("AUTO.RTL", 1, 4, 5)
+        return ModeRequest("RTL", 1, 6, 0)
+
+    @property
     def land(self) -> ModeRequest:
         if self.name == "px4":
             return ModeRequest("AUTO.LAND", 1, 4, 6)

@@ -236,6 +236,9 @@ class MavlinkLink:
     async def land(self) -> None:
         await self.set_mode(self.flavour.land)
 
+    async def rtl(self) -> None:
+        await self.set_mode(self.flavour.rtl)
+
     def send_setpoint(self, vel_ned_m_s: Vec3, acc_ned_m_s2: Vec3) -> None:
         if self._target is None or self._kin is None:
             return

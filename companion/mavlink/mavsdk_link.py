@@ -341,6 +341,9 @@ class MavsdkLink:
     async def land(self) -> None:
         await self._act("land", self._action.land)
 
+    async def rtl(self) -> None:
+        await self._act("return to launch", self._action.return_to_launch)
+
     async def _wait_mode(self, mode: str) -> None:
         try:
             async with asyncio.timeout(5.0):

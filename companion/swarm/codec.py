@@ -11,8 +11,8 @@ from companion.errors import MalformedMessage
 
 VERSION = 1
 Vec3 = tuple[float, float, float]
-Command = Literal["abort", "hold", "land"]
-COMMANDS: tuple[Command, ...] = ("abort", "hold", "land")
+Command = Literal["abort", "hold", "land", "rtl", "resume"]
+COMMANDS: tuple[Command, ...] = ("abort", "hold", "land", "rtl", "resume")
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,11 +58,13 @@ class StatusMsg:
 
 @dataclass(frozen=True, slots=True)
 class CommandMsg:
-    """A swarm command from an operator or the `iapf run` supervisor."""
+    """A swarm command from an operator or the `iapf run` supervisor; ``vehicle`` None is for
+    every vehicle, else for that one only (JSON "to")."""
 
     command: Command
     sender: str
     t_s: float | None = None
+    vehicle: str | None = None
 
 
 def _vec(v: Vec3 | None) -> list[float] | None:
@@ -100,6 +102,8 @@ def encode_status(m: StatusMsg) -> bytes:
 
 def encode_command(m: CommandMsg) -> bytes:
     body = {"ver": VERSION, "kind": "cmd", "cmd": m.command, "from": m.sender, "t": m.t_s}
+    if m.vehicle is not None:
+        body["to"] = m.vehicle
     return json.dumps(body, separators=(",", ":")).encode()
 
 
@@ -200,4 +204,5 @@ def decode_command(payload: bytes) -> CommandMsg:
     cmd = obj.get("cmd")
     if cmd not in COMMANDS:
         raise MalformedMessage(f"cmd: expected one of {', '.join(COMMANDS)} (got {cmd!r})")
-    return CommandMsg(command=cmd, sender=_str(obj, "from"), t_s=_num(obj, "t", optional=True))
+    to = _str(obj, "to") if obj.get("to") is not None else None
+    return CommandMsg(cmd, _str(obj, "from"), _num(obj, "t", optional=True), vehicle=to)

@@ -13,7 +13,7 @@ class Topics:
 
     iapf/<mission>/<id>/state   vehicle state, >= 10 Hz, QoS 0, not retained
     iapf/<mission>/<id>/status  phase and liveness, QoS 1, retained; the MQTT last-will says offline
-    iapf/<mission>/cmd          swarm commands (abort, hold, land), QoS 1, not retained
+    iapf/<mission>/cmd          swarm commands (abort, hold, land, rtl, resume), QoS 1, not retained
     """
 
     mission: str

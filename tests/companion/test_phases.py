@@ -135,3 +135,69 @@ def test_no_arm_waits_for_the_operator() -> None:
     assert m.phase is Phase.OPERATOR
     m.update(Observation(t_s=50.0, connected=True, healthy=True, armed=True, at_altitude=True))
     assert m.phase is Phase.OFFBOARD
+
+
+def leader_in_go() -> PhaseMachine:
+    m = PhaseMachine(is_leader=True, on_arrival="hold")
+    drive_to_wait_swarm(m)
+    m.update(flying(7.0, swarm_ready=True))
+    m.update(flying(8.0, in_slot=True, followers_ready=True))
+    assert m.phase is Phase.GO
+    return m
+
+
+def test_swarm_hold_pauses_and_resume_returns_to_the_phase_it_left() -> None:
+    m = leader_in_go()
+    assert m.update(flying(10.0, command="hold")) == "hold"
+    assert m.phase is Phase.PAUSED and not m.finished and m.outcome is None
+    m.update(flying(10.5, offboard_mode=False, action_done="hold"))
+    assert m.update(flying(11.0, offboard_mode=False, command="hold")) is None, "already paused"
+    assert m.phase is Phase.PAUSED
+    assert m.update(flying(100.0, offboard_mode=False)) is None, "waits for the operator"
+    assert m.update(flying(101.0, offboard_mode=False, command="resume")) is None
+    assert m.phase is Phase.OFFBOARD, "streams setpoints again before asking for the mode"
+    out = m.update(flying(102.5, offboard_mode=False, streaming_since_s=101.1))
+    assert out == "enter_offboard"
+    m.update(flying(102.6, action_done="enter_offboard"))
+    assert m.phase is Phase.GO, "back to the mission where it paused, not to assembly"
+    m.update(flying(130.0, arrived=True))
+    assert m.phase is Phase.ARRIVED and m.success
+
+
+def test_resume_without_a_pause_is_ignored_and_land_ends_a_pause() -> None:
+    m = leader_in_go()
+    assert m.update(flying(10.0, command="resume")) is None
+    assert m.phase is Phase.GO
+    m.update(flying(11.0, command="hold"))
+    m.update(flying(11.5, offboard_mode=False, action_done="hold"))
+    assert m.update(flying(12.0, offboard_mode=False, command="land")) == "land"
+    assert m.phase is Phase.LAND and m.outcome == "swarm command land"
+
+
+def test_a_pause_that_lasts_too_long_ends_in_the_hold() -> None:
+    m = leader_in_go()
+    m.update(flying(10.0, command="hold"))
+    m.update(flying(10.5, offboard_mode=False, action_done="hold"))
+    m.update(flying(10.5 + m.timeouts.paused_s + 1.0, offboard_mode=False))
+    assert m.phase is Phase.DONE and not m.success
+    assert m.outcome is not None and "paused too long" in m.outcome
+
+
+def test_swarm_rtl_returns_to_launch_and_ends_when_landed() -> None:
+    m = leader_in_go()
+    assert m.update(flying(10.0, command="rtl")) == "rtl"
+    assert m.phase is Phase.RTL and m.outcome == "swarm command rtl"
+    assert m.update(flying(11.0, offboard_mode=False, command="hold")) is None, "rtl goes on"
+    m.update(flying(12.0, offboard_mode=False, action_done="rtl"))
+    assert m.phase is Phase.RTL
+    m.update(flying(60.0, armed=False, offboard_mode=False, landed=True))
+    assert m.phase is Phase.DONE and not m.success
+
+
+def test_a_follower_holds_when_its_leader_returns_to_launch() -> None:
+    m = PhaseMachine(is_leader=False, on_arrival="hold")
+    drive_to_wait_swarm(m)
+    m.update(flying(7.0, swarm_ready=True))
+    m.update(flying(8.0, leader_phase="go"))
+    assert m.update(flying(9.0, leader_phase="paused")) is None, "a paused leader is waited for"
+    assert m.update(flying(10.0, leader_phase="rtl")) == "hold"

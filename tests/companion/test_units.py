@@ -145,3 +145,18 @@ def test_run_progress_table_shows_phase_position_and_slot_error() -> None:
     assert "leader to target:   40.0 m" in text
     assert "offline (lost)" in text
     assert "33.1" in text and "0.00" in text  # F1 sits in its slot
+
+
+def test_command_codec_carries_rtl_resume_and_a_target_vehicle() -> None:
+    for cmd in ("rtl", "resume"):
+        c = sc.CommandMsg(cmd, "operator", 3.0, vehicle="F1")  # type: ignore[arg-type]
+        assert sc.decode_command(sc.encode_command(c)) == c
+    every = sc.decode_command(b'{"ver":1,"kind":"cmd","cmd":"hold","from":"op"}')
+    assert every.vehicle is None
+    with pytest.raises(MalformedMessage, match="to"):
+        sc.decode_command(b'{"ver":1,"kind":"cmd","cmd":"hold","from":"op","to":7}')
+
+
+def test_flavours_name_the_rtl_mode_of_each_autopilot() -> None:
+    assert Flavour("px4").rtl.name == "AUTO.RTL" and Flavour("px4").rtl.param3 == 5
+    assert Flavour("ardupilot").rtl.name == "RTL" and Flavour("ardupilot").rtl.param2 == 6
