@@ -1,7 +1,9 @@
-"""`iapf run`'s supervisor: child processes, live progress, the run folder, orderly shutdown.
+"""`iapf run`'s and `iapf fly`'s supervisor: child processes, live progress, the run folder,
+orderly shutdown.
 
-The vehicles are the sim_bridge emulator (``sim="emulator"``) or real firmware, one ArduCopter
-SITL or PX4 SIH process per vehicle at its mission start (``companion.fly.sitl``). Stop order,
+The vehicles are the sim_bridge emulator (``sim="emulator"``), real firmware, one ArduCopter
+SITL or PX4 SIH process per vehicle at its mission start (``companion.fly.sitl``), or a fleet's
+own autopilots (``sim="fleet"``, `iapf fly`: ``connect_urls`` from the fleet file). Stop order,
 also on Ctrl-C and errors: companions (each holds its vehicle), then the vehicles, then the broker.
 """
 
@@ -19,8 +21,8 @@ import sys
 import termios
 import time
 import tty
-from collections.abc import Coroutine
-from dataclasses import dataclass
+from collections.abc import Coroutine, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Literal
 
@@ -43,7 +45,7 @@ from companion.swarm.topics import Topics
 
 log = logging.getLogger(__name__)
 
-SimKind = Literal["emulator", "arducopter", "px4"]
+SimKind = Literal["emulator", "arducopter", "px4", "fleet"]
 RUN_RECORD = "run.json"  # in the run folder: how it was made, read back by `iapf report`
 MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was flown
 
@@ -70,6 +72,10 @@ class RunOptions:
     sitl_instance_base: int = 0
     fidelity: Literal["firmware", "ideal"] = "firmware"  # the emulator's
     sitl_ready_timeout_s: float = 150.0
+    connect_urls: Mapping[str, str] | None = None  # sim "fleet": each vehicle's autopilot link
+    no_arm: bool = False  # companions wait for a pilot to arm and take off
+    producer: str = "iapf run"
+    record: Mapping[str, Any] = field(default_factory=dict)  # more for run.json and summary
 
 
 def free_tcp_port() -> int:
@@ -264,6 +270,37 @@ class Progress:
         return t
 
 
+async def command_keys(fd: int | None, broker_url: str, progress: Progress) -> None:
+    """The live view's keys (companion.fly.operator.KEYS) -> swarm commands to every vehicle
+    of ``progress``'s mission; ``fd`` is the terminal (None: no keys, nothing to do). What a
+    key did is shown under the table."""
+    if fd is None:
+        return
+    broker = parse_broker_url(broker_url)
+    pressed: asyncio.Queue[bytes] = asyncio.Queue()
+    loop = asyncio.get_running_loop()
+    saved = termios.tcgetattr(fd)
+    tty.setcbreak(fd)  # one key at a time, no echo; Ctrl-C still signals
+    loop.add_reader(fd, lambda: pressed.put_nowait(os.read(fd, 32)))
+    progress.keys = key_help()
+    try:
+        while True:
+            for key in (await pressed.get()).decode(errors="replace").lower():
+                cmd = KEYS.get(key)
+                if cmd is None:
+                    continue
+                progress.note = f"[{key}] sending {cmd}..."
+                try:
+                    await send_command(broker, progress.mission.name, operator_command(cmd))
+                    progress.note = f"[{key}] {cmd} sent to every vehicle"
+                except PeerError as exc:
+                    progress.note = f"[{key}] {cmd} NOT sent: {exc}"
+                log.warning("live view: %s", progress.note)
+    finally:
+        loop.remove_reader(fd)
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
 class Supervisor:
     def __init__(self, mission: Mission, opts: RunOptions) -> None:
         self.mission = mission
@@ -330,6 +367,9 @@ class Supervisor:
                 broker_url = opts.broker
             if opts.sim == "emulator":
                 urls = await self._start_emulator(pumps, children)
+            elif opts.sim == "fleet":
+                assert opts.connect_urls is not None
+                urls = dict(opts.connect_urls)
             else:
                 fleet = await stack.enter_async_context(self._sitl_fleet())
                 if not await self._until_stopped(self._wait_sitl(fleet), stop):
@@ -349,6 +389,7 @@ class Supervisor:
                     "--state-rate", f"{opts.state_hz:g}",
                     "--escape", opts.escape,
                     *(["--raise-limits"] if opts.raise_limits else []),
+                    *(["--no-arm"] if opts.no_arm else []),
                 ]  # fmt: skip
                 c = Child(vid, argv, vdirs[vid] / "companion.log")
                 await c.start(pumps, wait_ready_s=None)
@@ -441,7 +482,7 @@ class Supervisor:
         with contextlib.suppress(shutil.SameFileError):
             shutil.copyfile(opts.mission_path, copy)
         record = {
-            "producer": "iapf run",
+            "producer": opts.producer,
             "mission": str(opts.mission_path.resolve()),
             "mission_copy": MISSION_COPY,
             "sim": opts.sim,
@@ -452,6 +493,7 @@ class Supervisor:
             "sitl_instance_base": opts.sitl_instance_base if opts.sim != "emulator" else None,
             "firmware": str(opts.firmware.binary) if opts.firmware else None,
             "started_unix_s": time.time(),
+            **opts.record,
         }
         (out / RUN_RECORD).write_text(json.dumps(record, indent=2) + "\n")
 
@@ -504,33 +546,7 @@ class Supervisor:
         return {c.name: c.returncode for c in companions}
 
     async def _keys(self, fd: int | None, broker_url: str) -> None:
-        """The live view's keys (companion.fly.operator.KEYS) -> swarm commands to every
-        vehicle; ``fd`` is the terminal (None: no keys, nothing to do)."""
-        if fd is None:
-            return
-        broker = parse_broker_url(broker_url)
-        pressed: asyncio.Queue[bytes] = asyncio.Queue()
-        loop = asyncio.get_running_loop()
-        saved = termios.tcgetattr(fd)
-        tty.setcbreak(fd)  # one key at a time, no echo; Ctrl-C still signals
-        loop.add_reader(fd, lambda: pressed.put_nowait(os.read(fd, 32)))
-        self.progress.keys = key_help()
-        try:
-            while True:
-                for key in (await pressed.get()).decode(errors="replace").lower():
-                    cmd = KEYS.get(key)
-                    if cmd is None:
-                        continue
-                    self.progress.note = f"[{key}] sending {cmd}..."
-                    try:
-                        await send_command(broker, self.mission.name, operator_command(cmd))
-                        self.progress.note = f"[{key}] {cmd} sent to every vehicle"
-                    except PeerError as exc:
-                        self.progress.note = f"[{key}] {cmd} NOT sent: {exc}"
-                    log.warning("live view: %s", self.progress.note)
-        finally:
-            loop.remove_reader(fd)
-            termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+        await command_keys(fd, broker_url, self.progress)
 
     async def _watch(self, broker_url: str, live: Live | None, t_start: float) -> None:
         b = parse_broker_url(broker_url)
@@ -592,13 +608,14 @@ class Supervisor:
             traj,
             wall_time_s=wall,
             plots=self.opts.plots,
-            producer="iapf run",
+            producer=self.opts.producer,
             autopilot=self.opts.autopilot,
             sim=self.opts.sim,
             link=self.opts.link,
             speedup=self.opts.speedup,
             companion_exit_status=rcs,
             stop_reason=self.stop_reason(),
+            **self.opts.record,
             **flight_stats(mission, vdirs),
         )
         self.console.print(summary_table(summary))

@@ -1,0 +1,136 @@
+"""`iapf fly MISSION --fleet FLEET`: fly a real fleet from this laptop, one companion per vehicle."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+from pathlib import Path
+
+from companion.cli.common import load_or_report, out_dir_problem
+from companion.errors import IapfError, MissionError, UsageError
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "fly",
+        help="fly a mission with a real fleet: one companion per vehicle on this laptop",
+        description=(
+            "Start one companion per vehicle of MISSION on this machine, each on the autopilot "
+            "link its FLEET file names, all on the fleet's broker (or one started here); show "
+            "the same live view, keys and run folder as `iapf run`. Each companion arms and "
+            "climbs to its start altitude by itself, then waits for the whole swarm (see "
+            "docs/companion.md). Ctrl-C: every vehicle holds, logs are flushed, the report is "
+            "written. Exit 0 success, 1 the mission did not succeed, 2 bad input, 130 "
+            "interrupted."
+        ),
+    )
+    p.add_argument("file", type=Path, metavar="MISSION", help="mission YAML file")
+    p.add_argument(
+        "--fleet",
+        type=Path,
+        required=True,
+        metavar="FILE",
+        help="fleet YAML file: vehicle id -> connection, broker, security (docs/companion.md)",
+    )
+    p.add_argument(
+        "--broker",
+        default=None,
+        metavar="URL",
+        help="swarm broker mqtt://HOST:PORT (default: the fleet's, else one started here)",
+    )
+    p.add_argument(
+        "--no-arm",
+        action="store_true",
+        help="the companions wait for a pilot to arm and take off each vehicle",
+    )
+    p.add_argument(
+        "--escape",
+        choices=("none", "rotating"),
+        default=None,
+        help="local-minimum escape: none = traditional APF, rotating = IAPF (default: the file's)",
+    )
+    p.add_argument(
+        "--link",
+        choices=("pymavlink", "mavsdk"),
+        default="pymavlink",
+        help="the companions' MAVLink backend (mavsdk: PX4 only)",
+    )
+    p.add_argument("--rate", type=float, default=25.0, help="companion control rate [Hz]")
+    p.add_argument(
+        "--state-rate", type=float, default=10.0, help="companion state messages on the bus [Hz]"
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="run folder (default: runs/<mission>-fly-<escape>/)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (faster)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="hold every vehicle and stop after this many wall s [s] (default: 300 + t_max_s)",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from companion.fly.fleet import load_fleet
+    from companion.fly.supervisor import RunOptions, Supervisor
+    from companion.swarm.bus import parse_broker_url
+
+    mission = load_or_report(args.file)
+    if mission is None:
+        return 2
+    try:
+        fleet = load_fleet(args.fleet, mission)
+    except MissionError as exc:
+        for problem in exc.problems:
+            print(f"{args.fleet}: {problem}", file=sys.stderr)
+        return 2
+    escape = args.escape or mission.escape.method
+    out: Path = args.out or Path("runs") / f"{mission.name}-fly-{escape}"
+    broker = args.broker or fleet.broker
+    try:
+        if broker is not None:
+            parse_broker_url(broker)
+    except UsageError as exc:
+        print(f"iapf fly: {exc}", file=sys.stderr)
+        return 2
+    why = out_dir_problem(out)
+    if why is not None:
+        print(f"iapf fly: {why}", file=sys.stderr)
+        return 2
+    opts = RunOptions(
+        mission_path=args.file,
+        out_dir=out,
+        broker=broker,
+        escape=escape,
+        link=args.link,
+        rate_hz=args.rate,
+        state_hz=args.state_rate,
+        plots=not args.no_plots,
+        timeout_s=args.timeout if args.timeout is not None else 300.0 + mission.sim.t_max_s,
+        raise_limits=False,  # a real autopilot keeps what PARAM_SET writes
+        sim="fleet",
+        connect_urls={vid: v.connect for vid, v in fleet.vehicles.items()},
+        no_arm=args.no_arm,
+        producer="iapf fly",
+        record={
+            "fleet": str(args.fleet.resolve()),
+            "fleet_autopilots": {vid: v.autopilot for vid, v in fleet.vehicles.items()},
+            "fleet_connections": {vid: v.connect for vid, v in fleet.vehicles.items()},
+        },
+    )
+    try:
+        return asyncio.run(Supervisor(mission, opts).run())
+    except UsageError as exc:
+        print(f"iapf fly: {exc}", file=sys.stderr)
+        return 2
+    except IapfError as exc:
+        print(f"iapf fly: {exc}", file=sys.stderr)
+        return 1

@@ -1,0 +1,110 @@
+"""Fleet files: which autopilot link each vehicle of a mission flies on, and the swarm broker.
+
+    fleet_version: 1
+    broker: mqtt://192.168.1.10:1883        # optional: default, `iapf fly` starts its own
+    vehicles:                                # every vehicle of the mission, by id
+      L:  {connect: "serial:///dev/ttyUSB0:57600", autopilot: px4}
+      F1: {connect: "udpin://0.0.0.0:14541", autopilot: ardupilot}
+      F2: "udp:0.0.0.0:14542"                # shorthand: the connection only
+    security: {}                             # bus security settings, passed through as given
+
+Connections take MAVSDK's URLs or pymavlink's strings (companion.mavlink.url). ``autopilot``
+is what the vehicle is expected to be, recorded in the run folder; the companion itself reads
+the real one from the HEARTBEAT.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
+
+from companion.errors import MissionError, UsageError
+from companion.mavlink.url import parse_link_url
+from companion.mission import Mission
+from companion.mission.loader import format_error, loc_path
+from companion.swarm.bus import parse_broker_url
+
+Ident = Annotated[str, Strict(), Field(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class FleetVehicle(_Model):
+    connect: Annotated[str, Strict()]
+    autopilot: Literal["px4", "ardupilot"] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _url_only(cls, data: object) -> object:
+        return {"connect": data} if isinstance(data, str) else data
+
+
+class Fleet(_Model):
+    """A whole fleet file (module docstring); ``security`` is kept as given."""
+
+    fleet_version: Literal[1]
+    broker: Annotated[str, Strict()] | None = None
+    vehicles: dict[Ident, FleetVehicle]
+    security: dict[str, Any] = Field(default_factory=dict)
+
+
+def load_fleet(path: Path, mission: Mission) -> Fleet:
+    """Read and validate ``path`` against ``mission``; raise MissionError listing every problem
+    (one line each, naming the field and what was expected)."""
+    source = str(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise MissionError(source, [f"cannot read fleet file ({exc.strerror or exc})"]) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}: " if mark is not None else ""
+        raise MissionError(source, [f"{where}YAML syntax error"]) from None
+    try:
+        fleet = Fleet.model_validate(data)
+    except ValidationError as exc:
+        raise MissionError(source, [_problem(e) for e in exc.errors()]) from None
+    problems = cross_check(fleet, mission)
+    if problems:
+        raise MissionError(source, problems)
+    return fleet
+
+
+def _problem(err: Mapping[str, Any]) -> str:
+    if err.get("type") == "extra_forbidden":
+        return f"{loc_path(tuple(err.get('loc', ())))}: unknown field"
+    if err.get("type") in ("model_type", "dict_type") and not err.get("loc"):
+        return "expected a mapping with fleet_version, vehicles, broker, security"
+    return format_error(err)
+
+
+def cross_check(fleet: Fleet, mission: Mission) -> list[str]:
+    """What the schema cannot see: URLs, and the fleet against the mission's vehicles."""
+    out: list[str] = []
+    if fleet.broker is not None:
+        try:
+            parse_broker_url(fleet.broker)
+        except UsageError as exc:
+            out.append(f"broker: {exc}")
+    for vid, veh in fleet.vehicles.items():
+        try:
+            parse_link_url(veh.connect)
+        except UsageError as exc:
+            out.append(f"vehicles.{vid}.connect: {exc}")
+    ids = mission.vehicle_ids
+    missing = [vid for vid in ids if vid not in fleet.vehicles]
+    if missing:
+        out.append(
+            f"vehicles: no connection for {', '.join(missing)} of mission {mission.name} "
+            f"(expected one entry per vehicle: {', '.join(ids)})"
+        )
+    extra = [vid for vid in fleet.vehicles if vid not in ids]
+    if extra:
+        out.append(f"vehicles: {', '.join(extra)} not in mission {mission.name}")
+    return out

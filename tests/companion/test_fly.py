@@ -1,0 +1,125 @@
+"""`iapf fly MISSION --fleet FLEET` against autopilots it did not start: sim_bridge emulator
+processes, one per vehicle, started by the test as a field crew starts its vehicles."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+import yaml
+
+from companion.fly.merge import read_events
+from tests.support import free_udp_port_range
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "missions" / "demo.yaml"
+IDS = ("L", "F1", "F2")
+PERSONALITY = {"L": "px4", "F1": "ardupilot", "F2": "px4"}
+
+
+def iapf(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "companion", *args],
+        capture_output=True, text=True, cwd=ROOT, timeout=60,
+    )  # fmt: skip
+
+
+@pytest.fixture
+async def vehicles(tmp_path: Path) -> AsyncIterator[dict[str, int]]:
+    """One emulator process per vehicle of the demo, each booted at that vehicle's start, in
+    real time (as real autopilots run); yields each vehicle's UDP port."""
+    doc = yaml.safe_load(DEMO.read_text())
+    ports = {vid: free_udp_port_range(1) for vid in IDS}
+    procs: list[asyncio.subprocess.Process] = []
+    try:
+        for veh in doc["vehicles"]:
+            vid = veh["id"]
+            one = tmp_path / f"vehicle-{vid}.yaml"
+            one.write_text(yaml.safe_dump({"origin": doc["origin"], "vehicles": [veh]}))
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "sim_bridge", "--mission", str(one),
+                "--autopilot", PERSONALITY[vid], "--base-port", str(ports[vid]),
+                "--fidelity", "ideal", "--seed", str(len(procs)),
+                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
+            )  # fmt: skip
+            procs.append(proc)
+            assert proc.stdout is not None
+            async with asyncio.timeout(30.0):
+                while (line := await proc.stdout.readline()) and line.strip() != b"READY":
+                    pass
+            assert line.strip() == b"READY", f"emulator of {vid} did not start"
+        yield ports
+    finally:
+        for proc in procs:
+            if proc.returncode is None:
+                proc.terminate()
+            await proc.wait()
+
+
+def write_fleet(tmp_path: Path, ports: dict[str, int]) -> Path:
+    fleet = tmp_path / "fleet.yaml"
+    fleet.write_text(
+        "fleet_version: 1\n"
+        "vehicles:\n"
+        f"  L: {{connect: 'udpin://127.0.0.1:{ports['L']}', autopilot: px4}}\n"
+        f"  F1: {{connect: 'udp:127.0.0.1:{ports['F1']}', autopilot: ardupilot}}\n"
+        f"  F2: 'udpin:127.0.0.1:{ports['F2']}'\n"
+        "security: {signing: placeholder}\n"
+    )
+    return fleet
+
+
+@pytest.mark.timeout(300)
+async def test_iapf_fly_flies_a_fleet_of_separately_started_autopilots(
+    tmp_path: Path, vehicles: dict[str, int]
+) -> None:
+    fleet = write_fleet(tmp_path, vehicles)
+    out = tmp_path / "run"
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "companion", "fly", str(DEMO), "--fleet", str(fleet),
+        "--out", str(out), "--no-plots",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
+    )  # fmt: skip
+    async with asyncio.timeout(280.0):
+        text, _ = await proc.communicate()
+    said = text.decode(errors="replace")
+    assert proc.returncode == 0, said
+    assert "swarm broker: mqtt://127.0.0.1:" in said and "success" in said
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["producer"] == "iapf fly" and summary["reached"] is True
+    assert summary["stop_reason"] == "success"
+    record = json.loads((out / "run.json").read_text())
+    assert record["sim"] == "fleet" and record["fleet_autopilots"]["F1"] == "ardupilot"
+    assert "emulator.log" not in {p.name for p in out.iterdir()}, "it started no vehicle"
+    for vid in IDS:
+        ends = [e for e in read_events(out / "vehicles" / vid) if e["event"] == "end"]
+        assert ends and ends[-1]["outcome"] == "success", vid
+
+
+def test_a_bad_fleet_file_gets_one_line_per_problem_and_exit_2(tmp_path: Path) -> None:
+    fleet = tmp_path / "fleet.yaml"
+    fleet.write_text(
+        "fleet_version: 1\nbroker: localhost\n"
+        "vehicles:\n  L: {connect: 'udp://:14540'}\n  X9: 'udpin://0.0.0.0:14541'\n"
+        "  F1: {connect: 'udpin://0.0.0.0:14542', autopilot: inav}\n"
+    )
+    r = iapf("fly", str(DEMO), "--fleet", str(fleet))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert all(line.startswith(f"{fleet}: ") for line in lines), lines
+    text = "\n".join(lines)
+    assert "vehicles.F1.autopilot: expected 'px4' or 'ardupilot'" in text
+    fleet.write_text(fleet.read_text().replace(", autopilot: inav", ""))
+    r = iapf("fly", str(DEMO), "--fleet", str(fleet))
+    text = r.stderr
+    assert r.returncode == 2
+    assert "broker: broker URL 'localhost'" in text
+    assert "vehicles.L.connect: connection URL 'udp://:14540'" in text
+    assert "no connection for F2 of mission demo" in text
+    assert "vehicles: X9 not in mission demo" in text
+    assert len(text.strip().splitlines()) == 4
