@@ -17,7 +17,7 @@ from companion import __version__
 from companion.cli.common import Parser
 
 # Module names under companion.cli, in the order `iapf --help` lists them.
-SUBCOMMANDS = ("check", "simulate", "emulate", "companion", "run", "fly", "swarm", "homes", "report")
+SUBCOMMANDS = ("check", "simulate", "emulate", "companion", "run", "fly", "monitor", "swarm", "homes", "report")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -4,10 +4,13 @@ the run's own embedded broker, one companion process per vehicle)."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import pty
 import re
+import signal
 import sys
+from collections.abc import AsyncIterator
 from pathlib import Path
 
 from companion.fly.merge import read_events
@@ -26,6 +29,23 @@ async def broker_of(proc: asyncio.subprocess.Process, seen: bytearray) -> str:
             assert chunk, "iapf run ended before naming its broker: " + seen.decode()
             seen += chunk
     return m[1].decode()
+
+
+@contextlib.asynccontextmanager
+async def stopped_on_failure(proc: asyncio.subprocess.Process) -> AsyncIterator[None]:
+    """Whatever fails in the body, `iapf run` is stopped as Ctrl-C stops it (its vehicles,
+    broker and companions with it), so no process outlives the test."""
+    try:
+        yield
+    finally:
+        if proc.returncode is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                async with asyncio.timeout(60.0):
+                    await proc.communicate()
+            except TimeoutError:
+                proc.kill()
+                await proc.wait()
 
 
 async def swarm(*args: str) -> tuple[int, str]:
@@ -48,9 +68,9 @@ async def test_iapf_swarm_land_lands_a_flying_swarm_and_vehicle_targets_one(
     out = tmp_path / "run"
     proc = await start_run(out)
     seen = bytearray()
-    url = await broker_of(proc, seen)
-    watch = Watch(url)
-    async with asyncio.TaskGroup() as tg:
+    async with stopped_on_failure(proc), asyncio.TaskGroup() as tg:
+        url = await broker_of(proc, seen)
+        watch = Watch(url)
         w = tg.create_task(watch.run())
         await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
         rc, said = await swarm("land", "--broker", url, "--vehicle", "F2")
@@ -74,10 +94,10 @@ async def test_iapf_swarm_hold_pauses_and_resume_finishes_the_mission(tmp_path: 
     out = tmp_path / "run"
     proc = await start_run(out)
     seen = bytearray()
-    url = await broker_of(proc, seen)
-    watch = Watch(url)
     ids = ("L", "F1", "F2")
-    async with asyncio.TaskGroup() as tg:
+    async with stopped_on_failure(proc), asyncio.TaskGroup() as tg:
+        url = await broker_of(proc, seen)
+        watch = Watch(url)
         w = tg.create_task(watch.run())
         await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
         assert (await swarm("hold", "--broker", url))[0] == 0
@@ -112,6 +132,17 @@ async def test_a_key_in_the_live_view_lands_the_swarm(tmp_path: Path) -> None:
             loop.remove_reader(leader)
 
     loop.add_reader(leader, on_output)
+    async with stopped_on_failure(proc):
+        await wait_keys_and_land(proc, leader, screen)
+        os.close(leader)
+    for vid in ("L", "F1", "F2"):
+        assert end_event(out, vid)["outcome"] == "swarm command land", vid
+
+
+async def wait_keys_and_land(
+    proc: asyncio.subprocess.Process, leader: int, screen: bytearray
+) -> None:
+    loop = asyncio.get_running_loop()
     try:
         await wait_until(lambda: b"keys: h hold" in screen, 60.0, "the keys on screen")
         await wait_until(lambda: re.search(rb"L \(L\)\s*\S*\s*go", bytes(screen)) is not None,
@@ -119,10 +150,6 @@ async def test_a_key_in_the_live_view_lands_the_swarm(tmp_path: Path) -> None:
         os.write(leader, b"l")
         await wait_until(lambda: b"land sent to every vehicle" in screen, 20.0, "land sent")
         async with asyncio.timeout(100.0):
-            rc = await proc.wait()
+            assert await proc.wait() == 1
     finally:
         loop.remove_reader(leader)
-        os.close(leader)
-    assert rc == 1
-    for vid in ("L", "F1", "F2"):
-        assert end_event(out, vid)["outcome"] == "swarm command land", vid
