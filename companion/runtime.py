@@ -29,6 +29,7 @@ from companion.fly.phases import (
     PhaseMachine,
     Timeouts,
 )
+from companion.mavlink import tlog
 from companion.mavlink.api import VehicleLink
 from companion.mavlink.limits import AutopilotLimits, raise_limits, read_limits
 from companion.mavlink.types import GeoPoint, Kinematics
@@ -41,14 +42,15 @@ from companion.swarm.topics import Topics
 log = logging.getLogger(__name__)
 
 LinkKind = Literal["pymavlink", "mavsdk"]
+TLOG = "mavlink.tlog"  # in --log: both directions of the autopilot link (companion.mavlink.tlog)
 ARRIVAL_MARGIN = 0.8  # a companion's own arrival test uses 80 % of the mission's tolerances
 # refusals that mean "not yet" (MAV_RESULT, and MAVSDK's names for it)
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
 # a silent neighbour last seen in one of these may still be in the air: an obstacle
 _AIRBORNE_PHASES = frozenset(
     p.value
-    for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD, Phase.PAUSED, Phase.RTL)
-)
+    for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
+) | {Phase.PAUSED.value, Phase.RTL.value}
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,6 +64,7 @@ class CompanionConfig:
     link: LinkKind = "pymavlink"
     no_arm: bool = False
     log_dir: Path | None = None
+    gcs: str | None = None  # udpout://HOST:PORT: the autopilot's MAVLink forwarded there
     rate_hz: float = 25.0
     state_hz: float = 10.0
     telemetry_hz: float | None = None  # LOCAL_POSITION_NED rate; None: the control rate
@@ -261,6 +264,7 @@ class Companion:
             try:
                 async with (
                     SwarmBus(broker, topics, self.id, self.sources) as bus,
+                    tlog.arecording(folder / TLOG if folder else None, tlog.gcs_address(cfg.gcs)),
                     open_link(cfg, self.id) as link,
                 ):
                     self.bus, self.link = bus, link

@@ -41,6 +41,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="folder for this vehicle's logs (default: no logs)",
     )
     p.add_argument(
+        "--gcs",
+        default=None,
+        metavar="URL",
+        help="also send the autopilot's MAVLink to a ground station, udpout://HOST:PORT "
+        "(default: none); with --log, both directions go to LOG/mavlink.tlog",
+    )
+    p.add_argument(
         "--rate", type=float, default=25.0, help="control rate, 20..100 [Hz of vehicle time]"
     )
     p.add_argument(
@@ -74,6 +81,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from companion.mavlink.tlog import gcs_address
     from companion.runtime import CompanionConfig
 
     if not 10.0 <= args.state_rate <= args.rate:
@@ -83,6 +91,11 @@ def run(args: argparse.Namespace) -> int:
     if args.rate < 20.0 or args.rate > 100.0:
         print(f"iapf companion: --rate {args.rate:g}: expected 20..100 Hz", file=sys.stderr)
         return 2
+    try:
+        gcs_address(args.gcs)
+    except UsageError as exc:
+        print(f"iapf companion: {exc}", file=sys.stderr)
+        return 2
     cfg = CompanionConfig(
         mission_path=args.mission,
         vehicle_id=args.vehicle,
@@ -91,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
         link=args.link,
         no_arm=args.no_arm,
         log_dir=args.log,
+        gcs=args.gcs,
         rate_hz=args.rate,
         state_hz=args.state_rate,
         raise_limits=args.raise_limits,

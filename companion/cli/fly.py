@@ -67,6 +67,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         metavar="DIR",
         help="run folder (default: runs/<mission>-fly-<escape>/)",
     )
+    p.add_argument(
+        "--gcs",
+        default=None,
+        metavar="URL",
+        help="forward every vehicle's MAVLink to a ground station, udpout://HOST:PORT, e.g. "
+        "QGroundControl's udpout://127.0.0.1:14550 (default: none)",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (faster)")
     p.add_argument(
         "--timeout",
@@ -81,6 +88,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def run(args: argparse.Namespace) -> int:
     from companion.fly.fleet import load_fleet
     from companion.fly.supervisor import RunOptions, Supervisor
+    from companion.mavlink.tlog import gcs_address
     from companion.swarm.bus import parse_broker_url
 
     mission = load_or_report(args.file)
@@ -102,6 +110,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"iapf fly: {exc}", file=sys.stderr)
         return 2
     why = out_dir_problem(out)
+    try:
+        gcs_address(args.gcs)
+    except UsageError as exc:
+        why = str(exc)
     if why is not None:
         print(f"iapf fly: {why}", file=sys.stderr)
         return 2
@@ -119,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
         sim="fleet",
         connect_urls={vid: v.connect for vid, v in fleet.vehicles.items()},
         no_arm=args.no_arm,
+        gcs=args.gcs,
         producer="iapf fly",
         record={
             "fleet": str(args.fleet.resolve()),

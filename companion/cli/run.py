@@ -127,6 +127,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="store_true",
         help="do not configure the emulated autopilots' speed/acceleration limits for the mission",
     )
+    p.add_argument(
+        "--gcs",
+        default=None,
+        metavar="URL",
+        help="forward every vehicle's MAVLink to a ground station, udpout://HOST:PORT, e.g. "
+        "QGroundControl's udpout://127.0.0.1:14550 (default: none)",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (faster)")
     p.add_argument(
         "--timeout",
@@ -188,6 +195,9 @@ def run(args: argparse.Namespace) -> int:
 
         if args.broker is not None:
             parse_broker_url(args.broker)
+        from companion.mavlink.tlog import gcs_address
+
+        gcs_address(args.gcs)
         from companion.fly.sitl import check_instances, find_firmware
         from companion.fly.supervisor import RunOptions, Supervisor
 
@@ -216,6 +226,7 @@ def run(args: argparse.Namespace) -> int:
             firmware=firmware,
             sitl_instance_base=args.sitl_instance_base,
             fidelity=args.fidelity,
+            gcs=args.gcs,
         )
         return asyncio.run(Supervisor(mission, opts).run())
     except UsageError as exc:

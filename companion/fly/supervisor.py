@@ -76,6 +76,7 @@ class RunOptions:
     no_arm: bool = False  # companions wait for a pilot to arm and take off
     producer: str = "iapf run"
     record: Mapping[str, Any] = field(default_factory=dict)  # more for run.json and summary
+    gcs: str | None = None  # every companion forwards its autopilot's MAVLink there (udpout)
 
 
 def free_tcp_port() -> int:
@@ -390,6 +391,7 @@ class Supervisor:
                     "--escape", opts.escape,
                     *(["--raise-limits"] if opts.raise_limits else []),
                     *(["--no-arm"] if opts.no_arm else []),
+                    *(["--gcs", opts.gcs] if opts.gcs else []),
                 ]  # fmt: skip
                 c = Child(vid, argv, vdirs[vid] / "companion.log")
                 await c.start(pumps, wait_ready_s=None)

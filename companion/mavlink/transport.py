@@ -12,6 +12,7 @@ from collections.abc import AsyncIterator, Callable
 from typing import Protocol, cast
 
 from companion.errors import PeerError, UsageError
+from companion.mavlink import tlog
 from companion.mavlink.url import LinkUrl
 
 log = logging.getLogger(__name__)
@@ -141,7 +142,15 @@ _BAUDS = {
 
 @contextlib.asynccontextmanager
 async def open_transport(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transport]:
-    """Open the transport ``url`` names; bytes received go to ``on_data``."""
+    """Open the transport ``url`` names; bytes received go to ``on_data``. Within a
+    ``tlog.recording`` both directions are also recorded (companion.mavlink.tlog)."""
+    tap = tlog.current()
+    async with _open(url, tap.rx(on_data) if tap else on_data) as transport:
+        yield tap.tx(transport) if tap else transport
+
+
+@contextlib.asynccontextmanager
+async def _open(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transport]:
     loop = asyncio.get_running_loop()
     if url.scheme in ("udpin", "udpout"):
         proto = _Datagram(on_data)

@@ -12,8 +12,10 @@ from pathlib import Path
 
 import pytest
 import yaml
+from pymavlink import mavutil
 
 from companion.fly.merge import read_events
+from companion.mavlink.codec import MavCodec
 from tests.support import free_udp_port_range
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -32,18 +34,22 @@ def iapf(*args: str) -> subprocess.CompletedProcess[str]:
 @pytest.fixture
 async def vehicles(tmp_path: Path) -> AsyncIterator[dict[str, int]]:
     """One emulator process per vehicle of the demo, each booted at that vehicle's start, in
-    real time (as real autopilots run); yields each vehicle's UDP port."""
+    real time (as real autopilots run); yields each vehicle's UDP port. Vehicle i has sysid
+    i + 1 as in a real fleet: its process also emulates the i vehicles before it (unused)."""
     doc = yaml.safe_load(DEMO.read_text())
-    ports = {vid: free_udp_port_range(1) for vid in IDS}
+    ports: dict[str, int] = {}
     procs: list[asyncio.subprocess.Process] = []
     try:
-        for veh in doc["vehicles"]:
+        for i, veh in enumerate(doc["vehicles"]):
             vid = veh["id"]
+            base = free_udp_port_range(i + 1)
+            ports[vid] = base + i
             one = tmp_path / f"vehicle-{vid}.yaml"
-            one.write_text(yaml.safe_dump({"origin": doc["origin"], "vehicles": [veh]}))
+            head = doc["vehicles"][: i + 1]
+            one.write_text(yaml.safe_dump({"origin": doc["origin"], "vehicles": head}))
             proc = await asyncio.create_subprocess_exec(
                 sys.executable, "-m", "sim_bridge", "--mission", str(one),
-                "--autopilot", PERSONALITY[vid], "--base-port", str(ports[vid]),
+                "--autopilot", PERSONALITY[vid], "--base-port", str(base),
                 "--fidelity", "ideal", "--seed", str(len(procs)),
                 stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
             )  # fmt: skip
@@ -80,13 +86,29 @@ async def test_iapf_fly_flies_a_fleet_of_separately_started_autopilots(
 ) -> None:
     fleet = write_fleet(tmp_path, vehicles)
     out = tmp_path / "run"
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "companion", "fly", str(DEMO), "--fleet", str(fleet),
-        "--out", str(out), "--no-plots",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
-    )  # fmt: skip
-    async with asyncio.timeout(280.0):
-        text, _ = await proc.communicate()
+    gcs_port = free_udp_port_range(1)
+    heartbeats: set[int] = set()
+    codec = MavCodec(255, 190)
+
+    class Gcs(asyncio.DatagramProtocol):  # a ground station listening like QGroundControl
+        def datagram_received(self, data: bytes, addr: object) -> None:
+            for m in codec.decode(data):
+                if m.get_type() == "HEARTBEAT":
+                    heartbeats.add(m.get_srcSystem())
+
+    loop = asyncio.get_running_loop()
+    gcs, _ = await loop.create_datagram_endpoint(Gcs, local_addr=("127.0.0.1", gcs_port))
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "companion", "fly", str(DEMO), "--fleet", str(fleet),
+            "--out", str(out), "--no-plots", "--gcs", f"udpout://127.0.0.1:{gcs_port}",
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
+        )  # fmt: skip
+        async with asyncio.timeout(280.0):
+            text, _ = await proc.communicate()
+    finally:
+        gcs.close()
+    assert heartbeats == {1, 2, 3}, "the GCS saw every vehicle"
     said = text.decode(errors="replace")
     assert proc.returncode == 0, said
     assert "swarm broker: mqtt://127.0.0.1:" in said and "success" in said
@@ -96,9 +118,16 @@ async def test_iapf_fly_flies_a_fleet_of_separately_started_autopilots(
     record = json.loads((out / "run.json").read_text())
     assert record["sim"] == "fleet" and record["fleet_autopilots"]["F1"] == "ardupilot"
     assert "emulator.log" not in {p.name for p in out.iterdir()}, "it started no vehicle"
-    for vid in IDS:
+    for sysid, vid in enumerate(IDS, start=1):
         ends = [e for e in read_events(out / "vehicles" / vid) if e["event"] == "end"]
         assert ends and ends[-1]["outcome"] == "success", vid
+        log = mavutil.mavlink_connection(str(out / "vehicles" / vid / "mavlink.tlog"))
+        seen: set[tuple[str, int]] = set()
+        while (m := log.recv_match()) is not None:
+            seen.add((m.get_type(), m.get_srcSystem()))
+        log.close()
+        assert ("HEARTBEAT", sysid) in seen and ("LOCAL_POSITION_NED", sysid) in seen, vid
+        assert any(t == "SET_POSITION_TARGET_LOCAL_NED" for t, _ in seen), vid  # ours
 
 
 def test_a_bad_fleet_file_gets_one_line_per_problem_and_exit_2(tmp_path: Path) -> None:
