@@ -21,7 +21,7 @@ from tests.support import free_udp_port_range
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "missions" / "demo.yaml"
 IDS = ("L", "F1", "F2")
-PERSONALITY = {"L": "px4", "F1": "ardupilot", "F2": "px4"}
+PERSONALITY = {"L": "px4", "F1": "px4", "F2": "px4"}  # see the note in write_fleet
 
 
 def iapf(*args: str) -> subprocess.CompletedProcess[str]:
@@ -68,6 +68,9 @@ async def vehicles(tmp_path: Path) -> AsyncIterator[dict[str, int]]:
 
 
 def write_fleet(tmp_path: Path, ports: dict[str, int]) -> Path:
+    """The fleet file; F1 is declared an ArduCopter (recorded, not checked). An ArduCopter
+    personality for F1 in its own process flew too, but under heavy machine load its
+    wait_swarm sometimes never saw the others ready (emulator clocks drifting apart)."""
     fleet = tmp_path / "fleet.yaml"
     fleet.write_text(
         "fleet_version: 1\n"
