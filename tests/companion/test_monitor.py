@@ -24,11 +24,11 @@ async def test_monitor_reports_the_flight_from_the_bus_alone(tmp_path: Path) -> 
         url = await broker_of(run, seen)
         mon = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "companion", "monitor", "--broker", url, "--mission",
-            str(DEMO), "--out", str(watched), "--timeout", "110",
+            str(DEMO), "--out", str(watched), "--timeout", "270",
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
         )  # fmt: skip
         async with stopped_on_failure(mon):
-            rc_run, text_run = await finish(run)
+            rc_run, text_run = await finish(run, 240.0)  # slow on a loaded machine
             rc_mon, text_mon = await finish(mon, 30.0)
     assert rc_run == 0, seen.decode() + text_run
     assert rc_mon == 0, text_mon

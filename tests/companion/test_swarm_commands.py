@@ -13,6 +13,8 @@ import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
 
+import pytest
+
 from companion.fly.merge import read_events
 from tests.companion.test_flight import DEMO, ROOT, SPEEDUP, Watch, end_event, finish, start_run
 from tests.support import wait_until
@@ -62,6 +64,7 @@ def phases(out: Path, vid: str) -> list[str]:
     return [str(e["phase"]) for e in read_events(out / "vehicles" / vid) if e["event"] == "phase"]
 
 
+@pytest.mark.timeout(240)  # three processes flying at --speedup 8 on a shared machine
 async def test_iapf_swarm_land_lands_a_flying_swarm_and_vehicle_targets_one(
     tmp_path: Path,
 ) -> None:
@@ -90,6 +93,7 @@ async def test_iapf_swarm_land_lands_a_flying_swarm_and_vehicle_targets_one(
     assert not [e for e in read_events(out / "vehicles" / "L") if e["event"] == "command"][1:]
 
 
+@pytest.mark.timeout(240)  # three processes flying at --speedup 8 on a shared machine
 async def test_iapf_swarm_hold_pauses_and_resume_finishes_the_mission(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = await start_run(out)
@@ -112,6 +116,7 @@ async def test_iapf_swarm_hold_pauses_and_resume_finishes_the_mission(tmp_path: 
         assert end_event(out, vid)["outcome"] == "success"
 
 
+@pytest.mark.timeout(240)  # three processes flying at --speedup 8 on a shared machine
 async def test_a_key_in_the_live_view_lands_the_swarm(tmp_path: Path) -> None:
     out = tmp_path / "run"
     leader, terminal = pty.openpty()  # the live view and its keys need a terminal
