@@ -31,6 +31,7 @@ from companion.fly.phases import (
     PhaseMachine,
     Timeouts,
 )
+from companion.mavlink import tlog
 from companion.mavlink.api import VehicleLink
 from companion.mavlink.limits import AutopilotLimits, raise_limits, read_limits
 from companion.mavlink.types import GeoPoint, Kinematics
@@ -46,13 +47,15 @@ log = logging.getLogger(__name__)
 MAX_AHEAD_S = 1.0  # a longer command delay is not predicted over (the governor slows down)
 
 LinkKind = Literal["pymavlink", "mavsdk"]
+TLOG = "mavlink.tlog"  # in --log: both directions of the autopilot link (companion.mavlink.tlog)
 ARRIVAL_MARGIN = 0.8  # a companion's own arrival test uses 80 % of the mission's tolerances
 # refusals that mean "not yet" (MAV_RESULT, and MAVSDK's names for it)
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
 # a silent neighbour last seen in one of these may still be in the air: an obstacle
 _AIRBORNE_PHASES = frozenset(
-    p.value for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
-)
+    p.value
+    for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
+) | {Phase.PAUSED.value, Phase.RTL.value}
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,6 +69,7 @@ class CompanionConfig:
     link: LinkKind = "pymavlink"
     no_arm: bool = False
     log_dir: Path | None = None
+    gcs: str | None = None  # udpout://HOST:PORT: the autopilot's MAVLink forwarded there
     rate_hz: float = 25.0
     state_hz: float = 10.0
     telemetry_hz: float | None = None  # LOCAL_POSITION_NED rate; None: the control rate
@@ -295,6 +299,7 @@ class Companion:
             try:
                 async with (
                     bus,
+                    tlog.arecording(folder / TLOG if folder else None, tlog.gcs_address(cfg.gcs)),
                     open_link(cfg, self.id) as link,
                 ):
                     self.bus, self.link = bus, link
@@ -355,7 +360,8 @@ class Companion:
     async def _safe_stop(self, why: str) -> None:
         """Leave the vehicle in the autopilot's own hold (or land) when we stop mid-flight."""
         st = self.link.status() if hasattr(self, "link") else None
-        if st is None or not st.armed or self.machine.phase in (Phase.DONE, Phase.HOLD, Phase.LAND):
+        ended = (Phase.DONE, Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL)
+        if st is None or not st.armed or self.machine.phase in ended:
             return
         action = self.cfg.stop_action
         self.vlog.event(None, "safe_stop", why=why, action=action)
@@ -383,7 +389,7 @@ class Companion:
             prev = m.phase
             action = m.update(obs)
             if m.phase is not prev:
-                self._on_phase(prev, m.phase, obs.t_s)
+                self._on_phase(prev, m.phase, obs.t_s, q)
             if action is not None:
                 tg.create_task(self._run_action(action))
             self._maybe_control(kin, obs, q, v)
@@ -416,7 +422,7 @@ class Companion:
         self._observe_clocks(t, now)
         for severity, text in link.take_statustexts():
             self.vlog.event(t, "statustext", severity=severity, text=text)
-        commands = bus.take_commands()
+        commands = [c for c in bus.take_commands() if c.vehicle in (None, self.id)]
         statuses = bus.statuses
         for vid, su in statuses.items():
             if su.online:
@@ -624,7 +630,7 @@ class Companion:
         q_l, _ = extrapolate(lead, now - self.clocks.correction(lead_id))
         return float(np.linalg.norm(q - (q_l + self.params.offsets_m[self.index])))
 
-    def _on_phase(self, prev: Phase, new: Phase, t: float) -> None:
+    def _on_phase(self, prev: Phase, new: Phase, t: float, q: np.ndarray) -> None:
         why = self.machine.history[-1][2] if self.machine.history else ""
         log.info("%s: phase %s -> %s %s", self.id, prev.value, new.value, why)
         self.vlog.event(
@@ -632,11 +638,13 @@ class Companion:
         )
         if new in (Phase.ASSEMBLE, Phase.GO):
             self.controller.reset_reference()
-        if new in (Phase.ARRIVED, Phase.HOLD, Phase.LAND):
+        if new in (Phase.ARRIVED, Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL):
             self.controller.hold_point = None  # hold here until the autopilot mode is in
         if new is Phase.OFFBOARD:
-            # hold at the mission start point (straight above the takeoff spot)
-            self.controller.hold_point = self.start_m.copy()
+            # hold at the mission start point (straight above the takeoff spot), or where a
+            # resumed vehicle is paused
+            resumed = prev is Phase.PAUSED
+            self.controller.hold_point = q.copy() if resumed else self.start_m.copy()
         if new is Phase.GO:
             self.controller.escape = self.controller.escape.__class__.initial(self.params.n, t)
             self._best_dist, self._best_t = float("inf"), t
@@ -651,6 +659,8 @@ class Companion:
                 await link.enter_offboard()
             elif action == "hold":
                 await link.hold()
+            elif action == "rtl":
+                await link.rtl()
             else:
                 await link.land()
         except (CommandRejected, WaitTimeout) as exc:
@@ -696,7 +706,7 @@ class Companion:
             return "go"
         st = self.link.status()
         if (
-            ph in (Phase.ARRIVED, Phase.HOLD, Phase.LAND)
+            ph in (Phase.ARRIVED, Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL)
             and st is not None
             and st.mode == self.link.flavour.offboard.name
             and (self.machine.pending is not None or ph is Phase.ARRIVED)

@@ -72,9 +72,38 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--log", type=Path, default=None, help="folder for this vehicle's logs")
     p.add_argument("--rate", type=float, default=25.0, help="control rate [Hz of vehicle time]")
     p.add_argument(
-        "--state-rate", type=float, default=10.0, help="state messages on the bus [Hz], >= 10"
+        "--link",
+        choices=("pymavlink", "mavsdk"),
+        default="pymavlink",
+        help="MAVLink backend (mavsdk: PX4 only)",
     )
-    p.add_argument("--escape", choices=("none", "rotating"), default=None)
+    p.add_argument("--no-arm", action="store_true", help="wait for a pilot to arm and take off")
+    p.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="folder for this vehicle's logs (default: no logs)",
+    )
+    p.add_argument(
+        "--gcs",
+        default=None,
+        metavar="URL",
+        help="also send the autopilot's MAVLink to a ground station, udpout://HOST:PORT "
+        "(default: none); with --log, both directions go to LOG/mavlink.tlog",
+    )
+    p.add_argument(
+        "--rate", type=float, default=25.0, help="control rate, 20..100 [Hz of vehicle time]"
+    )
+    p.add_argument(
+        "--state-rate", type=float, default=10.0, help="state messages on the bus [Hz], 10..--rate"
+    )
+    p.add_argument(
+        "--escape",
+        choices=("none", "rotating"),
+        default=None,
+        help="local-minimum escape: none = traditional APF, rotating = IAPF (default: the file's)",
+    )
     p.add_argument(
         "--raise-limits",
         action="store_true",
@@ -97,6 +126,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from companion.mavlink.tlog import gcs_address
     from companion.runtime import CompanionConfig
 
     if not 10.0 <= args.state_rate <= args.rate:
@@ -108,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         security = resolve(args.keys, args.key, args.swarm_keys, args.vehicle, args.insecure)
+        gcs_address(args.gcs)
     except UsageError as exc:
         print(f"iapf companion: {exc}", file=sys.stderr)
         return 2
@@ -119,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         link=args.link,
         no_arm=args.no_arm,
         log_dir=args.log,
+        gcs=args.gcs,
         rate_hz=args.rate,
         state_hz=args.state_rate,
         raise_limits=args.raise_limits,

@@ -104,10 +104,11 @@ def _mosquitto(args: argparse.Namespace) -> int:
 
 
 def _command(args: argparse.Namespace) -> int:
+    """`iapf swarm`'s signed operator command, with the mission given as its file."""
+    from companion.errors import PeerError
+    from companion.fly.operator import operator_command, send_command
     from companion.security.config import bus_auth, resolve
     from companion.security.keys import OPERATOR
-    from companion.swarm.codec import CommandMsg
-    from companion.swarm.topics import Topics
 
     mission = load_or_report(args.mission)
     if mission is None:
@@ -119,30 +120,12 @@ def _command(args: argparse.Namespace) -> int:
     except UsageError as exc:
         print(f"iapf security command: {exc}", file=sys.stderr)
         return 2
-
-    async def send() -> bool:
-        import aiomqtt
-
-        from companion.swarm import codec
-        from companion.swarm.url import client_id
-
-        topic = Topics(mission.name).cmd
-        body = codec.command_body(CommandMsg(args.command, OPERATOR))
-        signer = auth.signer if auth is not None else None
-        payload = codec.dumps(body) if signer is None else signer.seal(topic, body)
-        try:
-            async with aiomqtt.Client(
-                broker.host, broker.port, identifier=client_id("iapf", mission.name, OPERATOR),
-                username=broker.username, password=broker.password,
-                tls_context=broker.tls_context(), timeout=10.0,
-            ) as client:  # fmt: skip
-                await client.publish(topic, payload, qos=1)
-        except aiomqtt.MqttError as exc:
-            print(f"iapf security command: broker {broker}: {exc}", file=sys.stderr)
-            return False
-        return True
-
-    if not asyncio.run(send()):
+    signer = None if auth is None else auth.signer
+    cmd = operator_command(args.command, signed=signer is not None)
+    try:
+        asyncio.run(send_command(broker, mission.name, cmd, signer=signer, timeout_s=10.0))
+    except PeerError as exc:
+        print(f"iapf security command: {exc}", file=sys.stderr)
         return 1
     print(f"sent {args.command} to {mission.name}")
     return 0

@@ -1,7 +1,9 @@
-"""`iapf run`'s supervisor: child processes, live progress, the run folder, orderly shutdown.
+"""`iapf run`'s and `iapf fly`'s supervisor: child processes, live progress, the run folder,
+orderly shutdown.
 
-The vehicles are the sim_bridge emulator (``sim="emulator"``) or real firmware, one ArduCopter
-SITL or PX4 SIH process per vehicle at its mission start (``companion.fly.sitl``). Stop order,
+The vehicles are the sim_bridge emulator (``sim="emulator"``), real firmware, one ArduCopter
+SITL or PX4 SIH process per vehicle at its mission start (``companion.fly.sitl``), or a fleet's
+own autopilots (``sim="fleet"``, `iapf fly`: ``connect_urls`` from the fleet file). Stop order,
 also on Ctrl-C and errors: companions (each holds its vehicle), then the vehicles, then the broker.
 """
 
@@ -16,9 +18,11 @@ import shutil
 import signal
 import socket
 import sys
+import termios
 import time
-from collections.abc import Coroutine
-from dataclasses import dataclass
+import tty
+from collections.abc import Coroutine, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Literal
 
@@ -27,24 +31,26 @@ import numpy as np
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
+from rich.text import Text
 
 from companion.core.params import control_params
-from companion.errors import MalformedMessage, UsageError
+from companion.errors import MalformedMessage, PeerError, UsageError
 from companion.fly import sitl
 from companion.fly.merge import flight_stats, merge_logs, read_events
+from companion.fly.operator import KEYS, key_help, operator_command, send_command
 from companion.mission import Mission
 from companion.security import envelope
-from companion.security.config import BrokerOptions, listener_auth
-from companion.security.envelope import BusAuth
-from companion.security.keys import SWARM_KEYS, generate
+from companion.security.config import BrokerOptions, bus_auth, listener_auth, resolve
+from companion.security.envelope import BusAuth, Signer
+from companion.security.keys import OPERATOR, SWARM_KEYS, generate
 from companion.swarm import codec
 from companion.swarm.codec import StateMsg, StatusMsg
 from companion.swarm.topics import Topics
-from companion.swarm.url import ENV_PASSWORD, ENV_USERNAME, client_id
+from companion.swarm.url import ENV_PASSWORD, ENV_USERNAME, BrokerUrl, client_id
 
 log = logging.getLogger(__name__)
 
-SimKind = Literal["emulator", "arducopter", "px4"]
+SimKind = Literal["emulator", "arducopter", "px4", "fleet"]
 RUN_RECORD = "run.json"  # in the run folder: how it was made, read back by `iapf report`
 MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was flown
 
@@ -76,6 +82,11 @@ class RunOptions:
     insecure: bool = False
     keys_dir: Path | None = None
     broker_options: BrokerOptions = BrokerOptions()
+    connect_urls: Mapping[str, str] | None = None  # sim "fleet": each vehicle's autopilot link
+    no_arm: bool = False  # companions wait for a pilot to arm and take off
+    producer: str = "iapf run"
+    record: Mapping[str, Any] = field(default_factory=dict)  # more for run.json and summary
+    gcs: str | None = None  # every companion forwards its autopilot's MAVLink there (udpout)
 
 
 def free_tcp_port() -> int:
@@ -216,6 +227,9 @@ class Progress:
         self.states: dict[str, StateMsg] = {}
         self.statuses: dict[str, StatusMsg] = {}
         self.d0: float | None = None
+        self.broker_url = ""  # shown in the table's title
+        self.keys = ""  # the live view's keys, shown under the table when they work
+        self.note = ""  # what the last key did
 
     auth: BusAuth | None = None  # set: only messages signed by their vehicle are shown
 
@@ -249,7 +263,7 @@ class Progress:
         lead = self.mission.leader_index
         target = np.asarray(self.mission.target_m)
         lead_state = self.states.get(ids[lead])
-        title = f"{self.mission.name}  t={wall_s:5.1f} s wall"
+        title = f"{self.mission.name}  broker {self.broker_url or '-'}  t = {wall_s:5.1f} s (wall)"
         if lead_state is not None:
             d = float(np.linalg.norm(np.asarray(lead_state.q_m) - target))
             if self.d0 is None and lead_state.phase == "go":
@@ -257,9 +271,17 @@ class Progress:
             if self.d0:
                 pct = 100.0 * max(0.0, 1.0 - d / self.d0)
                 title += f"   leader to target: {d:6.1f} m ({pct:3.0f} %)"
-        t = Table(title=title, title_justify="left")
+        caption = "   ".join(x for x in (self.keys, self.note) if x) or None
+        t = Table(
+            title=title,
+            title_justify="left",
+            min_width=len(title),  # the title on one line
+            caption=caption,
+            caption_justify="left",
+        )
         for col in ("vehicle", "phase", "x [m]", "y [m]", "z [m]", "|v| [m/s]", "slot err [m]"):
-            t.add_column(col, justify="right" if "[" in col else "left")
+            # plain text: "[m]" would be read as markup and vanish; never wrapped
+            t.add_column(Text(col), justify="right" if "[" in col else "left", min_width=len(col))
         for j, vid in enumerate(ids):
             st = self.states.get(vid)
             su = self.statuses.get(vid)
@@ -284,6 +306,43 @@ class Progress:
                 err,
             )
         return t
+
+
+async def command_keys(
+    fd: int | None, broker: BrokerUrl, progress: Progress, signer: Signer | None = None
+) -> None:
+    """The live view's keys (companion.fly.operator.KEYS) -> swarm commands to every vehicle
+    of ``progress``'s mission; ``fd`` is the terminal (None: no keys, nothing to do). What a
+    key did is shown under the table."""
+    if fd is None:
+        return
+    pressed: asyncio.Queue[bytes] = asyncio.Queue()
+    loop = asyncio.get_running_loop()
+    saved = termios.tcgetattr(fd)
+    tty.setcbreak(fd)  # one key at a time, no echo; Ctrl-C still signals
+    loop.add_reader(fd, lambda: pressed.put_nowait(os.read(fd, 32)))
+    progress.keys = key_help()
+    try:
+        while True:
+            for key in (await pressed.get()).decode(errors="replace").lower():
+                cmd = KEYS.get(key)
+                if cmd is None:
+                    continue
+                progress.note = f"[{key}] sending {cmd}..."
+                try:
+                    await send_command(
+                        broker,
+                        progress.mission.name,
+                        operator_command(cmd, signed=signer is not None),
+                        signer=signer,
+                    )
+                    progress.note = f"[{key}] {cmd} sent to every vehicle"
+                except PeerError as exc:
+                    progress.note = f"[{key}] {cmd} NOT sent: {exc}"
+                log.warning("live view: %s", progress.note)
+    finally:
+        loop.remove_reader(fd)
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
 
 
 class Supervisor:
@@ -353,6 +412,9 @@ class Supervisor:
                 broker_url = opts.broker
             if opts.sim == "emulator":
                 urls = await self._start_emulator(pumps, children)
+            elif opts.sim == "fleet":
+                assert opts.connect_urls is not None
+                urls = dict(opts.connect_urls)
             else:
                 fleet = await stack.enter_async_context(self._sitl_fleet())
                 if not await self._until_stopped(self._wait_sitl(fleet), stop):
@@ -373,6 +435,8 @@ class Supervisor:
                     "--escape", opts.escape,
                     *(["--raise-limits"] if opts.raise_limits else []),
                     *security,
+                    *(["--no-arm"] if opts.no_arm else []),
+                    *(["--gcs", opts.gcs] if opts.gcs else []),
                 ]  # fmt: skip
                 c = Child(vid, argv, vdirs[vid] / "companion.log", env=self._child_env)
                 await c.start(pumps, wait_ready_s=None)
@@ -466,7 +530,7 @@ class Supervisor:
         with contextlib.suppress(shutil.SameFileError):
             shutil.copyfile(opts.mission_path, copy)
         record = {
-            "producer": "iapf run",
+            "producer": opts.producer,
             "mission": str(opts.mission_path.resolve()),
             "mission_copy": MISSION_COPY,
             "sim": opts.sim,
@@ -478,6 +542,7 @@ class Supervisor:
             "sitl_instance_base": opts.sitl_instance_base if opts.sim != "emulator" else None,
             "firmware": str(opts.firmware.binary) if opts.firmware else None,
             "started_unix_s": time.time(),
+            **opts.record,
         }
         (out / RUN_RECORD).write_text(json.dumps(record, indent=2) + "\n")
 
@@ -493,13 +558,17 @@ class Supervisor:
             for c in companions:
                 await c.wait()
 
+        self.progress.broker_url = broker_url
+        self.console.print(f"swarm broker: {broker_url} (mission {self.mission.name})")
         live: Live | None = None
         if self.console.is_terminal:
             live = Live(self.progress.table(0.0), console=self.console, refresh_per_second=4)
             live.start()
+        keys_fd = sys.stdin.fileno() if live is not None and sys.stdin.isatty() else None
         try:
             async with asyncio.TaskGroup() as tg:
                 watcher = tg.create_task(self._watch(broker_url, live, t_start))
+                keys = tg.create_task(self._keys(keys_fd, broker_url))
                 children = tg.create_task(wait_children())
                 stopped = tg.create_task(stop.wait())
                 done, _ = await asyncio.wait(
@@ -518,6 +587,7 @@ class Supervisor:
                 children.cancel()
                 stopped.cancel()
                 watcher.cancel()
+                keys.cancel()
         finally:
             if live is not None:
                 live.update(self.progress.table(time.perf_counter() - t_start))
@@ -525,6 +595,7 @@ class Supervisor:
         return {c.name: c.returncode for c in companions}
 
     _child_env: dict[str, str] | None = None
+    _keys_dir: Path | None = None  # the swarm's keys (operator.key signs the live view's keys)
 
     def _security_argv(self) -> list[str]:
         """The companions' security options; fresh keys in the run folder unless given. Broker
@@ -539,6 +610,7 @@ class Supervisor:
         if opts.insecure:
             return [*argv, "--insecure"]
         keys = opts.keys_dir
+        self._keys_dir = keys or opts.out_dir / "keys"
         if keys is None:
             keys = opts.out_dir / "keys"
             if keys.exists():
@@ -550,6 +622,17 @@ class Supervisor:
     def _broker_arg(self, url: str) -> str:
         """``url`` as the companions get it: without credentials (they are in the env)."""
         return self.opts.broker_options.parse(url).public if self._child_env else url
+    async def _keys(self, fd: int | None, broker_url: str) -> None:
+        """The live view's keys, signed with the run's operator key on a signed bus."""
+        signer = None
+        if self._keys_dir is not None:
+            auth = bus_auth(
+                resolve(self._keys_dir, None, None, OPERATOR, False),
+                OPERATOR,
+                self.mission.vehicle_ids,
+            )
+            signer = None if auth is None else auth.signer
+        await command_keys(fd, self.opts.broker_options.parse(broker_url), self.progress, signer)
 
     async def _watch(self, broker_url: str, live: Live | None, t_start: float) -> None:
         b = self.opts.broker_options.parse(broker_url)
@@ -577,6 +660,18 @@ class Supervisor:
 
     timed_out = False
 
+    def stop_reason(self) -> str:
+        """Why the run ended: "interrupted", "timeout", else the leader's outcome ("success"
+        or its one-line reason) as its companion published it."""
+        if self.interrupted:
+            return "interrupted"
+        if self.timed_out:
+            return "timeout"
+        lead = self.progress.statuses.get(self.mission.vehicle_ids[self.mission.leader_index])
+        if lead is not None and lead.detail:
+            return lead.detail.removeprefix("exited: ")
+        return "companions exited"
+
     def _report(self, vdirs: dict[str, Path], rcs: dict[str, int | None], wall: float) -> int:
         from companion.cli.simulate import succeeded, summary_table
         from companion.report.writer import write_report
@@ -591,9 +686,8 @@ class Supervisor:
                     f"(log: {vdirs[vid] / 'companion.log'})"
                 )
         if traj is None:
-            self.console.print(
-                f"[bold red]FAILED[/]: the swarm never reached the go phase; logs in {out}/"
-            )
+            verdict = "[bold yellow]interrupted[/]" if self.interrupted else "[bold red]FAILED[/]"
+            self.console.print(f"{verdict}: the swarm never reached the go phase; logs in {out}/")
             return 130 if self.interrupted else 1
         summary = write_report(
             out,
@@ -601,18 +695,22 @@ class Supervisor:
             traj,
             wall_time_s=wall,
             plots=self.opts.plots,
-            producer="iapf run",
+            producer=self.opts.producer,
             autopilot=self.opts.autopilot,
             sim=self.opts.sim,
             link=self.opts.link,
             speedup=self.opts.speedup,
             companion_exit_status=rcs,
             swarm_bus=bus_security_counters(vdirs),
+            stop_reason=self.stop_reason(),
+            **self.opts.record,
             **flight_stats(mission, vdirs),
         )
         self.console.print(summary_table(summary))
         ok = succeeded(summary) and all(rc == 0 for rc in rcs.values())
         verdict = "[bold green]success[/]" if ok else "[bold red]FAILED[/]"
+        if self.interrupted:
+            verdict = "[bold yellow]interrupted[/]"
         self.console.print(f"{verdict}; report in {out}/", soft_wrap=True)
         if self.interrupted:
             return 130

@@ -223,6 +223,8 @@ def format_error(err: Mapping[str, Any]) -> str:
         return f"{path}: expected at most {ctx.get('max_length')} items"
     elif kind == "finite_number":
         msg = "expected a finite number"
+    elif kind in ("model_type", "model_attributes_type", "dict_type"):  # not pydantic's class
+        msg = "expected a mapping"
     elif msg.startswith("Input should be "):
         msg = "expected " + msg[len("Input should be ") :]
     elif msg.startswith("Value error, "):

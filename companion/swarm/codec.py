@@ -22,8 +22,8 @@ MAX_DEPTH = 3  # our messages nest an object holding arrays: depth 2
 # a JSON string (skipped whole, so brackets inside it do not count) or one bracket
 _TOKENS = re.compile(rb'"(?:[^"\\]|\\.)*"|[\[\]{}]')
 Vec3 = tuple[float, float, float]
-Command = Literal["abort", "hold", "land"]
-COMMANDS: tuple[Command, ...] = ("abort", "hold", "land")
+Command = Literal["abort", "hold", "land", "rtl", "resume"]
+COMMANDS: tuple[Command, ...] = ("abort", "hold", "land", "rtl", "resume")
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,11 +73,13 @@ class StatusMsg:
 
 @dataclass(frozen=True, slots=True)
 class CommandMsg:
-    """A swarm command from an operator or the `iapf run` supervisor."""
+    """A swarm command from an operator or the `iapf run` supervisor; ``vehicle`` None is for
+    every vehicle, else for that one only (JSON "to")."""
 
     command: Command
     sender: str
     t_s: float | None = None
+    vehicle: str | None = None
 
 
 def _vec(v: Vec3 | None) -> list[float] | None:
@@ -134,7 +136,10 @@ def status_body(m: StatusMsg) -> dict[str, Any]:
 
 
 def command_body(m: CommandMsg) -> dict[str, Any]:
-    return {"ver": VERSION, "kind": "cmd", "cmd": m.command, "from": m.sender, "t": m.t_s}
+    body = {"ver": VERSION, "kind": "cmd", "cmd": m.command, "from": m.sender, "t": m.t_s}
+    if m.vehicle is not None:
+        body["to"] = m.vehicle
+    return body
 
 
 def nesting_depth(payload: bytes, limit: int) -> int:
@@ -308,4 +313,5 @@ def command_from(obj: dict[str, Any]) -> CommandMsg:
     cmd = obj.get("cmd")
     if cmd not in COMMANDS:
         raise MalformedMessage(f"cmd: expected one of {', '.join(COMMANDS)} (got {_short(cmd)})")
-    return CommandMsg(command=cmd, sender=_str(obj, "from"), t_s=_num(obj, "t", optional=True))
+    to = _str(obj, "to") if obj.get("to") is not None else None
+    return CommandMsg(cmd, _str(obj, "from"), _num(obj, "t", optional=True), vehicle=to)
