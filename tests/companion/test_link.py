@@ -81,7 +81,7 @@ async def test_no_arm_waits_for_a_pilot_then_flies(tmp_path: Path, mosquitto: Mo
         comp = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "companion", "companion", "--mission", str(mission),
             "--vehicle", "L", "--connect", f"udpin://127.0.0.1:{base}",
-            "--broker", mosquitto.url, "--no-arm", "--log", str(logs),
+            "--broker", mosquitto.url, "--no-arm", "--log", str(logs), "--insecure",
             stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
         )  # fmt: skip
         await wait_until(lambda: "operator" in phases(logs), 30.0, "companion waits for a pilot")
@@ -149,7 +149,7 @@ async def test_a_vehicle_booted_1_km_from_its_start_is_not_armed(
             comp = await asyncio.create_subprocess_exec(
                 sys.executable, "-m", "companion", "companion", "--mission", str(far),
                 "--vehicle", "L", "--connect", f"udpin://127.0.0.1:{base}",
-                "--broker", mosquitto.url, "--log", str(logs),
+                "--broker", mosquitto.url, "--log", str(logs), "--insecure",
                 stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE,
             )  # fmt: skip
             async with asyncio.timeout(60):
