@@ -148,7 +148,10 @@ async def test_ardupilot_through_mosquitto_with_garbage_on_the_links(
     assert summary(out)["reached"] is True
     for vid in ("F1", "F2"):
         assert end_event(out, vid)["counters"]["bus"]["malformed"] >= 1, vid
-    bad = sum(end_event(out, v)["counters"]["mavlink"]["bad_frames"] for v in ("L", "F1", "F2"))
+    # the garbage came from another address than each autopilot's: dropped before decoding
+    bad = sum(
+        end_event(out, v)["counters"]["mavlink"]["foreign_address"] for v in ("L", "F1", "F2")
+    )
     assert bad >= 50
 
 

@@ -156,6 +156,7 @@ _REASON = {
 }
 
 
+@pytest.mark.timeout(600)  # a few seconds alone; minutes on a loaded machine
 @settings(
     max_examples=300, deadline=None, derandomize=True, database=None,
     suppress_health_check=[HealthCheck.too_slow],
