@@ -54,8 +54,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     sec.add_argument("--insecure", action="store_true",
                      help="fly with an unsigned bus: anyone who reaches the broker can steer")  # fmt: skip
-    p.add_argument("--link", choices=("pymavlink", "mavsdk"), default="pymavlink")
-    p.add_argument("--no-arm", action="store_true", help="wait for a pilot to arm and take off")
     p.add_argument(
         "--signing-key",
         type=Path,
@@ -69,8 +67,6 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="store_true",
         help="first send the --signing-key to the autopilot over SETUP_SIGNING",
     )
-    p.add_argument("--log", type=Path, default=None, help="folder for this vehicle's logs")
-    p.add_argument("--rate", type=float, default=25.0, help="control rate [Hz of vehicle time]")
     p.add_argument(
         "--link",
         choices=("pymavlink", "mavsdk"),
