@@ -13,6 +13,7 @@ from companion.core.escape import update_escape
 from companion.core.forces import (
     attraction,
     attraction_potential,
+    avoidance,
     formation,
     limit_velocity,
     repulsion,
@@ -57,6 +58,32 @@ def _repulse(
         with_potential=with_potential,
         grid=p.obstacle_grid,
         gnron_rows=gnron_rows,
+    )
+
+
+def _avoid(
+    p: ControlParams,
+    q: FloatArray,
+    present: BoolArray | None,
+    with_potential: bool = False,
+    v: FloatArray | None = None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``avoidance`` between non-neighbours with the mission's gains (zeros and inf when no
+    pair has a range: complete graph, or k_v = 0)."""
+    if p.avoid_scan_m <= 0.0 or p.k_v <= 0.0:
+        n = q.shape[0]
+        return np.zeros((n, 3)), np.zeros(n), np.full(n, np.inf)
+    return avoidance(
+        q,
+        p.avoid_range_m,
+        k_v=p.k_v,
+        scan_m=p.avoid_scan_m,
+        vehicle_radius=p.vehicle_radius_m,
+        rho_min=p.rho_min_m,
+        present=present,
+        with_potential=with_potential,
+        v=v,
+        brake_m_s2=p.a_max_m_s2,
     )
 
 
@@ -105,6 +132,9 @@ def control_step(
     )
     edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
     f_f, _, neighbour = formation(q, edges, p.d_des_m, p.k_a, with_potential=False)
+    f_v, _, close = _avoid(p, q, None if all_in else pres, v=v)
+    f_f = f_f + f_v
+    neighbour = np.minimum(neighbour, close)
     v_ref = v[p.leader] if pres[p.leader] else np.zeros(3)
     f_d = -p.k_d * (v - v_ref[None, :])
     f_d[p.leader] = -p.k_d * v[p.leader]
@@ -178,8 +208,9 @@ def energy(
     )
     edges = p.adjacency[np.ix_(pres, pres)]
     _, u_f, _ = formation(qs, edges, p.d_des_m[np.ix_(pres, pres)], p.k_a)
+    _, u_v, _ = _avoid(p, q, pres, with_potential=True)
     kin = 0.5 * np.einsum("ik,ik->i", vs, vs)
-    return float(np.sum(u_a + u_r + 0.5 * u_f + kin))
+    return float(np.sum(u_a + u_r + 0.5 * u_f + kin) + 0.5 * np.sum(u_v[pres]))
 
 
 def _settled(
@@ -209,7 +240,13 @@ def _settled(
     rs = np.where(e_r, np.maximum(r, 1e-3), 1.0)
     d2 = p.d_des_m[rows] ** 2
     coef = np.where(e_r, p.k_a * (d2 / (rs * rs) - 1.0) / rs, 0.0)
-    net = attraction(qr, goal, p.k_t, p.d_star_m) + f_r + np.einsum("kj,kjx->kx", coef, diff)
+    f_v, _, _ = _avoid(p, q, pres)
+    net = (
+        attraction(qr, goal, p.k_t, p.d_star_m)
+        + f_r
+        + np.einsum("kj,kjx->kx", coef, diff)
+        + f_v[rows]
+    )
     others = pres[None, :] & (np.arange(p.n)[None, :] != rows[:, None])
     sep = np.where(others, r, np.inf).min(axis=1, initial=np.inf)
     out: BoolArray = (
@@ -339,6 +376,9 @@ def energy_series(p: ControlParams, q: FloatArray, v: FloatArray) -> FloatArray:
         r = np.maximum(np.sqrt(np.einsum("tijk,tijk->tij", diff, diff)), 1e-3)
         u_f = np.where(p.adjacency, p.k_a * (r + d * d / r - 2.0 * d), 0.0)
         out[a : a + chunk] += 0.5 * u_f.sum(axis=(1, 2))
+    for k in range(t if p.avoid_scan_m > 0.0 and p.k_v > 0.0 else 0):
+        _, u_v, _ = _avoid(p, q[k], None, with_potential=True)
+        out[k] += 0.5 * float(u_v.sum())
     result: FloatArray = out
     return result
 

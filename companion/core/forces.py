@@ -7,9 +7,11 @@ differences). Inputs: q (N, 3) ENU positions [m]; outputs (N, 3) [m/s^2] or (N,)
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
-from companion.core.grid import ObstacleGrid, build_grid, candidate_pairs
+from companion.core.grid import IntpArray, ObstacleGrid, build_grid, candidate_pairs
 from companion.core.types import BoolArray, FloatArray
 
 _TINY = 1e-12
@@ -218,6 +220,108 @@ def formation(
     else:
         pot = np.zeros(q.shape[0])
     nearest = np.where(edges, r, np.inf).min(axis=1, initial=np.inf)
+    return force, pot, nearest
+
+
+# --- short-range repulsion between any two vehicles that are not graph neighbours --------
+
+
+_ALL_PAIRS_MAX = 96  # up to this many vehicles every pair is tested; beyond, a cell index
+
+
+@functools.lru_cache(maxsize=8)
+def _upper_pairs(n: int) -> tuple[IntpArray, IntpArray]:
+    i, j = np.triu_indices(n, 1)
+    i.setflags(write=False)
+    j.setflags(write=False)
+    return i, j
+
+
+def close_pairs(q: FloatArray, within_m: float) -> tuple[IntpArray, IntpArray]:
+    """(i, j) with i < j: a superset of the vehicle pairs closer than ``within_m`` (every such
+    pair is listed). All pairs for small swarms; else from a cell index over the vehicles."""
+    n = q.shape[0]
+    if n <= _ALL_PAIRS_MAX:
+        return _upper_pairs(n)
+    grid, order = build_grid(q, within_m)
+    rows, cols = candidate_pairs(grid, q)
+    cols = order[cols]
+    keep = rows < cols
+    return rows[keep], cols[keep]
+
+
+def avoidance(
+    q: FloatArray,
+    range_m: FloatArray,
+    *,
+    k_v: float,
+    scan_m: float,
+    vehicle_radius: float,
+    rho_min: float,
+    present: BoolArray | None = None,
+    with_potential: bool = True,
+    v: FloatArray | None = None,
+    brake_m_s2: float = 0.0,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Khatib repulsion between vehicles: for a pair with range P = ``range_m[i, j]`` > 0,
+    rho = r_ij - 2 r_vehicle - b (clamped >= rho_min), F_i = k_v (1/rho - 1/P)/rho^2 (q_i - q_j)/r
+    for rho <= P (and -F_i on j). ``range_m`` (N, N) symmetric: 0 for graph neighbours (the
+    formation force keeps those apart) and on the diagonal; ``scan_m`` >= every
+    2 r_vehicle + P. Absent vehicles (``present`` False) take no part.
+
+    b = c^2 / (4 a) is the distance two vehicles closing at c = -(v_i - v_j).n_ij need to stop
+    when each brakes at a = ``brake_m_s2`` (given with ``v`` (N, 3)): a saturated command
+    cannot brake harder, so the barrier is moved out by it (b = 0 at rest or when opening;
+    the potential, ``with_potential``, is the one at rest). Pairs are looked at out to
+    ``scan_m`` + b_max.
+
+    Returns (force (N, 3), potential per vehicle (N,) = sum_j U_ij (zeros unless
+    ``with_potential``), nearest other present vehicle (N,) [m], exact when it is closer than
+    ``scan_m``, else inf or a farther vehicle).
+    """
+    n = q.shape[0]
+    force = np.zeros((n, 3))
+    pot = np.zeros(n)
+    nearest = np.full(n, np.inf)
+    if n < 2:
+        return force, pot, nearest
+    braking = v is not None and brake_m_s2 > 0.0
+    reach = scan_m
+    if braking:
+        assert v is not None
+        speed = float(np.sqrt(np.einsum("ik,ik->i", v, v).max()))
+        reach += (2.0 * speed) ** 2 / (4.0 * brake_m_s2)
+    i, j = close_pairs(q, reach)
+    if present is not None:
+        both = present[i] & present[j]
+        i, j = i[both], j[both]
+    diff = np.take(q, i, axis=0) - np.take(q, j, axis=0)
+    r = np.sqrt(np.einsum("kx,kx->k", diff, diff))
+    near = r < reach
+    i, j, r, diff = i[near], j[near], r[near], diff[near]
+    close = r < scan_m
+    np.minimum.at(nearest, i[close], r[close])
+    np.minimum.at(nearest, j[close], r[close])
+    p_v = range_m[i, j]
+    rho = r - 2.0 * vehicle_radius
+    if braking:
+        assert v is not None
+        dv = np.take(v, i, axis=0) - np.take(v, j, axis=0)
+        closing = np.maximum(0.0, -np.einsum("kx,kx->k", dv, diff) / np.maximum(r, _TINY))
+        rho = rho - closing * closing / (4.0 * brake_m_s2)
+    act = (p_v > 0.0) & (rho <= p_v)
+    if not act.any():
+        return force, pot, nearest
+    i, j, r, diff, p_v, rho = i[act], j[act], r[act], diff[act], p_v[act], rho[act]
+    rc = np.maximum(rho, rho_min)
+    inv = 1.0 / rc - 1.0 / p_v
+    f = k_v * inv / (rc * rc)
+    fij = (f / np.maximum(r, _TINY))[:, None] * diff
+    for x in range(3):
+        force[:, x] = np.bincount(i, fij[:, x], n) - np.bincount(j, fij[:, x], n)
+    if with_potential:
+        u = 0.5 * k_v * inv * inv + np.where(rho < rho_min, f * (rho_min - rho), 0.0)
+        pot = (np.bincount(i, u, n) + np.bincount(j, u, n)).astype(float)
     return force, pot, nearest
 
 

@@ -51,7 +51,14 @@ def formation_offsets(mission: Mission) -> FloatArray:
 
 
 def adjacency(mission: Mission) -> BoolArray:
-    """(N, N) symmetric bool adjacency of the communication graph, False on the diagonal."""
+    """(N, N) symmetric bool adjacency of the communication graph, False on the diagonal.
+
+    Range-limited kinds are fixed by the formation geometry (not by where the vehicles are, so
+    the graph and the potential of eq. 18 do not jump in flight): ``radius`` joins two vehicles
+    whose slots are at most ``radius_m`` apart, ``nearest`` each vehicle to its ``k`` nearest
+    slots (ties by mission order; the relation is made symmetric); both add the leader's edges
+    (every follower's slot is placed from the leader's state).
+    """
     ids = mission.vehicle_ids
     n = len(ids)
     lead = mission.leader_index
@@ -60,6 +67,20 @@ def adjacency(mission: Mission) -> BoolArray:
     if kind == "complete":
         adj[:] = True
     elif kind == "leader_star":
+        adj[lead, :] = True
+        adj[:, lead] = True
+    elif kind in ("radius", "nearest"):
+        d = pair_distances(formation_offsets(mission))
+        if kind == "radius":
+            assert mission.graph.radius_m is not None
+            adj = d <= mission.graph.radius_m + 1e-9
+        else:
+            assert mission.graph.k is not None
+            k = min(mission.graph.k, n - 1)
+            np.fill_diagonal(d, np.inf)
+            near = np.argsort(d, axis=1, kind="stable")[:, :k]
+            adj[np.repeat(np.arange(n), k), near.ravel()] = True
+            adj |= adj.T
         adj[lead, :] = True
         adj[:, lead] = True
     else:

@@ -45,6 +45,10 @@ def control_params(
     adj = adjacency(mission)
     adj.setflags(write=False)
     n = len(mission.vehicles)
+    d_des = pair_distances(off)
+    avoid = np.minimum(g.p_v_m, np.maximum(d_des - 2.0 * lim.vehicle_radius_m, 0.0))
+    avoid[adj] = 0.0
+    np.fill_diagonal(avoid, 0.0)
     tol = np.full(n, max(tol_.slot_tolerance_m, esc.follower_min_error_m))
     tol[mission.leader_index] = tol_.goal_radius_m
     everyone = np.ones(n, dtype=bool)
@@ -59,8 +63,11 @@ def control_params(
         psi_rad=psi,
         offsets_m=_frozen(off @ rot.T),
         adjacency=adj,
-        d_des_m=_frozen(pair_distances(off)),
-        d_des_max_m=float(pair_distances(off).max()),
+        d_des_m=_frozen(d_des),
+        d_des_max_m=float(d_des.max()),
+        k_v=g.k_v,
+        avoid_range_m=_frozen(avoid),
+        avoid_scan_m=(2.0 * lim.vehicle_radius_m + float(avoid.max())) if avoid.any() else 0.0,
         centers_m=_frozen(centers),
         radii_m=_frozen(radii),
         obstacle_grid=grid,

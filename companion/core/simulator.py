@@ -50,7 +50,9 @@ class SimResult:
     escape:              "none" or "rotating", the method simulated
     min_clearance_m:     smallest vehicle-obstacle surface clearance over every step [m]
                          (inf if no vehicle ever came within P_o of an obstacle)
-    min_separation_m:    smallest distance between graph neighbours over every step [m]
+    min_separation_m:    smallest distance between two vehicles over every step [m]: exact
+                         when below ``avoid_scan_m`` or with a complete graph (else a bound
+                         from the graph neighbours)
     """
 
     trajectory: Trajectory
@@ -76,6 +78,9 @@ def substeps(
     if math.isfinite(neighbour_m):
         r = max(neighbour_m, 1e-3)
         k += p.k_a * (1.0 + 3.0 * p.d_des_max_m**2 / (r * r)) / r
+        if p.k_v > 0.0 and r < p.avoid_scan_m:
+            rho = max(r - 2.0 * p.vehicle_radius_m, p.rho_min_m)
+            k += 3.0 * p.k_v / rho**4
     n = math.ceil(dt_s * math.sqrt(k) / 0.3)
     return max(1, min(cap, n))
 

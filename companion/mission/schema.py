@@ -9,7 +9,18 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, Strict, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    Strict,
+    ValidationError,
+    model_validator,
+)
+from pydantic_core import InitErrorDetails, PydanticCustomError
+
+from companion.mission.lattice import lattice_offsets, lattice_starts
 
 Num = Annotated[float, Strict()]
 PosNum = Annotated[float, Strict(), Field(gt=0)]
@@ -65,12 +76,30 @@ class Slot(_Model):
         return self
 
 
+class Lattice(_Model):
+    """Generated followers on a lattice behind the leader (see docs/missions.md, lattice).
+
+    ``triangular``: rows 1-2-3-... of side ``side_m`` (the paper's formation is its first two
+    rows); ``square``: rows of ceil(sqrt(count)) abreast, ``side_m`` apart, the leader in the
+    middle of the front row. A partial last row is filled from its middle outwards. The
+    followers are named ``id_prefix`` 1, 2, ... and start at their slots around the leader.
+    """
+
+    shape: Literal["triangular", "square"] = "triangular"
+    count: Annotated[int, Strict(), Field(ge=2)]  # vehicles in the formation, leader included
+    side_m: PosNum
+    id_prefix: Annotated[str, Strict(), Field(pattern=r"^[A-Za-z_-][A-Za-z0-9_-]{0,20}$")] = "F"
+
+
 class Formation(_Model):
     """Formation geometry and the rule that fixes its heading psi."""
 
     heading: Literal["start_to_target", "fixed"] = "start_to_target"
     heading_deg: Num | None = None  # CCW from east (x axis), used when heading is "fixed"
     slots: tuple[Slot, ...] = ()
+    # generated followers and slots; expanded into ``vehicles`` and ``slots`` on loading (the
+    # loaded Mission holds lattice = None and every vehicle and slot explicitly)
+    lattice: Lattice | None = None
 
 
 class Ball(_Model):
@@ -99,10 +128,29 @@ class Obstacles(_Model):
 
 
 class Graph(_Model):
-    """Who exchanges state with whom (eq. 2): formation forces act along these edges."""
+    """Who exchanges state with whom (eq. 2): formation forces act along these edges.
 
-    kind: Literal["complete", "leader_star", "explicit"] = "complete"
+    ``radius`` and ``nearest`` are range-limited: a follower's neighbours are the vehicles whose
+    slots lie within ``radius_m`` of its own, or its ``k`` nearest slots (either way plus the
+    leader), so the cost per follower stays flat as the swarm grows.
+    """
+
+    kind: Literal["complete", "leader_star", "explicit", "radius", "nearest"] = "complete"
     edges: tuple[tuple[Ident, Ident], ...] = ()
+    radius_m: PosNum | None = None  # with kind radius: slot-to-slot distance [m]
+    k: Annotated[int, Strict(), Field(ge=1)] | None = None  # with kind nearest
+
+    @model_validator(mode="after")
+    def _range_fields(self) -> Graph:
+        if self.kind == "radius" and self.radius_m is None:
+            raise ValueError("kind 'radius' expected radius_m (slot-to-slot distance [m])")
+        if self.kind == "nearest" and self.k is None:
+            raise ValueError("kind 'nearest' expected k (number of nearest slots)")
+        if self.radius_m is not None and self.kind != "radius":
+            raise ValueError(f"radius_m only goes with kind 'radius' (kind is {self.kind!r})")
+        if self.k is not None and self.kind != "nearest":
+            raise ValueError(f"k only goes with kind 'nearest' (kind is {self.kind!r})")
+        return self
 
 
 class Gnron(_Model):
@@ -122,6 +170,9 @@ class Gains(_Model):
     eta: NonNegNum = 0.3  # stall threshold on the resultant force (eq. 14) [m/s^2]
     d_star_m: PosNum = 5.0  # attraction turns conic beyond this distance [m]
     rho_min_m: PosNum = 0.05  # clearance clamp in the repulsion [m]
+    # vehicle-vehicle repulsion between any two vehicles that are not graph neighbours
+    k_v: NonNegNum = 200.0  # U = 1/2 k_v (1/rho - 1/P_v)^2, rho = r - 2 r_vehicle [m^4/s^2]
+    p_v_m: PosNum = 4.0  # its range P_v (surface distance, capped per pair by the slots) [m]
     gnron: Gnron | None = Gnron()
 
 
@@ -205,6 +256,25 @@ class Mission(_Model):
 
     _balls: tuple[Ball, ...] = PrivateAttr(default=())
 
+    @model_validator(mode="after")
+    def _expand_lattice(self) -> Mission:
+        lat = self.formation.lattice
+        if lat is None:
+            return self
+        _check_lattice(self, lat)
+        lead = next(v for v in self.vehicles if v.id == self.leader)
+        offsets = lattice_offsets(lat.shape, lat.count - 1, lat.side_m)
+        ids = [f"{lat.id_prefix}{k + 1}" for k in range(len(offsets))]
+        fixed = self.formation.heading_deg if self.formation.heading == "fixed" else None
+        starts = lattice_starts(lead.start_m, self.target_m, fixed, offsets)
+        vehicles = (lead, *(Vehicle(id=i, start_m=s) for i, s in zip(ids, starts, strict=True)))
+        slots = tuple(Slot(vehicle=i, offset_m=o) for i, o in zip(ids, offsets, strict=True))
+        formation = self.formation.model_copy(update={"slots": slots, "lattice": None})
+        # frozen model: the expanded fields are set once, here, during validation
+        object.__setattr__(self, "vehicles", vehicles)
+        object.__setattr__(self, "formation", formation)
+        return self
+
     @property
     def balls(self) -> tuple[Ball, ...]:
         """Every obstacle: the explicit balls, then the generated ones."""
@@ -223,3 +293,36 @@ class Mission(_Model):
         new = self.model_copy(update={"escape": self.escape.model_copy(update={"method": method})})
         new._balls = self._balls
         return new
+
+
+def _check_lattice(m: Mission, lat: Lattice) -> None:
+    """The lattice must be the only source of followers and its spacing must be flyable."""
+    problems: list[tuple[tuple[str, ...], str]] = []
+    if [v.id for v in m.vehicles] != [m.leader]:
+        problems.append(
+            (("vehicles",), "expected only the leader with formation.lattice (it makes the rest)")
+        )
+    if m.formation.slots:
+        problems.append((("formation", "slots"), "expected no slots with formation.lattice"))
+    if lat.side_m < m.limits.min_separation_m:
+        problems.append(
+            (
+                ("formation", "lattice", "side_m"),
+                f"expected at least limits.min_separation_m = {m.limits.min_separation_m} m "
+                f"(got {lat.side_m})",
+            )
+        )
+    if any(f"{lat.id_prefix}{k}" == m.leader for k in range(1, lat.count)):
+        problems.append(
+            (("formation", "lattice", "id_prefix"), f"generated ids clash with leader {m.leader!r}")
+        )
+    if problems:
+        raise ValidationError.from_exception_data(
+            "Mission",
+            [
+                InitErrorDetails(
+                    type=PydanticCustomError("lattice", "{why}", {"why": why}), loc=loc, input=None
+                )
+                for loc, why in problems
+            ],
+        )

@@ -44,8 +44,9 @@ def run_simulation(mission: Mission, escape: Literal["none", "rotating"] | None 
     result = simulate(mission)
     wall = time.perf_counter() - started
     # The simulator tracks minima at every integration step, finer than it samples. Its
-    # separation is between graph neighbours only: exact for all pairs when the graph is complete.
-    exact_sep = _finite(result.min_separation_m) if mission.graph.kind == "complete" else None
+    # separation covers graph neighbours and every pair within the avoidance scan: each value
+    # is a distance that occurred, so the minimum with the sampled all-pairs scan is right.
+    exact_sep = _finite(result.min_separation_m)
     trajectory = replace(
         result.trajectory,
         exact_min_clearance_m=_finite(result.min_clearance_m),
