@@ -151,6 +151,7 @@ def control_step(
         leader=p.leader,
         present=pres,
         preferred=p.preferred_m,
+        f_formation=f_f,
     )
     u = saturate(f_cons + f_e + f_d, p.a_max_m_s2)
     if not all_in:

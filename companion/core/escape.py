@@ -77,6 +77,35 @@ _I1 = np.array([1, 2, 0])
 _I2 = np.array([2, 0, 1])
 
 
+def _pulled_leader(
+    ep: EscapeParams,
+    state: EscapeState,
+    f_repulse: FloatArray,
+    f_formation: FloatArray,
+    to_goal: FloatArray,
+    dg: FloatArray,
+    leader: int,
+    present: BoolArray,
+) -> FloatArray:
+    """``f_repulse`` with the leader's row replaced by its followers' pull when that pull is
+    what holds it: no obstacle in range, no progress, the pull against the goal. The leader's
+    field then turns about it like about an obstacle (the formation is led round what pins its
+    followers)."""
+    if not present[leader] or dg[leader] <= ep.relax_beyond_m:
+        return f_repulse
+    if float(f_repulse[leader] @ f_repulse[leader]) > 0.0:
+        return f_repulse
+    if not (state.no_progress[leader] or state.active[leader]):
+        return f_repulse
+    pull = f_formation[leader]
+    pn = float(np.sqrt(pull @ pull))
+    if pn <= ep.eta or float(pull @ to_goal[leader]) > -ep.release_cos * pn * float(dg[leader]):
+        return f_repulse
+    out = f_repulse.copy()
+    out[leader] = pull
+    return out
+
+
 def update_escape(
     ep: EscapeParams,
     state: EscapeState,
@@ -90,6 +119,7 @@ def update_escape(
     leader: int,
     present: BoolArray,
     preferred: FloatArray,
+    f_formation: FloatArray | None = None,
 ) -> tuple[EscapeState, FloatArray]:
     """Advance the detector to time ``t_s`` and return (new state, F_e (N, 3) [m/s^2]).
 
@@ -97,8 +127,10 @@ def update_escape(
     distance to the goal under which no trigger fires (leader: goal radius; followers: the
     larger of slot tolerance and escape.follower_min_error_m).
     """
-    fr_n = np.sqrt(np.einsum("ik,ik->i", f_repulse, f_repulse))
     dg = np.sqrt(np.einsum("ik,ik->i", to_goal, to_goal))
+    if f_formation is not None:
+        f_repulse = _pulled_leader(ep, state, f_repulse, f_formation, to_goal, dg, leader, present)
+    fr_n = np.sqrt(np.einsum("ik,ik->i", f_repulse, f_repulse))
     near = present & (fr_n > 1e-9)
     any_near = bool(near.any())
     # the leader has arrived (at the target and slow): there is no better place for a follower
@@ -121,19 +153,22 @@ def update_escape(
         win_ref = np.where(done | (first & present), dg, win_ref)
         win_start = np.where(done, t_s, win_start)
 
-    # a stuck leader (no progress, itself near an obstacle, farther than d* from the target)
-    # lets its followers escape as soon as they are off their slots: the whole formation may be
-    # held by one blocked follower (narrow gap). A leader held only by its followers, or one
-    # near the target (an obstructed slot displaces the equilibrium), does not: letting every
-    # follower escape there tangles them among the balls
-    if (
-        bool(no_progress[leader])
-        and bool(near[leader])
-        and dg[leader] > max(trigger_min_m[leader], ep.relax_beyond_m)
-    ):
-        lead_row = trigger_min_m[leader]
-        trigger_min_m = np.full_like(trigger_min_m, ep.stuck_follower_min_m)
-        trigger_min_m[leader] = lead_row
+    # a stuck formation (the leader makes no progress farther than d* from the target) lets
+    # the followers that hold it back escape as soon as they are off their slots: with the
+    # leader itself near an obstacle every follower (the formation may be held by one blocked
+    # follower in a narrow gap); with the leader in the clear, held only by its followers' pull,
+    # those pinned against a ball ahead (repulsion against the formation's way, whose own
+    # field never fires under follower_min_error_m). Not near the target (an obstructed slot
+    # displaces the equilibrium) and not the followers with balls beside them: letting those
+    # escape tangles them among the balls
+    if bool(no_progress[leader]) and dg[leader] > max(trigger_min_m[leader], ep.relax_beyond_m):
+        if bool(near[leader]):
+            relax = np.ones(len(dg), dtype=bool)
+        else:
+            way = to_goal[leader] / max(float(dg[leader]), _EPS)
+            relax = near & (f_repulse @ way <= -ep.oppose_cos * fr_n)
+        relax[leader] = False
+        trigger_min_m = np.where(relax, ep.stuck_follower_min_m, trigger_min_m)
 
     any_active = bool(state.active.any())
     maybe = np.zeros(0, dtype=bool)

@@ -2,8 +2,10 @@
 
 Semi-implicit Euler at ``sim.dt_s``, split into substeps where the system is stiff (close to an
 obstacle: ~3 k_r / rho^4; close to a neighbour), the control law re-evaluated every substep.
-Stops when the swarm has arrived and stayed so for ``tolerances.settle_s``, at ``sim.t_max_s``, or when
-the leader has made no progress for ``sim.stall_stop_s`` and no escape is left to try.
+Stops when the swarm has arrived and stayed so for ``tolerances.settle_s``, at ``sim.t_max_s``, or
+"stalled": when the leader has made no progress for ``sim.stall_stop_s`` and no escape is left to
+try, or when the swarm as a whole (leader distance to the target plus the mean follower slot
+error) has made none for ``sim.give_up_s`` (an escape that circles one cluster for ever).
 """
 
 from __future__ import annotations
@@ -126,6 +128,14 @@ class _Recorder:
         )
 
 
+def _residual(p: ControlParams, q: FloatArray) -> float:
+    """How far the swarm is from done [m]: leader to target plus the mean follower slot error."""
+    e = q - (q[p.leader][None, :] + p.offsets_m)
+    err = np.sqrt(np.einsum("ik,ik->i", e, e))
+    d = q[p.leader] - p.target_m
+    return float(np.sqrt(d @ d) + (err.sum() / max(1, p.n - 1)))
+
+
 def simulate(mission: Mission, *, escape: Literal["none", "rotating"] | None = None) -> SimResult:
     """Simulate ``mission`` (escape method from the file unless ``escape`` is given)."""
     p = control_params(mission, escape=escape)
@@ -145,6 +155,7 @@ def simulate(mission: Mission, *, escape: Literal["none", "rotating"] | None = N
     best = float(np.linalg.norm(q[lead] - target))
     best_t = 0.0
     progress_min = mission.escape.progress_min_m
+    best_swarm, best_swarm_t = _residual(p, q), 0.0
     stop: StopReason = "t_max"
     min_clear = math.inf
     min_sep = math.inf
@@ -179,6 +190,12 @@ def simulate(mission: Mission, *, escape: Literal["none", "rotating"] | None = N
             if not esc_left:
                 stop = "stalled"
                 break
+        res = _residual(p, q)
+        if res < best_swarm - progress_min:
+            best_swarm, best_swarm_t = res, t
+        if t - best_swarm_t >= sim.give_up_s and arrived_since is None:
+            stop = "stalled"
+            break
         if t >= sim.t_max_s - eps:
             break
         n_sub = substeps(p, clear, sep, sim.dt_s, sim.max_substeps)

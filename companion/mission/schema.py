@@ -231,6 +231,9 @@ class Sim(_Model):
     t_max_s: PosNum = 300.0
     sample_hz: PosNum = 20.0
     stall_stop_s: PosNum = 30.0
+    # the swarm's residual (leader to target + mean follower slot error) has not dropped by
+    # escape.progress_min_m for this long: stop "stalled", whatever escapes are left
+    give_up_s: PosNum = 90.0
     max_substeps: Annotated[int, Strict(), Field(ge=1)] = 64
 
 

@@ -124,10 +124,12 @@ def test_an_active_follower_field_is_released_when_the_leader_arrives() -> None:
     assert np.all(out.f_escape[1] == 0.0)
 
 
-def _follower_escapes_behind_a_ball(ball_near_leader: bool) -> bool:
+def _follower_escapes_behind_a_ball(
+    ball_near_leader: bool, ball_m: tuple[float, float, float] = (22.02, -15.0, 30.0)
+) -> bool:
     """Leader held still 50 m from the target (no progress), F1 5 m behind its slot with a
-    small ball in between: does F1's field trigger within 10 s?"""
-    balls = [{"center_m": [22.02, -15.0, 30.0], "radius_m": 1.0}]  # 30 m from the leader
+    small ball in between (or at ``ball_m``): does F1's field trigger within 10 s?"""
+    balls = [{"center_m": list(ball_m), "radius_m": 1.0}]  # 30 m from the leader
     if ball_near_leader:
         balls.append({"center_m": [50.0, 12.0, 30.0], "radius_m": 5.0})
     slots = [
@@ -141,8 +143,7 @@ def _follower_escapes_behind_a_ball(ball_near_leader: bool) -> bool:
     esc = EscapeState.initial(p.n)
     for k in range(1001):
         out = control_step(p, q, np.zeros_like(q), k * 0.01, esc)
-        esc = out.escape
-        assert not esc.active[0]
+        esc = out.escape  # (the leader held by F1's pull may escape too: not asked here)
         if esc.active[1]:
             return True
     return False
@@ -153,6 +154,14 @@ def test_a_leader_stuck_at_an_obstacle_lets_followers_escape_off_their_slots() -
     assert _follower_escapes_behind_a_ball(ball_near_leader=True)
 
 
-def test_a_leader_held_only_by_its_followers_does_not_relax_their_trigger() -> None:
-    # no obstacle near the leader: F1 (5 m off, under follower_min_error_m) does not escape
-    assert not _follower_escapes_behind_a_ball(ball_near_leader=False)
+def test_a_leader_held_only_by_its_followers_lets_the_pinned_one_escape() -> None:
+    # no obstacle near the leader: F1 (5 m off, under follower_min_error_m) is pinned against a
+    # ball AHEAD of it on the formation's way; it holds the formation back, so it escapes
+    # (issue 11: before, no field fired and the 20-vehicle formation stopped for good)
+    assert _follower_escapes_behind_a_ball(ball_near_leader=False)
+
+
+def test_a_follower_with_a_ball_beside_it_is_not_let_off_its_slot() -> None:
+    # the ball 4 m to F1's side does not hold the formation back: no escape (letting every
+    # follower near a ball escape tangles them among the balls)
+    assert not _follower_escapes_behind_a_ball(ball_near_leader=False, ball_m=(19.02, -19.0, 30.0))
