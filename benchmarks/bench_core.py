@@ -267,7 +267,7 @@ def swarm_mission(n: int, m: int, seed: int = 0, gnron: bool = False) -> Mission
                 "radius_range_m": [0.5, 2.0],
                 "seed": seed,
                 "min_gap_m": 1.0,
-                "max_tries": 1_000_000,
+                "max_tries": 20_000,  # the loader's bound
             }
         },
     }

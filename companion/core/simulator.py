@@ -2,8 +2,10 @@
 
 Semi-implicit Euler at ``sim.dt_s``, split into substeps where the system is stiff (close to an
 obstacle: ~3 k_r / rho^4; close to a neighbour), the control law re-evaluated every substep.
-Stops when the swarm has arrived and stayed so for ``tolerances.settle_s``, at ``sim.t_max_s``, or when
-the leader has made no progress for ``sim.stall_stop_s`` and no escape is left to try.
+Stops when the swarm has arrived and stayed so for ``tolerances.settle_s``, at ``sim.t_max_s``, or
+"stalled": when the leader has made no progress for ``sim.stall_stop_s`` and no escape is left to
+try, or when the swarm as a whole (leader distance to the target plus the mean follower slot
+error) has made none for ``sim.give_up_s`` (an escape that circles one cluster for ever).
 """
 
 from __future__ import annotations
@@ -51,7 +53,9 @@ class SimResult:
     escape:              "none" or "rotating", the method simulated
     min_clearance_m:     smallest vehicle-obstacle surface clearance over every step [m]
                          (inf if no vehicle ever came within P_o of an obstacle)
-    min_separation_m:    smallest distance between graph neighbours over every step [m]
+    min_separation_m:    smallest distance between two vehicles over every step [m]: exact
+                         when below ``avoid_scan_m`` or with a complete graph (else a bound
+                         from the graph neighbours)
     """
 
     trajectory: Trajectory
@@ -77,6 +81,9 @@ def substeps(
     if math.isfinite(neighbour_m):
         r = max(neighbour_m, 1e-3)
         k += p.k_a * (1.0 + 3.0 * p.d_des_max_m**2 / (r * r)) / r
+        if p.k_v > 0.0 and r < p.avoid_scan_m:
+            rho = max(r - 2.0 * p.vehicle_radius_m, p.rho_min_m)
+            k += 3.0 * p.k_v / rho**4
     n = math.ceil(dt_s * math.sqrt(k) / 0.3)
     return max(1, min(cap, n))
 
@@ -122,6 +129,14 @@ class _Recorder:
         )
 
 
+def _residual(p: ControlParams, q: FloatArray) -> float:
+    """How far the swarm is from done [m]: leader to target plus the mean follower slot error."""
+    e = q - (q[p.leader][None, :] + p.offsets_m)
+    err = np.sqrt(np.einsum("ik,ik->i", e, e))
+    d = q[p.leader] - p.target_m
+    return float(np.sqrt(d @ d) + (err.sum() / max(1, p.n - 1)))
+
+
 # Called at every sample with (simulated time [s], leader's distance to the target [m]).
 ProgressFn = Callable[[float, float], None]
 
@@ -153,6 +168,7 @@ def simulate(
     best = float(np.linalg.norm(q[lead] - target))
     best_t = 0.0
     progress_min = mission.escape.progress_min_m
+    best_swarm, best_swarm_t = _residual(p, q), 0.0
     stop: StopReason = "t_max"
     min_clear = math.inf
     min_sep = math.inf
@@ -189,6 +205,12 @@ def simulate(
             if not esc_left:
                 stop = "stalled"
                 break
+        res = _residual(p, q)
+        if res < best_swarm - progress_min:
+            best_swarm, best_swarm_t = res, t
+        if t - best_swarm_t >= sim.give_up_s and arrived_since is None:
+            stop = "stalled"
+            break
         if t >= sim.t_max_s - eps:
             break
         n_sub = substeps(p, clear, sep, sim.dt_s, sim.max_substeps)
