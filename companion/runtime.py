@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
@@ -41,6 +42,8 @@ from companion.swarm.topics import Topics
 log = logging.getLogger(__name__)
 
 LinkKind = Literal["pymavlink", "mavsdk"]
+LATENCY_BIN_MS = 0.1
+LATENCY_BINS = 20_000  # the last bin holds everything above 2 s
 ARRIVAL_MARGIN = 0.8  # a companion's own arrival test uses 80 % of the mission's tolerances
 # refusals that mean "not yet" (MAV_RESULT, and MAVSDK's names for it)
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
@@ -78,6 +81,10 @@ class CompanionConfig:
     lost_coast_s: float = 3.0
     lost_growth_m_s: float = 0.2
     lost_radius_max_m: float = 10.0
+    # lockstep with an emulator (docs/emulator.md): answer every telemetry step, and exchange
+    # each step's states with the neighbours before computing it (waiting this many wall s)
+    lockstep: bool = False
+    lockstep_wait_s: float = 1.0
 
 
 @contextlib.asynccontextmanager
@@ -176,7 +183,9 @@ class Companion:
         self._best_dist = float("inf")
         self._best_t = 0.0
         self._t_wall0 = time.perf_counter()
-        self.latencies_ms: list[float] = []
+        # telemetry-to-setpoint latency: a fixed histogram (0.1 ms bins up to 2 s), so memory
+        # stays flat however long the flight
+        self.latency_hist = np.zeros(LATENCY_BINS + 1, dtype=np.int64)
         self.overruns = 0
         self.ticks = 0
         self.last_setpoint_enu: tuple[np.ndarray, np.ndarray] | None = None
@@ -185,6 +194,11 @@ class Companion:
         self.clocks = ClockOffsets()
         self._arrived_since: float | None = None
         self._in_slot = False
+        # lockstep: the reference at the next tick (q_ref, v_ref) and the time of this one
+        self._ref_next: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._tick_t: float | None = None
+        self.lockstep_late = 0  # steps computed without every in-step neighbour's state
+        self.last_sp: Setpoint | None = None
 
     def _make_controller(self, shaping: Shaping | None = None) -> Controller:
         return Controller(
@@ -290,13 +304,19 @@ class Companion:
         return 0 if self.machine.success else 1
 
     def counters(self) -> dict[str, object]:
-        lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.zeros(1)
+        def percentile_ms(q: float) -> float:
+            total = int(self.latency_hist.sum())
+            if total == 0:
+                return 0.0
+            k = int(np.searchsorted(np.cumsum(self.latency_hist), q / 100.0 * total))
+            return (k + 0.5) * LATENCY_BIN_MS
         out: dict[str, object] = {
             "ticks": self.ticks,
             "overruns": self.overruns,
+            "lockstep_late": self.lockstep_late,
             "resyncs": self.controller.resyncs,
-            "latency_ms_median": float(np.median(lat)),
-            "latency_ms_p99": float(np.percentile(lat, 99)),
+            "latency_ms_median": percentile_ms(50.0),
+            "latency_ms_p99": percentile_ms(99.0),
             "cpu_s": time.process_time(),
             "wall_s": time.perf_counter() - self._t_wall0,
         }
@@ -340,7 +360,10 @@ class Companion:
                 and self._action_done is None
                 and self._action_failed is None
             ):
-                continue  # between control ticks: nothing to decide (telemetry is ~2x the rate)
+                # between control ticks: nothing to decide (telemetry is ~2x the rate)
+                if self.cfg.lockstep:
+                    self.link.answer_step(kin.time_boot_s)
+                continue
             obs, q, v = self._observe(kin)
             prev = m.phase
             action = m.update(obs)
@@ -348,10 +371,42 @@ class Companion:
                 self._on_phase(prev, m.phase, obs.t_s)
             if action is not None:
                 tg.create_task(self._run_action(action))
+            if self.cfg.lockstep and obs.connected:
+                await self._share_step(self._swarm_t(kin.time_boot_s), q, v)
             self._maybe_control(kin, obs, q, v)
-            if self._streaming_since is None and obs.connected:
+            if self._streaming_since is None and obs.connected and not self.cfg.lockstep:
                 self._publish_state(self._swarm_t(kin.time_boot_s), q, v, None, rate_hz=2.0)
             self._publish_status(self._swarm_t(kin.time_boot_s))
+            if self.cfg.lockstep:
+                self.link.answer_step(kin.time_boot_s)  # after the setpoint: the step is done
+
+    async def _share_step(self, now: float, q: np.ndarray, v: np.ndarray) -> None:
+        """Lockstep: publish this step's state (with the reference the controller will start
+        the step from) and wait, bounded, for the state of this step of every neighbour that
+        was in step with us at the last one; so the step is computed on neighbours exactly as
+        fresh as its own measurement (DESIGN: time, docs/emulator.md)."""
+        ref = self._ref_next if self._mode() is not None else None
+        period = 1.0 / self.cfg.rate_hz
+        self._publish_state(now, q, v, None, rate_hz=math.inf, reference=ref)
+        bus = self.bus
+
+        def their_t(vid: str) -> float | None:
+            st = bus.neighbours.get(vid)
+            return None if st is None else st.t_s - self.clocks.correction(vid)
+
+        waited = []
+        for vid in self.sources:
+            t_j = their_t(vid) if vid != self.id else None
+            if t_j is not None and t_j >= now - 1.5 * period and t_j < now - 0.5 * period:
+                waited.append(vid)  # in step at the last tick, not yet at this one
+        if not waited:
+            return
+
+        def all_in() -> bool:
+            return all((their_t(vid) or -math.inf) >= now - 0.5 * period for vid in waited)
+
+        if not await bus.wait_states(all_in, self.cfg.lockstep_wait_s):
+            self.lockstep_late += 1
 
     def _swarm_t(self, t_boot: float) -> float:
         off = self.link.unix_minus_boot_s()
@@ -477,9 +532,7 @@ class Companion:
             self._arrived_since = None
         elif self._arrived_since is None:
             self._arrived_since = t
-        arrived = (
-            self._arrived_since is not None and t - self._arrived_since >= self.tol.settle_s
-        )
+        arrived = self._arrived_since is not None and t - self._arrived_since >= self.tol.settle_s
         stalled = False
         if self.is_leader and m.phase is Phase.GO:
             d = float(np.linalg.norm(q - p.target_m))
@@ -664,6 +717,7 @@ class Companion:
         if mode is None or self._frame is None:
             self._streaming_since = None
             self._next_tick = None
+            self._tick_t = self._ref_next = None
             return
         t = kin.time_boot_s
         period = 1.0 / self.cfg.rate_hz
@@ -687,17 +741,32 @@ class Companion:
             (float(acc_ned[0]), float(acc_ned[1]), float(acc_ned[2])),
         )
         latency_ms = (time.perf_counter() - kin.rx_perf_s) * 1000.0
-        self.latencies_ms.append(latency_ms)
+        self.latency_hist[min(int(latency_ms / LATENCY_BIN_MS), LATENCY_BINS)] += 1
         self.ticks += 1
         self.last_setpoint_enu = (sp.vel_m_s, sp.acc_m_s2)
         if self._streaming_since is None:
             self._streaming_since = t
         phase = self.machine.phase.value
         self.vlog.sample(now, phase, q, v, sp, latency_ms, int(world.present.sum()))
-        self._publish_state(now, q, v, sp, rate_hz=self.cfg.state_hz)
+        if self.cfg.lockstep:
+            # the controller's reference at the next tick (its semi-implicit Euler step)
+            dt = 0.0 if self._tick_t is None else min(max(0.0, now - self._tick_t), 0.2)
+            v_next = sp.v_ref_m_s + sp.acc_m_s2 * dt
+            self._ref_next = (sp.q_ref_m + v_next * dt, v_next, sp.acc_m_s2)
+            self.last_sp = sp
+            self._tick_t = now
+        else:
+            self._publish_state(now, q, v, sp, rate_hz=self.cfg.state_hz)
 
     def _publish_state(
-        self, now: float, q: np.ndarray, v: np.ndarray, sp: Setpoint | None, *, rate_hz: float
+        self,
+        now: float,
+        q: np.ndarray,
+        v: np.ndarray,
+        sp: Setpoint | None,
+        *,
+        rate_hz: float,
+        reference: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> None:
         """This vehicle's state on the bus at ``rate_hz`` (also before take-off, so the others
         can check their separation on the ground)."""
@@ -706,6 +775,13 @@ class Companion:
         self._last_pub = now
         self._seq += 1
         ax = None if sp is None else sp.escape_axis
+        esc_active = False if sp is None else sp.escape_active
+        q_ref = v_ref = acc = None
+        if sp is not None:
+            q_ref, v_ref, acc = sp.q_ref_m, sp.v_ref_m_s, sp.acc_m_s2
+        elif reference is not None and self.last_sp is not None:
+            q_ref, v_ref, acc = reference  # the escape field's latch holds between ticks
+            esc_active, ax = self.last_sp.escape_active, self.last_sp.escape_axis
 
         def vec(x: np.ndarray) -> tuple[float, float, float]:
             return (float(x[0]), float(x[1]), float(x[2]))
@@ -719,11 +795,11 @@ class Companion:
                 v_m_s=vec(v),
                 phase=self.machine.phase.value,
                 healthy=True,
-                escape_active=False if sp is None else sp.escape_active,
+                escape_active=esc_active,
                 escape_axis=None if ax is None else vec(ax),
-                a_m_s2=None if sp is None else vec(sp.acc_m_s2),
-                q_ref_m=None if sp is None else vec(sp.q_ref_m),
-                v_ref_m_s=None if sp is None else vec(sp.v_ref_m_s),
+                a_m_s2=None if acc is None else vec(acc),
+                q_ref_m=None if q_ref is None else vec(q_ref),
+                v_ref_m_s=None if v_ref is None else vec(v_ref),
             )
         )
 
@@ -789,9 +865,7 @@ class Companion:
         )
         for vid, st in fresh.items():
             j = self.ids.index(vid)
-            qs[j], vs[j] = extrapolate(
-                st, now - self.clocks.correction(vid), reference=reference
-            )
+            qs[j], vs[j] = extrapolate(st, now - self.clocks.correction(vid), reference=reference)
             present[j] = True
             if vid == lead_id:
                 ax = st.escape_axis

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import signal
 import sys
+from collections.abc import Callable
 from typing import NoReturn
 
 from .config import Config, from_args, parser
@@ -25,11 +27,33 @@ class _OneLineParser:
         raise SystemExit(2)
 
 
+#: set by `iapf run` (its pid): the emulator ends when that process is no longer its parent
+PARENT_PID_ENV = "IAPF_PARENT_PID"
+
+
+def _watch_parent(on_gone: Callable[[], None], period_s: float = 0.5) -> None:
+    """Fallback of the kernel's parent-death signal: poll our parent, call ``on_gone`` once
+    it is not the one named in ``IAPF_PARENT_PID`` (it died and we were re-parented)."""
+    text = os.environ.get(PARENT_PID_ENV, "")
+    if not text.isdigit():
+        return
+    parent, loop = int(text), asyncio.get_running_loop()
+
+    def check() -> None:
+        if os.getppid() != parent:
+            on_gone()
+        else:
+            loop.call_later(period_s, check)
+
+    check()
+
+
 async def _serve(cfg: Config) -> None:
     loop = asyncio.get_running_loop()
     async with Emulator(cfg) as emu:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, emu.close)
+        _watch_parent(emu.close)
         for i, vid in enumerate(cfg.ids):
             print(
                 f"vehicle {vid}: sysid {i + 1} compid 1 autopilot {cfg.autopilot} "

@@ -48,6 +48,13 @@ class Config:
     clock_offsets_s: tuple[float, ...] = ()
     #: ArduCopter SITL-like TCP servers on 127.0.0.1:tcp_base_port + 10 i (None: off)
     tcp_base_port: int | None = None
+    #: run in lockstep with the controllers that answer each step (``sim_bridge.lockstep``);
+    #: ``speedup`` is then a ceiling (inf: as fast as they answer)
+    lockstep: bool = False
+    #: a lockstep member that has not answered within this many wall seconds is dropped
+    lockstep_wait_s: float = 2.0
+    #: write the run's counters (clock, lockstep, traffic) as JSON here at exit (None: not)
+    stats_out: Path | None = None
 
     @property
     def firmware(self) -> bool:
@@ -163,7 +170,25 @@ def parser() -> argparse.ArgumentParser:
         help="also send every vehicle's stream to 127.0.0.1:PORT (e.g. 14550 for QGroundControl)",
     )
     p.add_argument(
-        "--speedup", type=float, default=1.0, help="simulated seconds per wall second (default 1)"
+        "--speedup",
+        type=_speedup,
+        default=1.0,
+        metavar="X|max",
+        help="simulated seconds per wall second (default 1); with --lockstep a ceiling, and "
+        "'max' runs as fast as the controllers answer",
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance simulated time only when every companion that declared lockstep (a "
+        "TIMESYNC stamped with the step's time_boot_ms) has answered the step (docs/emulator.md)",
+    )
+    p.add_argument(
+        "--lockstep-wait-s",
+        type=float,
+        default=2.0,
+        help="wall seconds a lockstep step waits for a silent member before dropping it "
+        "(counted; default 2)",
     )
     p.add_argument(
         "--origin",
@@ -275,6 +300,13 @@ def parser() -> argparse.ArgumentParser:
         default=0.0,
         help="log traffic counters every S wall seconds (0: at exit only)",
     )
+    p.add_argument(
+        "--stats-out",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write the counters (simulated/wall time, lockstep waits and timeouts) as JSON",
+    )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
 
@@ -287,8 +319,16 @@ def _check(ok: bool, text: str) -> None:
 def from_args(ns: argparse.Namespace) -> Config:
     """Validate parsed options into a ``Config``; raises ``ConfigError`` with one clear line."""
     _check(
-        math.isfinite(ns.speedup) and 0.01 <= ns.speedup <= 1000,
-        f"--speedup: expected 0.01..1000 (got {ns.speedup})",
+        ns.speedup == math.inf or (math.isfinite(ns.speedup) and 0.01 <= ns.speedup <= 1000),
+        f"--speedup: expected 0.01..1000 or max (got {ns.speedup})",
+    )
+    _check(
+        ns.lockstep or math.isfinite(ns.speedup),
+        "--speedup max: needs --lockstep (without it simulated time follows the wall clock)",
+    )
+    _check(
+        math.isfinite(ns.lockstep_wait_s) and 0.01 <= ns.lockstep_wait_s <= 60,
+        f"--lockstep-wait-s: expected 0.01..60 s (got {ns.lockstep_wait_s})",
     )
     _check(1 <= ns.base_port <= 65535, f"--base-port: expected 1..65535 (got {ns.base_port})")
     if ns.gcs_port is not None:
@@ -388,6 +428,9 @@ def from_args(ns: argparse.Namespace) -> Config:
         ekf_origin_s=origin_s,
         clock_offsets_s=offsets,
         tcp_base_port=ns.tcp,
+        lockstep=ns.lockstep,
+        lockstep_wait_s=ns.lockstep_wait_s,
+        stats_out=ns.stats_out,
     )
 
 
@@ -414,6 +457,16 @@ def _boot(ns: argparse.Namespace) -> tuple[float, float]:
     else:
         origin = math.nan
     return boot, origin
+
+
+def _speedup(text: str) -> float:
+    """``--speedup``: a positive number, or ``max`` (inf)."""
+    if text.strip().lower() == "max":
+        return math.inf
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or max (got {text!r})") from None
 
 
 def _offsets(text: str | None) -> tuple[float, ...]:

@@ -3,13 +3,19 @@
 The loop body reads "advance the clock -> step physics and autopilots -> deliver due datagrams ->
 send due telemetry". Received datagrams are decoded with one pymavlink parser per (vehicle,
 peer) and handed to ``protocol`` at once; its replies go out immediately.
+
+In lockstep (``Config.lockstep``) the clock is a ceiling and the steps stop at the members'
+open questions (``sim_bridge.lockstep``): the loop waits, bounded by ``lockstep_wait_s`` of wall
+time, until each member has answered the position it was sent, then steps on.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import heapq
+import json
 import logging
 import math
 import socket
@@ -35,6 +41,7 @@ from .firmware import (
     Px4PosControl,
 )
 from .geo import Layout, layout, ned_to_geodetic
+from .lockstep import Lockstep
 from .params import ParamStore
 from .physics import Physics
 from .protocol import PERSONALITIES, VehicleLink
@@ -53,6 +60,12 @@ MIN_SLEEP_S = 0.002
 MAX_CATCH_UP_S = 0.25
 #: Receive buffer asked for each vehicle socket (absorbs bursts of datagrams).
 RCVBUF_BYTES = 1 << 20
+#: ``--speedup max`` while no controller is a lockstep member (boot, before the companions
+#: connect): nobody's answers pace the clock, so it runs at this fixed rate.
+FREE_RUN_SPEEDUP = 20.0
+#: TIMESYNC's message id: inbound datagrams are peeked for lockstep answers by it.
+_TIMESYNC = mav.MAVLINK_MSG_ID_TIMESYNC
+_LOCAL_POSITION_COLUMN = tm.STREAM_COLUMN[mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
 
 
 @dataclass
@@ -116,7 +129,7 @@ class Emulator:
             self.phys.k_int = 1.0 / cfg.lag_s
         personality = PERSONALITIES[cfg.autopilot]()
         self.personality = personality
-        self.schedule = Schedule(n, personality.default_rates_hz)
+        self.schedule = Schedule(n, personality.default_rates_hz, aligned=cfg.lockstep)
         timing = Timing(
             boot_s=cfg.boot_s, origin_s=cfg.ekf_origin_s, offboard_warmup_s=cfg.offboard_warmup_s
         )
@@ -160,7 +173,13 @@ class Emulator:
             )
             enc = mav.MAVLink(_Writer(self, i), srcSystem=i + 1, srcComponent=1)
             self.encoders.append(enc)
-        self.clock = SimClock(cfg.speedup, wall)
+        self.clock = SimClock(cfg.speedup if math.isfinite(cfg.speedup) else FREE_RUN_SPEEDUP, wall)
+        self.lockstep: Lockstep | None = None
+        if cfg.lockstep:
+            hold = cfg.faults.latency_s + cfg.faults.jitter_s
+            self.lockstep = Lockstep(n, hold_s=hold)
+            self._peek = [mav.MAVLink(None) for _ in range(n)]
+        self._answer = asyncio.Event()
         self._wall = wall
         self.stats = [LinkStats() for _ in range(n)]
         self._transports: list[asyncio.DatagramTransport | None] = [None] * n
@@ -251,6 +270,8 @@ class Emulator:
         finally:
             self._close_transports()
             self.log_summary()
+            if self.cfg.stats_out is not None:
+                self.cfg.stats_out.write_text(json.dumps(self.stats_dict(), indent=2) + "\n")
 
     def close(self) -> None:
         """Ask the emulator to stop; ``wait_closed`` returns and the tasks end."""
@@ -321,12 +342,33 @@ class Emulator:
         st = self.stats[i]
         st.rx_datagrams += 1
         st.rx_bytes += len(data)
+        if self.lockstep is not None:
+            self._peek_answer(i, data)
         if self.faults.drop_in():
             return
         if self.faults.delays:
             self._delay(True, i, data, addr)
             return
         self._receive(i, data, addr)
+
+    def _peek_answer(self, i: int, data: bytes) -> None:
+        """A lockstep answer counts when it reaches the socket, before emulated loss and latency:
+        lockstep is the simulation's clock, not part of the simulated link."""
+        v2 = len(data) >= 10 and data[0] == 0xFD and data[7:10] == bytes((_TIMESYNC, 0, 0))
+        v1 = len(data) >= 6 and data[0] == 0xFE and data[5] == _TIMESYNC
+        if not (v1 or v2) or self.lockstep is None:
+            return
+        peek = self._peek[i]
+        peek.buf, peek.buf_index = bytearray(), 0
+        try:
+            msgs = peek.parse_buffer(data) or []
+        except (mav.MAVError, struct_error, ValueError, IndexError, TypeError):
+            return
+        now_ms = int(round(self.phys.t_s * 1000.0))
+        for msg in msgs:
+            stamp_ms = int(msg.ts1) // 1_000_000 if msg.get_type() == "TIMESYNC" else -1
+            if stamp_ms >= 0 and msg.tc1 == 0 and self.lockstep.answered(i, stamp_ms, now_ms):
+                self._answer.set()
 
     def _receive(self, i: int, data: bytes, addr: Addr) -> None:
         peers = self._peers[i]
@@ -460,9 +502,12 @@ class Emulator:
         dt, ph = self._dt, self.phys
         ctrl_dt = dt * self._ctrl_every
         schedule = self.schedule
+        ls = self.lockstep
         while ph.t_s + dt <= target_s + 1e-12:
-            if schedule.next_deadline() <= ph.t_s:
+            if schedule.next_deadline() <= ph.t_s + tm.DUE_TOLERANCE_S:
                 self.emit_telemetry()
+            if ls is not None and ph.t_s + dt > ls.horizon_s() + 1e-9:
+                return  # a member has not answered the position it was just sent
             if self._delayed and self._delayed[0].due_s <= ph.t_s:
                 self._deliver_delayed()
             if self._steps % self._ctrl_every == 0:
@@ -500,18 +545,23 @@ class Emulator:
         if rows.size == 0:
             return
         snap = self.snapshot(geodetic=self.schedule.needs_geodetic(cols))
-        links, encs = self.links, self.encoders
+        links, encs, ls = self.links, self.encoders, self.lockstep
         for i, j in zip(rows.tolist(), cols.tolist(), strict=True):
             msg = tm.BUILDERS[tm.STREAM_IDS[j]](links[i], snap)
             if msg is not None:
                 encs[i].send(msg)
                 self.messages_sent += 1
+                if ls is not None and j == _LOCAL_POSITION_COLUMN:
+                    ls.asked(i, snap.time_boot_ms)
 
     async def _run(self) -> None:
         clock = self.clock
         clock.anchor(self.phys.t_s)
         self._run_wall0 = self._wall()
         while not self._closed.is_set():
+            if self.lockstep is not None and self.lockstep.any_member:
+                await self._lockstep_tick()
+                continue
             target = clock.target_s()
             if target - self.phys.t_s > MAX_CATCH_UP_S:
                 target = self.phys.t_s + MAX_CATCH_UP_S
@@ -527,6 +577,61 @@ class Emulator:
             )
             # State changes only at physics steps: never wake more often than one step.
             await asyncio.sleep(max(clock.wall_delay_s(nxt), MIN_SLEEP_S, self._dt / clock.speedup))
+
+    async def _lockstep_tick(self) -> None:
+        """One lockstep tick: step up to the ceiling or the first open question, then wait
+        (bounded) for the answers that hold the next step."""
+        ls, clock, ph = self.lockstep, self.clock, self.phys
+        assert ls is not None
+        unbounded = math.isinf(self.cfg.speedup)
+        target = ph.t_s + MAX_CATCH_UP_S if unbounded else clock.target_s()
+        t_before = ph.t_s
+        self.advance(min(target, ph.t_s + MAX_CATCH_UP_S))
+        self._deliver_delayed()
+        self.emit_telemetry()
+        self.ticks += 1
+        blocked = ls.blocking(ph.t_s + self._dt)
+        if blocked:
+            ls.waits += 1
+            wall0 = self._wall()
+            while blocked and not self._closed.is_set():
+                left = self.cfg.lockstep_wait_s - (self._wall() - wall0)
+                if left <= 0:
+                    log.warning(
+                        "lockstep: no answer from vehicle(s) %s for %.2f wall s at t=%.3f s: "
+                        "stepping on without them",
+                        ", ".join(str(i) for i in blocked), self.cfg.lockstep_wait_s, ph.t_s,
+                    )  # fmt: skip
+                    ls.give_up(blocked)
+                    break
+                self._answer.clear()
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(min(left, 0.1)):
+                        await self._answer.wait()
+                blocked = ls.blocking(ph.t_s + self._dt)
+            # the ceiling counts from here: a wait is not made up for by a burst
+            ls.wait_wall_s += self._wall() - wall0
+            clock.anchor(ph.t_s)
+        elif unbounded:
+            await asyncio.sleep(0)  # let the sockets in
+        elif ph.t_s == t_before or clock.target_s() < ph.t_s + self._dt:
+            nxt = ph.t_s + self._dt
+            await asyncio.sleep(max(clock.wall_delay_s(nxt), MIN_SLEEP_S / 2))
+        else:
+            await asyncio.sleep(0)
+
+    def stats_dict(self) -> dict[str, object]:
+        """The run's counters (what ``--stats-out`` writes)."""
+        wall = self._wall() - self._run_wall0 if self._run_wall0 is not None else 0.0
+        out: dict[str, object] = {
+            "sim_s": self.phys.t_s,
+            "wall_s": wall,
+            "speedup_achieved": self.phys.t_s / wall if wall > 0 else None,
+            "speedup_ceiling": None if math.isinf(self.cfg.speedup) else self.cfg.speedup,
+            "clock_slipped_s": self.clock.slipped_s,
+            "lockstep": None if self.lockstep is None else self.lockstep.summary(),
+        }
+        return out
 
     async def _report_stats(self) -> None:
         while not self._closed.is_set():
@@ -549,8 +654,10 @@ class Emulator:
             log.info(
                 "faults: dropped %d inbound, %d outbound datagrams", f.dropped_in, f.dropped_out
             )
-        if self.clock.slipped_s > 0:
+        if self.clock.slipped_s > 0 and self.lockstep is None:
             log.warning("simulated clock fell behind real time by %.2f s", self.clock.slipped_s)
+        if self.lockstep is not None:
+            log.info("lockstep: %s", self.lockstep.summary())
         if self._run_wall0 is not None:
             wall = self._wall() - self._run_wall0
             if wall > 0:

@@ -469,15 +469,22 @@ STREAM_COLUMN: dict[int, int] = {m: j for j, m in enumerate(STREAM_IDS)}
 GEODETIC_COLUMNS = np.array([STREAM_COLUMN[m] for m in NEEDS_GEODETIC])
 
 
+#: A deadline this close after a physics step counts as due at it [s] (rounding of the sums).
+DUE_TOLERANCE_S = 1e-9
+
+
 class Schedule:
     """Per-vehicle, per-message stream intervals and next deadlines, in simulated seconds.
 
     ``interval[i, j]`` is 0 when message ``STREAM_IDS[j]`` is off for vehicle ``i``.
-    Deadlines advance by whole intervals (``next += period``), so rates do not drift.
+    Deadlines advance by whole intervals (``next += period``), so rates do not drift. With
+    ``aligned`` (lockstep) a stream starts on a whole multiple of its interval, so every vehicle
+    asked for the same rate samples at the same simulated instants (one lockstep step for all).
     """
 
-    def __init__(self, n: int, defaults_hz: dict[int, float]) -> None:
+    def __init__(self, n: int, defaults_hz: dict[int, float], *, aligned: bool = False) -> None:
         self.n = n
+        self.aligned = aligned
         self.defaults_hz = defaults_hz
         self._next: float | None = None
         self.interval = np.zeros((n, len(STREAM_IDS)))
@@ -496,7 +503,10 @@ class Schedule:
             return
         period = 1.0 / hz
         self.interval[i, j] = period
-        self.next_due[i, j] = now_s + period * phase
+        if self.aligned:
+            self.next_due[i, j] = math.ceil(now_s / period - 1e-6) * period
+        else:
+            self.next_due[i, j] = now_s + period * phase
 
     def default_hz(self, msg_id: int) -> float:
         return self.defaults_hz.get(msg_id, 0.0)
@@ -507,6 +517,7 @@ class Schedule:
 
     def due(self, now_s: float) -> tuple[np.ndarray, np.ndarray]:
         """(vehicle indices, columns) due at ``now_s``; their deadlines are advanced."""
+        now_s += DUE_TOLERANCE_S  # deadlines are sums of intervals, steps multiples of dt
         if self.next_deadline() > now_s:
             return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
         self._next = None

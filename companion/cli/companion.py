@@ -52,6 +52,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=60.0,
         help="how long to wait for every vehicle [s of vehicle time]",
     )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="the autopilot is an emulator in lockstep (`python -m sim_bridge --lockstep`): "
+        "answer every telemetry step and exchange each step's states with the neighbours",
+    )
     p.set_defaults(func=run)
 
 
@@ -79,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
         escape=args.escape,
         stop_action=args.on_stop,
         swarm_timeout_s=args.swarm_timeout,
+        lockstep=args.lockstep,
     )
     try:
         return asyncio.run(_main(cfg))
@@ -101,6 +108,9 @@ async def _main(cfg: object) -> int:
     assert task is not None
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, task.cancel)
+    from companion.fly.parent import watch_parent
+
+    watch_parent(task.cancel)  # as on SIGTERM: hold the vehicle, write the logs, exit
     try:
         return await comp.run()
     except asyncio.CancelledError:

@@ -83,7 +83,9 @@ def run(args: argparse.Namespace) -> int:
     escape = args.escape or record.get("escape") or mission.escape.method
     mission = mission.with_escape(escape)
     vdirs = {vid: run_dir / "vehicles" / vid for vid in mission.vehicle_ids}
-    missing = [vid for vid, d in vdirs.items() if not (d / "samples.npz").is_file()]
+    from companion.fly.log import has_samples
+
+    missing = [vid for vid, d in vdirs.items() if not has_samples(d)]
     if len(missing) == len(vdirs):
         print(
             f"iapf report: {run_dir}/vehicles/<id>/samples.npz: none found for "

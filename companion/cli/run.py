@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import sys
 from pathlib import Path
 from typing import Literal
@@ -66,9 +67,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument(
         "--speedup",
-        type=float,
+        type=speedup_arg,
         default=1.0,
-        help="simulated time / wall time (emulator only: SITL runs in real time)",
+        metavar="X|max",
+        help="emulator: the ceiling of simulated time / wall time, or max (as fast as the "
+        "machine allows); in lockstep a busy machine slows simulated time down instead of "
+        "letting the physics run ahead of the companions. SITL runs in real time",
+    )
+    p.add_argument(
+        "--no-lockstep",
+        action="store_true",
+        help="emulator: let simulated time follow the wall clock x speedup instead of "
+        "running in lockstep with the companions (the results then depend on machine load)",
     )
     p.add_argument("--broker", default=None, help="use this broker (mqtt://HOST:PORT)")
     p.add_argument(
@@ -100,6 +110,16 @@ Autopilot = Literal["px4", "ardupilot"]
 SIM_AUTOPILOT: dict[str, Autopilot] = {"arducopter": "ardupilot", "px4": "px4"}
 
 
+def speedup_arg(text: str) -> float:
+    """``--speedup``: a number, or ``max`` (inf)."""
+    if text.strip().lower() == "max":
+        return math.inf
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or max (got {text!r})") from None
+
+
 def sim_problem(args: argparse.Namespace) -> str | None:
     """What is wrong with the --sim combination of options, or None."""
     if args.sim == "emulator":
@@ -111,6 +131,8 @@ def sim_problem(args: argparse.Namespace) -> str | None:
             f"--speedup {args.speedup:g}: --sim {args.sim} flies real firmware in real time "
             "(--speedup 1)"
         )
+    if args.no_lockstep:
+        return f"--no-lockstep: --sim {args.sim} always runs in real time"
     if args.autopilot not in (None, SIM_AUTOPILOT[args.sim]):
         return f"--autopilot {args.autopilot} contradicts --sim {args.sim}"
     if args.base_port is not None or args.gcs_port is not None:
@@ -135,8 +157,13 @@ def run(args: argparse.Namespace) -> int:
     if args.link == "mavsdk" and autopilot != "px4":
         print("iapf run: --link mavsdk drives PX4 only (use --autopilot px4)", file=sys.stderr)
         return 2
-    if not 0.1 <= args.speedup <= 50:
-        print(f"iapf run: --speedup {args.speedup:g}: expected 0.1..50", file=sys.stderr)
+    lockstep = args.sim == "emulator" and not args.no_lockstep
+    if not (0.1 <= args.speedup <= 50 or (lockstep and math.isinf(args.speedup))):
+        print(
+            f"iapf run: --speedup {args.speedup:g}: expected 0.1..50"
+            + (" or max" if lockstep else " (max needs lockstep)"),
+            file=sys.stderr,
+        )
         return 2
     try:
         from companion.swarm.bus import parse_broker_url
@@ -174,6 +201,7 @@ def run(args: argparse.Namespace) -> int:
             firmware=firmware,
             sitl_instance_base=args.sitl_instance_base,
             fidelity=args.fidelity,
+            lockstep=lockstep,
         )
         return asyncio.run(Supervisor(mission, opts).run())
     except UsageError as exc:

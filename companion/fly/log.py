@@ -1,9 +1,23 @@
-"""Per-vehicle flight log: control samples to an .npz, events to JSON lines; flushed on exit."""
+"""Per-vehicle flight log: control samples to .npz parts as the flight goes, events to JSON lines.
+
+On disk, in the vehicle's folder:
+
+- ``events.jsonl``: one JSON object per line, written (line-buffered) as it happens;
+- ``samples.part-NNNNN.npz``: the samples since the previous part, written atomically (a
+  temporary file renamed) at least every ``PART_S`` seconds of vehicle *or* wall time, so a
+  SIGKILL loses at most that much; the rows are dropped from memory once written, so memory
+  stays flat however long the flight;
+- ``samples.npz``: the parts merged, written at a clean exit (then the parts are removed).
+
+``load_samples`` reads either: after a hard kill the parts are all there is.
+"""
 
 from __future__ import annotations
 
 import json
 import logging
+import time
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Self
@@ -27,6 +41,10 @@ SAMPLE_FIELDS_3 = (
     "goal_m",
 )
 SAMPLE_FIELDS_1 = ("t_s", "tracking_error_m", "clearance_m", "latency_ms", "n_present")
+SAMPLES = "samples.npz"
+PART_GLOB = "samples.part-*.npz"
+#: a part is written at least this often, in vehicle time and in wall time [s]
+PART_S = 0.5
 
 
 class VehicleLog:
@@ -36,18 +54,31 @@ class VehicleLog:
     t_s is the vehicle's swarm clock [s] (UNIX time from SYSTEM_TIME when available).
     """
 
-    def __init__(self, folder: Path | None, vehicle_id: str) -> None:
+    def __init__(
+        self,
+        folder: Path | None,
+        vehicle_id: str,
+        *,
+        part_s: float = PART_S,
+        wall: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.folder = folder
         self.vehicle_id = vehicle_id
-        self._rows: dict[str, list[Any]] = {
-            k: [] for k in (*SAMPLE_FIELDS_3, *SAMPLE_FIELDS_1, "phase", "escape_active")
-        }
+        self._rows: dict[str, list[Any]] = _empty_rows()
         self._events: IO[str] | None = None
         self._phases: list[str] = []
+        self.part_s = part_s
+        self._wall = wall
+        self._parts = 0
+        self._part_t: float | None = None  # vehicle time of the first sample not yet written
+        self._part_wall = wall()
+        self.n_samples = 0
 
     def __enter__(self) -> Self:
         if self.folder is not None:
             self.folder.mkdir(parents=True, exist_ok=True)
+            for old in (*self.folder.glob(PART_GLOB), self.folder / SAMPLES):
+                old.unlink(missing_ok=True)  # a previous flight's, in a reused folder
             self._events = (self.folder / "events.jsonl").open("w", buffering=1)
         return self
 
@@ -93,13 +124,24 @@ class VehicleLog:
         r["latency_ms"].append(latency_ms)
         r["n_present"].append(n_present)
         r["escape_active"].append(sp.escape_active)
+        self.n_samples += 1
+        if self._part_t is None:
+            self._part_t = t_s
+        if t_s - self._part_t >= self.part_s or self._wall() - self._part_wall >= self.part_s:
+            self.write_part()
 
-    @property
-    def n_samples(self) -> int:
-        return len(self._rows["t_s"])
+    def write_part(self) -> None:
+        """The samples not yet on disk as the next part (atomically); then forget them."""
+        self._part_t, self._part_wall = None, self._wall()
+        if self.folder is None or not self._rows["t_s"]:
+            if self.folder is None:
+                self._rows = _empty_rows()
+            return
+        self._parts += 1
+        _save(self.folder / f"samples.part-{self._parts:05d}.npz", self._arrays(self._rows))
+        self._rows = _empty_rows()
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        r = self._rows
+    def _arrays(self, r: dict[str, list[Any]]) -> dict[str, np.ndarray]:
         out: dict[str, np.ndarray] = {}
         for k in SAMPLE_FIELDS_3:
             out[k] = np.asarray(r[k], dtype=float).reshape(-1, 3)
@@ -108,17 +150,58 @@ class VehicleLog:
         out["phase"] = np.asarray(r["phase"], dtype=np.int16)
         out["escape_active"] = np.asarray(r["escape_active"], dtype=bool)
         out["phase_names"] = np.asarray(self._phases, dtype=str)
+        out["vehicle_id"] = np.asarray(self.vehicle_id)
         return out
 
     def flush(self) -> None:
+        """Write what is left and merge the parts into ``samples.npz`` (a clean exit)."""
         if self.folder is None:
             return
-        path = self.folder / "samples.npz"
-        tmp = self.folder / "samples.tmp.npz"
-        arrays = self.arrays()
-        arrays["vehicle_id"] = np.asarray(self.vehicle_id)
-        np.savez_compressed(tmp, allow_pickle=False, **arrays)
-        tmp.replace(path)
+        self.write_part()
+        merged = load_samples(self.folder)
+        if merged is None:
+            merged = self._arrays(_empty_rows())
+        _save(self.folder / SAMPLES, merged)
+        for part in self.folder.glob(PART_GLOB):
+            part.unlink()
+
+
+def _empty_rows() -> dict[str, list[Any]]:
+    return {k: [] for k in (*SAMPLE_FIELDS_3, *SAMPLE_FIELDS_1, "phase", "escape_active")}
+
+
+def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez_compressed(tmp, allow_pickle=False, **arrays)
+    tmp.replace(path)
+
+
+def has_samples(folder: Path) -> bool:
+    return (folder / SAMPLES).is_file() or any(folder.glob(PART_GLOB))
+
+
+def load_samples(folder: Path) -> dict[str, np.ndarray] | None:
+    """A vehicle's samples: ``samples.npz``, else its parts merged (a companion that was
+    killed); None when there are none."""
+    path = folder / SAMPLES
+    if path.exists():
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    parts = sorted(folder.glob(PART_GLOB))
+    if not parts:
+        return None
+    loaded = []
+    for part in parts:
+        with np.load(part) as z:
+            loaded.append({k: z[k] for k in z.files})
+    last = loaded[-1]  # phase names only grow: the last part's names every code
+    out: dict[str, np.ndarray] = {}
+    for k, v in last.items():
+        if k in ("phase_names", "vehicle_id"):
+            out[k] = v
+        else:
+            out[k] = np.concatenate([p[k] for p in loaded])
+    return out
 
 
 def _jsonable(x: Any) -> Any:

@@ -10,18 +10,11 @@ import numpy as np
 
 from companion.core.control import goals, tracking_errors
 from companion.core.params import control_params
+from companion.fly.log import load_samples  # samples.npz, or the parts of a killed companion
 from companion.mission import Mission
 from companion.report.trajectory import Trajectory
 
 FloatArray = np.ndarray
-
-
-def load_samples(folder: Path) -> dict[str, np.ndarray] | None:
-    path = folder / "samples.npz"
-    if not path.exists():
-        return None
-    with np.load(path) as z:
-        return {k: z[k] for k in z.files}
 
 
 def phase_time(samples: dict[str, np.ndarray], phase: str) -> float | None:

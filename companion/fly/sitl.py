@@ -516,8 +516,9 @@ async def probe(
 # ---------------------------------------------------------------------------------------- fleet
 
 
-def _pdeathsig() -> Callable[[], None] | None:
-    """A preexec_fn asking the kernel to SIGTERM the child when its parent dies (Linux)."""
+def pdeathsig_preexec() -> Callable[[], None] | None:
+    """A preexec_fn asking the kernel to SIGTERM the child when its parent dies (Linux);
+    a child whose parent is already gone by then (the race before prctl) exits at once."""
     if not sys.platform.startswith("linux"):
         return None
     try:
@@ -525,9 +526,12 @@ def _pdeathsig() -> Callable[[], None] | None:
         prctl = libc.prctl
     except (OSError, AttributeError):
         return None
+    parent = os.getpid()
 
     def set_pdeathsig() -> None:
         prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:
+            os._exit(1)
 
     return set_pdeathsig
 
@@ -589,7 +593,7 @@ class SitlFleet:
         for spec in self.specs[:1]:
             if spec.kind == "px4":
                 link_px4_commands(spec.binary, Path(spec.argv[0]).parent)
-        preexec = _pdeathsig()
+        preexec = pdeathsig_preexec()
         env_base = {k: v for k, v in os.environ.items() if k != "PX4_SIM_SPEED_FACTOR"}
         for spec in self.specs:
             spec.workdir.mkdir(parents=True, exist_ok=True)

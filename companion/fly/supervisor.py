@@ -11,6 +11,8 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
+import os
 import shutil
 import signal
 import socket
@@ -31,6 +33,7 @@ from companion.core.params import control_params
 from companion.errors import MalformedMessage, UsageError
 from companion.fly import sitl
 from companion.fly.merge import flight_stats, merge_logs
+from companion.fly.parent import PARENT_PID_ENV
 from companion.mission import Mission
 from companion.swarm.bus import parse_broker_url
 from companion.swarm.codec import StateMsg, StatusMsg, decode_state, decode_status
@@ -41,6 +44,7 @@ log = logging.getLogger(__name__)
 SimKind = Literal["emulator", "arducopter", "px4"]
 RUN_RECORD = "run.json"  # in the run folder: how it was made, read back by `iapf report`
 MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was flown
+EMULATOR_STATS = "emulator_stats.json"  # in the run folder: the emulator's clock and lockstep
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,6 +69,7 @@ class RunOptions:
     sitl_instance_base: int = 0
     fidelity: Literal["firmware", "ideal"] = "firmware"  # the emulator's
     sitl_ready_timeout_s: float = 150.0
+    lockstep: bool = False  # the emulator and the companions in lockstep (docs/emulator.md)
 
 
 def free_tcp_port() -> int:
@@ -117,6 +122,10 @@ class Child:
             stdout=asyncio.subprocess.PIPE,
             stderr=self._log,
             start_new_session=True,  # Ctrl-C in the terminal goes to us; we stop the children
+            # they die with us, even on SIGKILL: the kernel's parent-death signal, and their
+            # own watch of their parent (PARENT_PID_ENV) where that is not available
+            preexec_fn=sitl.pdeathsig_preexec(),
+            env={**os.environ, PARENT_PID_ENV: str(os.getpid())},
         )
         if wait_ready_s is not None:
             assert self.proc.stdout is not None
@@ -333,6 +342,7 @@ class Supervisor:
                     "--state-rate", f"{opts.state_hz:g}",
                     "--escape", opts.escape,
                     *(["--raise-limits"] if opts.raise_limits else []),
+                    *(["--lockstep"] if opts.lockstep else []),
                 ]  # fmt: skip
                 c = Child(vid, argv, vdirs[vid] / "companion.log")
                 await c.start(pumps, wait_ready_s=None)
@@ -361,8 +371,10 @@ class Supervisor:
                 "--mission", str(opts.mission_path),
                 "--base-port", str(base),
                 "--autopilot", opts.autopilot,
-                "--speedup", f"{opts.speedup:g}",
+                "--speedup", "max" if math.isinf(opts.speedup) else f"{opts.speedup:g}",
                 "--fidelity", opts.fidelity,
+                "--stats-out", str(opts.out_dir / EMULATOR_STATS),
+                *(["--lockstep"] if opts.lockstep else []),
                 *(["--gcs-port", str(opts.gcs_port)] if opts.gcs_port else []),
             ],
             opts.out_dir / "emulator.log",
@@ -432,7 +444,8 @@ class Supervisor:
             "autopilot": opts.autopilot,
             "link": opts.link,
             "escape": opts.escape,
-            "speedup": opts.speedup,
+            "speedup": "max" if math.isinf(opts.speedup) else opts.speedup,
+            "lockstep": opts.lockstep,
             "sitl_instance_base": opts.sitl_instance_base if opts.sim != "emulator" else None,
             "firmware": str(opts.firmware.binary) if opts.firmware else None,
             "started_unix_s": time.time(),
@@ -445,7 +458,8 @@ class Supervisor:
         opts = self.opts
         limit = opts.timeout_s
         if limit is None:
-            limit = 120.0 + (self.mission.sim.t_max_s + 180.0) / opts.speedup
+            # max: at least real time (lockstep slows down, it never stops)
+            limit = 120.0 + (self.mission.sim.t_max_s + 180.0) / min(opts.speedup, 5.0)
 
         async def wait_children() -> None:
             for c in companions:
@@ -507,6 +521,26 @@ class Supervisor:
 
     timed_out = False
 
+    def _emulator_stats(self) -> dict[str, Any]:
+        """The emulator's own counters for summary.json (``emulator``): simulated and wall
+        time, achieved speed-up, lockstep waits and timeouts (a timeout: a companion that did
+        not answer a step within the bound, and simulated time went on without it)."""
+        path = self.opts.out_dir / EMULATOR_STATS
+        if self.opts.sim != "emulator" or not path.exists():
+            return {}
+        try:
+            stats = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            log.warning("%s: unreadable (%s)", path, exc)
+            return {}
+        lock = stats.get("lockstep") or {}
+        if lock.get("timeouts_total"):
+            self.console.print(
+                f"[yellow]lockstep: {lock['timeouts_total']} step(s) went on without a "
+                "companion's answer[/]"
+            )
+        return {"emulator": stats}
+
     def _report(self, vdirs: dict[str, Path], rcs: dict[str, int | None], wall: float) -> int:
         from companion.cli.simulate import succeeded, summary_table
         from companion.report.writer import write_report
@@ -535,8 +569,10 @@ class Supervisor:
             autopilot=self.opts.autopilot,
             sim=self.opts.sim,
             link=self.opts.link,
-            speedup=self.opts.speedup,
+            speedup="max" if math.isinf(self.opts.speedup) else self.opts.speedup,
+            lockstep=self.opts.lockstep,
             companion_exit_status=rcs,
+            **self._emulator_stats(),
             **flight_stats(mission, vdirs),
         )
         self.console.print(summary_table(summary))

@@ -64,6 +64,11 @@ class VehicleLink(Protocol):
         """SET_POSITION_TARGET_LOCAL_NED, frame LOCAL_NED, type_mask 3079 (velocity + accel)."""
         ...
 
+    def answer_step(self, time_boot_s: float) -> None:
+        """Lockstep: TIMESYNC (tc1 = 0) stamped with the step at ``time_boot_s`` (vehicle
+        time): "this step is answered" to an emulator in lockstep (docs/emulator.md)."""
+        ...
+
     def counters(self) -> dict[str, int]: ...
 
     def take_statustexts(self) -> list[tuple[int, str]]:

@@ -88,7 +88,12 @@ class MavlinkLink:
         self._unix_minus_boot: float | None = None
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._params: dict[str, asyncio.Future[float]] = {}
-        self._count: dict[str, int] = {"foreign": 0, "setpoints": 0, "statustext": 0}
+        self._count: dict[str, int] = {
+            "foreign": 0,
+            "setpoints": 0,
+            "statustext": 0,
+            "step_answers": 0,
+        }
 
     # -- lifetime -----------------------------------------------------------------------
 
@@ -183,7 +188,9 @@ class MavlinkLink:
                         async with asyncio.timeout(2.0):
                             await event.wait()
         except TimeoutError:
-            what = "EKF origin (GPS_GLOBAL_ORIGIN)" if self._origin is None else "LOCAL_POSITION_NED"
+            what = (
+                "EKF origin (GPS_GLOBAL_ORIGIN)" if self._origin is None else "LOCAL_POSITION_NED"
+            )
             raise WaitTimeout(
                 f"no {what} from {self.peer} within {timeout_s:g} s of connecting (no GPS "
                 "fix yet, or the estimator is not using GPS: ArduCopter SITL takes ~40 s)"
@@ -255,6 +262,11 @@ class MavlinkLink:
         )
         self._count["setpoints"] += 1
         self._send(msg)
+
+    def answer_step(self, time_boot_s: float) -> None:
+        ts1 = int(round(time_boot_s * 1000.0)) * 1_000_000
+        self._count["step_answers"] += 1
+        self._send(self._codec.mav.timesync_encode(0, ts1))
 
     # -- commands ---------------------------------------------------------------------------
 

@@ -69,7 +69,7 @@ class MavsdkLink:
         self._gps_ok = False
         self._home_ok = False
         self._armable = False
-        self._count = {"rx": 0, "bad_frames": 0, "tx": 0, "setpoints": 0}
+        self._count = {"rx": 0, "bad_frames": 0, "tx": 0, "setpoints": 0, "step_answers": 0}
 
     async def __aenter__(self) -> Self:
         if self._entered:
@@ -388,4 +388,15 @@ class MavsdkLink:
         )
         self._direct._plugin.send_message(msg)  # non-blocking enqueue in the C library
         self._count["setpoints"] += 1
+        self._count["tx"] += 1
+
+    def answer_step(self, time_boot_s: float) -> None:
+        if self._direct is None:
+            return
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkMessage
+
+        fields = {"tc1": 0, "ts1": int(round(time_boot_s * 1000.0)) * 1_000_000}
+        msg = MavlinkMessage("TIMESYNC", 0, 0, self._sysid, 1, json.dumps(fields))
+        self._direct._plugin.send_message(msg)
+        self._count["step_answers"] += 1
         self._count["tx"] += 1

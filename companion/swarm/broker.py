@@ -43,6 +43,9 @@ async def _serve(port: int) -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    from companion.fly.parent import watch_parent
+
+    watch_parent(stop.set)  # a broker of `iapf run` ends with it
     async with embedded_broker(port):
         print(f"broker mqtt://127.0.0.1:{port}", flush=True)
         print("READY", flush=True)

@@ -86,6 +86,7 @@ class SwarmBus:
         self._status_dirty = asyncio.Event()
         self._status_sent = asyncio.Event()
         self._connected = asyncio.Event()
+        self._state_in = asyncio.Event()  # set on every neighbour state taken in
         self.neighbours: dict[str, StateMsg] = {}  # the newest state of each source, kept
         self._stale: set[str] = set()
         self.statuses: dict[str, StatusMsg] = {}
@@ -152,6 +153,16 @@ class SwarmBus:
                     await self._status_sent.wait()
                 return True
         return False
+
+    async def wait_states(self, ready: Callable[[], bool], timeout_s: float) -> bool:
+        """Wait until ``ready()`` holds, checked again on every neighbour state taken in;
+        False when ``timeout_s`` passed first (lockstep: the neighbours' states of a step)."""
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(timeout_s):
+                while not ready():
+                    self._state_in.clear()
+                    await self._state_in.wait()
+        return ready()
 
     def take_commands(self) -> list[CommandMsg]:
         out, self._commands = self._commands, []
@@ -267,6 +278,7 @@ class SwarmBus:
                     self.counters["out_of_order"] += 1
                     return
                 self.neighbours[vid] = st
+                self._state_in.set()
             elif kind == "status":
                 if not payload:
                     self.statuses.pop(vid, None)  # retained value cleared

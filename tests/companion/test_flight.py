@@ -17,19 +17,24 @@ from typing import Any
 
 import aiomqtt
 import numpy as np
+import pytest
 
+from companion.fly.log import load_samples
 from companion.fly.merge import read_events
 from companion.mavlink.codec import MavCodec
 from companion.mavlink.flavour import Flavour
 from companion.swarm.bus import parse_broker_url
-from companion.swarm.codec import decode_status
+from companion.swarm.codec import decode_state, decode_status
 from companion.swarm.topics import Topics
 from tests.companion.conftest import Mosquitto
 from tests.support import free_udp_port_range, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "missions" / "demo.yaml"
+# a ceiling: the runs are in lockstep, so a busy machine makes them slower, never different
 SPEEDUP = "8"
+# whole flights in lockstep take what the machine gives them (about 1-2x real time on 2 cores)
+pytestmark = pytest.mark.timeout(400)
 
 
 async def start_run(out: Path, *extra: str) -> asyncio.subprocess.Process:
@@ -40,7 +45,7 @@ async def start_run(out: Path, *extra: str) -> asyncio.subprocess.Process:
     )  # fmt: skip
 
 
-async def finish(proc: asyncio.subprocess.Process, timeout_s: float = 100.0) -> tuple[int, str]:
+async def finish(proc: asyncio.subprocess.Process, timeout_s: float = 300.0) -> tuple[int, str]:
     async with asyncio.timeout(timeout_s):
         out, _ = await proc.communicate()
     assert proc.returncode is not None
@@ -64,6 +69,7 @@ class Watch:
     def __init__(self, url: str) -> None:
         self.url = parse_broker_url(url)
         self.status: dict[str, Any] = {}
+        self.state_t: dict[str, float] = {}  # newest state time of each vehicle (swarm clock)
         self.topics = Topics("demo")
 
     async def run(self) -> None:
@@ -71,10 +77,16 @@ class Watch:
             try:
                 async with aiomqtt.Client(self.url.host, self.url.port) as c:
                     await c.subscribe(self.topics.all_status, qos=1)
+                    await c.subscribe(self.topics.all_state, qos=0)
                     async for m in c.messages:
                         parsed = self.topics.parse(str(m.topic))
-                        if parsed and isinstance(m.payload, bytes) and m.payload:
+                        if not (parsed and isinstance(m.payload, bytes) and m.payload):
+                            continue
+                        if parsed[1] == "status":
                             self.status[parsed[0]] = decode_status(m.payload)
+                        else:
+                            st = decode_state(m.payload)
+                            self.state_t[parsed[0]] = max(self.state_t.get(parsed[0], 0), st.t_s)
             except aiomqtt.MqttError:
                 await asyncio.sleep(0.2)
 
@@ -397,3 +409,38 @@ async def test_a_killed_follower_is_flown_round_by_the_one_behind(
     assert closest >= 2.0, f"F2 came within {closest:.2f} m of the stopped F1"
     ends = end_event(out, "F2")
     assert ends["outcome"] == "success", text
+
+
+async def test_sigkill_keeps_the_log_to_the_last_second_and_takes_every_child_along(
+    tmp_path: Path, mosquitto: Mosquitto
+) -> None:
+    """A companion killed with SIGKILL mid-flight leaves its samples on disk up to within 1 s
+    of its last state on the bus; `iapf run` killed with SIGKILL takes its broker, emulator
+    and companions with it (the kernel's parent-death signal, their own parent watch)."""
+    out = tmp_path / "run"
+    proc = await start_run(out, "--broker", mosquitto.url)
+    watch = Watch(mosquitto.url)
+    async with asyncio.TaskGroup() as tg:
+        w = tg.create_task(watch.run())
+        await wait_until(lambda: watch.phase("F2") == "go", 120.0, "F2 in go")
+        t_go = watch.state_t["F2"]
+        await wait_until(lambda: watch.state_t["F2"] >= t_go + 3.0, 60.0, "F2 3 s into go")
+        os.kill(companion_pid(proc.pid, "F2"), signal.SIGKILL)
+        await wait_until(
+            lambda: (s := watch.status.get("F2")) is not None and not s.online,
+            30.0, "F2's last-will",
+        )  # fmt: skip
+        last_state_t = watch.state_t["F2"]
+        kids = children_of(proc.pid)
+        assert len(kids) == 3  # the emulator, L and F1 (the broker is the test's mosquitto)
+        proc.kill()
+        await proc.wait()
+        await wait_until(
+            lambda: not any(alive(pid) for pid in kids), 20.0, "the run's children gone"
+        )
+        w.cancel()
+    samples = load_samples(out / "vehicles" / "F2")
+    assert samples is not None
+    assert not (out / "vehicles" / "F2" / "samples.npz").exists()  # it never exited cleanly
+    assert float(samples["t_s"][-1]) >= last_state_t - 1.0
+    assert np.all(np.diff(samples["t_s"]) > 0)  # the parts in order, none twice

@@ -22,7 +22,8 @@ async def emulator(request: pytest.FixtureRequest) -> AsyncIterator[tuple[str, i
     base = free_udp_port_range(1)
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sim_bridge", "--vehicles", "1", "--base-port", str(base),
-        "--autopilot", request.param, "--speedup", "5", "--boot-s", "60", "--ekf-origin-s", "2",
+        "--autopilot", request.param, "--speedup", "5", "--lockstep", "--boot-s", "60",
+        "--ekf-origin-s", "2",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
     )  # fmt: skip
     assert proc.stdout is not None
@@ -68,7 +69,7 @@ async def test_no_arm_waits_for_a_pilot_then_flies(tmp_path: Path, mosquitto: Mo
     gcs = free_udp_port_range(1)
     emu = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sim_bridge", "--mission", str(mission), "--base-port", str(base),
-        "--gcs-port", str(gcs), "--speedup", "5",
+        "--gcs-port", str(gcs), "--speedup", "5", "--lockstep",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
     )  # fmt: skip
     assert emu.stdout is not None
@@ -79,7 +80,7 @@ async def test_no_arm_waits_for_a_pilot_then_flies(tmp_path: Path, mosquitto: Mo
                 pass
         logs = tmp_path / "L"
         comp = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "companion", "companion", "--mission", str(mission),
+            sys.executable, "-m", "companion", "companion", "--lockstep", "--mission", str(mission),
             "--vehicle", "L", "--connect", f"udpin://127.0.0.1:{base}",
             "--broker", mosquitto.url, "--no-arm", "--log", str(logs),
             stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
@@ -135,7 +136,7 @@ async def test_a_vehicle_booted_1_km_from_its_start_is_not_armed(
     gcs = free_udp_port_range(1)
     emu = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sim_bridge", "--mission", str(booted), "--base-port", str(base),
-        "--gcs-port", str(gcs), "--speedup", "5",
+        "--gcs-port", str(gcs), "--speedup", "5", "--lockstep",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
     )  # fmt: skip
     assert emu.stdout is not None
@@ -147,7 +148,7 @@ async def test_a_vehicle_booted_1_km_from_its_start_is_not_armed(
         async with MavlinkLink(parse_link_url(f"udpin://127.0.0.1:{gcs}"), name="gcs") as gcs_link:
             await gcs_link.wait_connected(20.0)
             comp = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "companion", "companion", "--mission", str(far),
+                sys.executable, "-m", "companion", "companion", "--lockstep", "--mission", str(far),
                 "--vehicle", "L", "--connect", f"udpin://127.0.0.1:{base}",
                 "--broker", mosquitto.url, "--log", str(logs),
                 stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE,

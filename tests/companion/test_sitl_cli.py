@@ -313,7 +313,8 @@ def test_run_help_names_the_same_variables_as_the_launcher() -> None:
 @pytest.fixture(scope="module")
 def emulator_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("run") / "demo"
-    proc = iapf("run", str(DEMO), "--speedup", "5", "--out", str(out), "--no-plots", timeout_s=110)
+    # lockstep: as fast as the machine allows, at most 5x
+    proc = iapf("run", str(DEMO), "--speedup", "5", "--out", str(out), "--no-plots", timeout_s=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return out
 
@@ -327,6 +328,7 @@ SAME_KEYS = ("reached", "collisions", "min_separation_m", "final_distance_to_tar
              "path_length_m", "time_to_goal_s", "escape_method")  # fmt: skip
 
 
+@pytest.mark.timeout(400)  # the first one flies the demo (emulator_run)
 def test_run_records_the_mission_and_report_rebuilds_the_same_summary(emulator_run: Path) -> None:
     record = json.loads((emulator_run / "run.json").read_text())
     assert record["mission"] == str(DEMO) and record["sim"] == "emulator"
@@ -345,6 +347,7 @@ def test_run_records_the_mission_and_report_rebuilds_the_same_summary(emulator_r
     assert (emulator_run / "top_view.png").stat().st_size > 0
 
 
+@pytest.mark.timeout(400)  # the first one flies the demo (emulator_run)
 def test_report_of_a_field_flight_needs_the_mission(emulator_run: Path, tmp_path: Path) -> None:
     # a field flight: only the companions' log folders, no record of the run
     field = tmp_path / "field"

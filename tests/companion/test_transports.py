@@ -23,7 +23,8 @@ async def emulator_port() -> AsyncIterator[int]:
     base = free_udp_port_range(1)
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sim_bridge", "--vehicles", "1", "--base-port", str(base),
-        "--speedup", "5", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+        "--speedup", "5", "--lockstep",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
     )  # fmt: skip
     assert proc.stdout is not None
     try:

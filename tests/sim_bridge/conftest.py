@@ -40,6 +40,10 @@ async def run_emulator(*args: str, vehicles: int = 1) -> AsyncIterator[EmulatorP
         # the protocol tests check exact values against an exact vehicle; the firmware model
         # (the emulator's default) has tests of its own that ask for it
         argv += ["--fidelity", "ideal"]
+    if "--lockstep" not in args:
+        # every emulator of the suite runs in lockstep: its plain clients never answer a step,
+        # so it is never waited for them, and a companion that does is never outrun
+        argv.append("--lockstep")
     proc = await asyncio.create_subprocess_exec(
         *argv,
         stdout=asyncio.subprocess.PIPE,

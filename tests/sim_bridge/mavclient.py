@@ -49,6 +49,10 @@ def emulator(*args: str, vehicles: int = 1) -> Iterator[Proc]:
         # the protocol tests check exact values against an exact vehicle; the firmware model
         # (the emulator's default) has tests of its own that ask for it
         argv += ["--fidelity", "ideal"]
+    if "--lockstep" not in args:
+        # every emulator of the suite runs in lockstep: its plain clients never answer a step,
+        # so it is never waited for them, and a companion that does is never outrun
+        argv.append("--lockstep")
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO_ROOT)
     p = Proc(proc, base)
     assert proc.stdout is not None
