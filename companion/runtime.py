@@ -108,6 +108,13 @@ async def open_link(cfg: CompanionConfig, name: str) -> AsyncIterator[VehicleLin
             yield plink
 
 
+def finite_kinematics(kin: Kinematics) -> bool:
+    """Whether a telemetry sample's time, position and velocity are all finite numbers."""
+    return math.isfinite(kin.time_boot_s) and all(
+        math.isfinite(x) for x in (*kin.pos_ned_m, *kin.vel_ned_m_s)
+    )
+
+
 def extrapolate(
     st: StateMsg, now_s: float, max_age_s: float = 0.5, *, reference: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -198,6 +205,8 @@ class Companion:
         self._ref_next: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._tick_t: float | None = None
         self.lockstep_late = 0  # steps computed without every in-step neighbour's state
+        self.nonfinite_telemetry = 0  # LOCAL_POSITION_NED samples dropped (NaN/inf)
+        self.nonfinite_setpoints = 0  # setpoints not sent (NaN/inf)
         self.last_sp: Setpoint | None = None
 
     def _make_controller(self, shaping: Shaping | None = None) -> Controller:
@@ -314,6 +323,8 @@ class Companion:
             "ticks": self.ticks,
             "overruns": self.overruns,
             "lockstep_late": self.lockstep_late,
+            "nonfinite_telemetry": self.nonfinite_telemetry,
+            "nonfinite_setpoints": self.nonfinite_setpoints,
             "resyncs": self.controller.resyncs,
             "latency_ms_median": percentile_ms(50.0),
             "latency_ms_p99": percentile_ms(99.0),
@@ -354,6 +365,17 @@ class Companion:
         m = self.machine
         while not m.finished:
             kin = await self.link.next_kinematics(timeout_s=5.0)
+            if not finite_kinematics(kin):
+                # one NaN sample must not become a NaN setpoint: drop it, count it, fly on
+                self.nonfinite_telemetry += 1
+                if self.nonfinite_telemetry == 1 or self.nonfinite_telemetry % 100 == 0:
+                    log.warning(
+                        "%s: dropped a non-finite LOCAL_POSITION_NED (%d so far)",
+                        self.id, self.nonfinite_telemetry,
+                    )  # fmt: skip
+                if self.cfg.lockstep:
+                    self.link.answer_step(kin.time_boot_s)
+                continue
             if (
                 self._next_tick is not None
                 and kin.time_boot_s < self._next_tick - self._tick_slack_s
@@ -733,6 +755,14 @@ class Companion:
         now = self._swarm_t(t)
         world, leader_axis = self._world(now, q, v)
         sp = self.controller.step(world, mode, leader_axis, self._silent_balls(now))
+        if not (np.isfinite(sp.vel_m_s).all() and np.isfinite(sp.acc_m_s2).all()):
+            # never on the wire: the autopilot keeps the last good setpoint (and fails safe
+            # after its own timeout if this goes on); the reference starts over from the
+            # measurement at the next tick
+            self.nonfinite_setpoints += 1
+            self.vlog.event(now, "nonfinite_setpoint", count=self.nonfinite_setpoints)
+            self.controller.reset_reference()
+            return
         vel_ned = self._frame.vector_to_ned(sp.vel_m_s)
         g = self._ff_gain_xy
         acc_ned = self._frame.vector_to_ned(sp.acc_m_s2 * np.array([g, g, 1.0]))

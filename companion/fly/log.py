@@ -171,8 +171,10 @@ def _empty_rows() -> dict[str, list[Any]]:
 
 
 def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez_compressed(tmp, allow_pickle=False, **arrays)
+    """Write atomically: a reader (or a kill) sees the whole file or none of it."""
+    tmp = path.with_name(f".{path.name}.tmp")  # not matched by PART_GLOB
+    with tmp.open("wb") as f:
+        np.savez_compressed(f, allow_pickle=False, **arrays)
     tmp.replace(path)
 
 
