@@ -105,8 +105,12 @@ def main() -> None:
                     )
                     marks.pop(0)
         finally:
-            proc.terminate()
-            proc.wait(60)
+            proc.terminate()  # it holds, merges the 30 min of parts and writes the report
+            try:
+                proc.wait(600)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
     if len(results) >= 2:
         (_, a, _), (_, b, _) = results[0], results[-1]
         print(f"growth: {100.0 * (b - a) / a:+.1f} % ({(b - a) / 1024:+.1f} MiB)")

@@ -458,8 +458,10 @@ class Supervisor:
         opts = self.opts
         limit = opts.timeout_s
         if limit is None:
-            # max: at least real time (lockstep slows down, it never stops)
-            limit = 120.0 + (self.mission.sim.t_max_s + 180.0) / min(opts.speedup, 5.0)
+            sim_s = self.mission.sim.t_max_s + 180.0
+            # lockstep slows down on a busy machine (it never runs ahead): allow a third of
+            # real time; free-running, the speed-up holds
+            limit = 120.0 + (3.0 * sim_s if opts.lockstep else sim_s / opts.speedup)
 
         async def wait_children() -> None:
             for c in companions:

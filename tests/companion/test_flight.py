@@ -7,11 +7,13 @@ a companion killed mid-flight, the broker restarted mid-flight, garbage on both 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
 import socket
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,14 +37,30 @@ DEMO = ROOT / "missions" / "demo.yaml"
 SPEEDUP = "8"
 # whole flights in lockstep take what the machine gives them (about 1-2x real time on 2 cores)
 pytestmark = pytest.mark.timeout(400)
+GO_WAIT_S = 240.0  # wall s until a vehicle is in go (boot, takeoff, assembly at lockstep speed)
+_STARTED: list[asyncio.subprocess.Process] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_run_outlives_its_test() -> Iterator[None]:
+    """A test that fails while its `iapf run` flies kills it (its children die with it):
+    a run left flying would share the next test's broker under the same client ids."""
+    yield
+    while _STARTED:
+        proc = _STARTED.pop()
+        if proc.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
 
 
 async def start_run(out: Path, *extra: str) -> asyncio.subprocess.Process:
-    return await asyncio.create_subprocess_exec(
+    proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "companion", "run", str(DEMO), "--speedup", SPEEDUP,
         "--out", str(out), "--no-plots", *extra,
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
+    _STARTED.append(proc)
+    return proc
 
 
 async def finish(proc: asyncio.subprocess.Process, timeout_s: float = 300.0) -> tuple[int, str]:
@@ -144,7 +162,7 @@ async def test_ardupilot_through_mosquitto_with_garbage_on_the_links(
     watch = Watch(mosquitto.url)
     async with asyncio.TaskGroup() as tg:
         w = tg.create_task(watch.run())
-        await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
+        await wait_until(lambda: watch.phase("L") == "go", GO_WAIT_S, "leader in go")
         # garbage on the bus (the leader's state topic) and on every vehicle's MAVLink port
         async with aiomqtt.Client("127.0.0.1", mosquitto.port) as raw:
             for _ in range(20):
@@ -191,7 +209,7 @@ async def test_killed_companion_leaves_its_vehicle_in_failsafe_and_the_swarm_goe
     try:
         async with asyncio.TaskGroup() as tg:
             w = tg.create_task(watch.run())
-            await wait_until(lambda: watch.phase("F2") == "go", 60.0, "F2 in go")
+            await wait_until(lambda: watch.phase("F2") == "go", GO_WAIT_S, "F2 in go")
             assert modes.get(3) == "OFFBOARD"
             os.kill(companion_pid(proc.pid, "F2"), signal.SIGKILL)
             await wait_until(
@@ -219,7 +237,7 @@ async def test_broker_restart_mid_flight_is_rejoined(tmp_path: Path, mosquitto: 
     watch = Watch(mosquitto.url)
     async with asyncio.TaskGroup() as tg:
         w = tg.create_task(watch.run())
-        await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
+        await wait_until(lambda: watch.phase("L") == "go", GO_WAIT_S, "leader in go")
         await asyncio.to_thread(mosquitto.stop)
         await asyncio.to_thread(mosquitto.start)
         rc, text = await finish(proc)
@@ -285,7 +303,7 @@ async def test_swarm_land_command_lands_every_vehicle(tmp_path: Path, mosquitto:
     watch = Watch(mosquitto.url)
     async with asyncio.TaskGroup() as tg:
         w = tg.create_task(watch.run())
-        await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
+        await wait_until(lambda: watch.phase("L") == "go", GO_WAIT_S, "leader in go")
         async with aiomqtt.Client("127.0.0.1", mosquitto.port) as raw:
             await raw.publish(
                 "iapf/demo/cmd", b'{"ver":1,"kind":"cmd","cmd":"land","from":"operator"}', qos=1
@@ -325,6 +343,7 @@ async def test_obstructed_slot_arrives_on_the_stack_as_in_the_ideal_model(tmp_pa
         "--out", str(out), "--no-plots", "--fidelity", "ideal",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
+    _STARTED.append(proc)
     rc, text = await finish(proc)
     assert rc in (0, 1), text
     s = summary(out)
@@ -388,12 +407,13 @@ async def test_a_killed_follower_is_flown_round_by_the_one_behind(
         "--out", str(out), "--no-plots", "--broker", mosquitto.url, "--gcs-port", str(gcs),
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
+    _STARTED.append(proc)
     watch = Watch(mosquitto.url)
     watch.topics = Topics("line")
     try:
         async with asyncio.TaskGroup() as tg:
             w = tg.create_task(watch.run())
-            await wait_until(lambda: watch.phase("F2") == "go", 60.0, "F2 in go")
+            await wait_until(lambda: watch.phase("F2") == "go", GO_WAIT_S, "F2 in go")
             await wait_until(lambda: bool(f1_pos) and f1_pos[-1][0] > 4.0, 60.0, "F1 under way")
             os.kill(companion_pid(proc.pid, "F1"), signal.SIGKILL)
             rc, text = await finish(proc)
@@ -422,7 +442,7 @@ async def test_sigkill_keeps_the_log_to_the_last_second_and_takes_every_child_al
     watch = Watch(mosquitto.url)
     async with asyncio.TaskGroup() as tg:
         w = tg.create_task(watch.run())
-        await wait_until(lambda: watch.phase("F2") == "go", 120.0, "F2 in go")
+        await wait_until(lambda: watch.phase("F2") == "go", GO_WAIT_S, "F2 in go")
         t_go = watch.state_t["F2"]
         await wait_until(lambda: watch.state_t["F2"] >= t_go + 3.0, 60.0, "F2 3 s into go")
         os.kill(companion_pid(proc.pid, "F2"), signal.SIGKILL)
