@@ -74,7 +74,7 @@ class Peer(asyncio.DatagramProtocol):
             self.answers += 1
 
 
-async def emulator_speed(n: int, sim_s: float) -> dict[str, Any]:
+async def emulator_speed(n: int, sim_s: float, fidelity: str) -> dict[str, Any]:
     loop = asyncio.get_running_loop()
     # the emulator sends vehicle i to 127.0.0.1:base + i
     base = _consecutive_udp_ports(n)
@@ -89,6 +89,7 @@ async def emulator_speed(n: int, sim_s: float) -> dict[str, Any]:
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "sim_bridge", "--vehicles", str(n), "--base-port", str(base),
             "--lockstep", "--speedup", "max", "--boot-s", "1", "--stats-out", str(stats),
+            "--fidelity", fidelity,
             "--log-level", "warning",
             stdout=subprocess.DEVNULL, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
         )  # fmt: skip
@@ -154,13 +155,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--vehicles", type=int, nargs="*", default=[6, 20])
     ap.add_argument("--sim-s", type=float, default=20.0, help="simulated seconds per run")
+    ap.add_argument("--fidelity", choices=("firmware", "ideal"), default="firmware")
     ap.add_argument("--stack", type=Path, default=None, metavar="MISSION")
     args = ap.parse_args()
     for n in args.vehicles:
-        r = asyncio.run(emulator_speed(n, args.sim_s))
+        r = asyncio.run(emulator_speed(n, args.sim_s, args.fidelity))
         lock = r["lockstep"]
         print(
-            f"{n:3d} vehicles: {r['sim_s']:.1f} simulated s in {r['wall_s']:.1f} wall s = "
+            f"{n:3d} vehicles ({args.fidelity}): {r['sim_s']:.1f} simulated s in {r['wall_s']:.1f} wall s = "
             f"{r['speedup_achieved']:.2f} x real time (lockstep waits {lock['waits']}, "
             f"timeouts {lock['timeouts_total']})"
         )

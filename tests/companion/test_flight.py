@@ -21,6 +21,7 @@ import aiomqtt
 import numpy as np
 import pytest
 
+from companion.errors import MalformedMessage
 from companion.fly.log import load_samples
 from companion.fly.merge import read_events
 from companion.mavlink.codec import MavCodec
@@ -103,8 +104,10 @@ class Watch:
                         if parsed[1] == "status":
                             self.status[parsed[0]] = decode_status(m.payload)
                         else:
-                            st = decode_state(m.payload)
-                            self.state_t[parsed[0]] = max(self.state_t.get(parsed[0], 0), st.t_s)
+                            with contextlib.suppress(MalformedMessage):  # the garbage test's
+                                st = decode_state(m.payload)
+                                t = max(self.state_t.get(parsed[0], 0.0), st.t_s)
+                                self.state_t[parsed[0]] = t
             except aiomqtt.MqttError:
                 await asyncio.sleep(0.2)
 
@@ -445,13 +448,14 @@ async def test_sigkill_keeps_the_log_to_the_last_second_and_takes_every_child_al
         await wait_until(lambda: watch.phase("F2") == "go", GO_WAIT_S, "F2 in go")
         t_go = watch.state_t["F2"]
         await wait_until(lambda: watch.state_t["F2"] >= t_go + 3.0, 60.0, "F2 3 s into go")
-        os.kill(companion_pid(proc.pid, "F2"), signal.SIGKILL)
+        f2 = companion_pid(proc.pid, "F2")
+        os.kill(f2, signal.SIGKILL)
         await wait_until(
             lambda: (s := watch.status.get("F2")) is not None and not s.online,
             30.0, "F2's last-will",
         )  # fmt: skip
         last_state_t = watch.state_t["F2"]
-        kids = children_of(proc.pid)
+        kids = [pid for pid in children_of(proc.pid) if pid != f2]
         assert len(kids) == 3  # the emulator, L and F1 (the broker is the test's mosquitto)
         proc.kill()
         await proc.wait()
