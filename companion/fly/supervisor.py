@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
 import shutil
 import signal
@@ -38,6 +39,7 @@ from companion.errors import MalformedMessage, PeerError, UsageError
 from companion.fly import sitl
 from companion.fly.merge import flight_stats, merge_logs, read_events
 from companion.fly.operator import KEYS, key_help, operator_command, send_command
+from companion.fly.parent import PARENT_PID_ENV
 from companion.mission import Mission
 from companion.security import envelope
 from companion.security.config import BrokerOptions, bus_auth, listener_auth, resolve
@@ -53,6 +55,7 @@ log = logging.getLogger(__name__)
 SimKind = Literal["emulator", "arducopter", "px4", "fleet"]
 RUN_RECORD = "run.json"  # in the run folder: how it was made, read back by `iapf report`
 MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was flown
+EMULATOR_STATS = "emulator_stats.json"  # in the run folder: the emulator's clock and lockstep
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +90,7 @@ class RunOptions:
     producer: str = "iapf run"
     record: Mapping[str, Any] = field(default_factory=dict)  # more for run.json and summary
     gcs: str | None = None  # every companion forwards its autopilot's MAVLink there (udpout)
+    lockstep: bool = False  # the emulator and the companions in lockstep (docs/emulator.md)
 
 
 def free_tcp_port() -> int:
@@ -158,7 +162,10 @@ class Child:
             stdout=asyncio.subprocess.PIPE,
             stderr=self._log,
             start_new_session=True,  # Ctrl-C in the terminal goes to us; we stop the children
-            env=self.env,
+            # they die with us, even on SIGKILL: the kernel's parent-death signal, and their
+            # own watch of their parent (PARENT_PID_ENV) where that is not available
+            preexec_fn=sitl.pdeathsig_preexec(),
+            env={**(self.env or os.environ), PARENT_PID_ENV: str(os.getpid())},
         )
         if wait_ready_s is not None:
             assert self.proc.stdout is not None
@@ -437,6 +444,7 @@ class Supervisor:
                     *security,
                     *(["--no-arm"] if opts.no_arm else []),
                     *(["--gcs", opts.gcs] if opts.gcs else []),
+                    *(["--lockstep"] if opts.lockstep else []),
                 ]  # fmt: skip
                 c = Child(vid, argv, vdirs[vid] / "companion.log", env=self._child_env)
                 await c.start(pumps, wait_ready_s=None)
@@ -465,8 +473,10 @@ class Supervisor:
                 "--mission", str(opts.mission_path),
                 "--base-port", str(base),
                 "--autopilot", opts.autopilot,
-                "--speedup", f"{opts.speedup:g}",
+                "--speedup", "max" if math.isinf(opts.speedup) else f"{opts.speedup:g}",
                 "--fidelity", opts.fidelity,
+                "--stats-out", str(opts.out_dir / EMULATOR_STATS),
+                *(["--lockstep"] if opts.lockstep else []),
                 *(["--gcs-port", str(opts.gcs_port)] if opts.gcs_port else []),
                 *opts.emulator_faults,
             ],
@@ -537,7 +547,8 @@ class Supervisor:
             "autopilot": opts.autopilot,
             "link": opts.link,
             "escape": opts.escape,
-            "speedup": opts.speedup,
+            "speedup": "max" if math.isinf(opts.speedup) else opts.speedup,
+            "lockstep": opts.lockstep,
             "emulator_faults": list(opts.emulator_faults),
             "sitl_instance_base": opts.sitl_instance_base if opts.sim != "emulator" else None,
             "firmware": str(opts.firmware.binary) if opts.firmware else None,
@@ -552,7 +563,10 @@ class Supervisor:
         opts = self.opts
         limit = opts.timeout_s
         if limit is None:
-            limit = 120.0 + (self.mission.sim.t_max_s + 180.0) / opts.speedup
+            sim_s = self.mission.sim.t_max_s + 180.0
+            # lockstep slows down on a busy machine (it never runs ahead): allow a third of
+            # real time; free-running, the speed-up holds
+            limit = 120.0 + (3.0 * sim_s if opts.lockstep else sim_s / opts.speedup)
 
         async def wait_children() -> None:
             for c in companions:
@@ -671,6 +685,25 @@ class Supervisor:
         if lead is not None and lead.detail:
             return lead.detail.removeprefix("exited: ")
         return "companions exited"
+    def _emulator_stats(self) -> dict[str, Any]:
+        """The emulator's own counters for summary.json (``emulator``): simulated and wall
+        time, achieved speed-up, lockstep waits and timeouts (a timeout: a companion that did
+        not answer a step within the bound, and simulated time went on without it)."""
+        path = self.opts.out_dir / EMULATOR_STATS
+        if self.opts.sim != "emulator" or not path.exists():
+            return {}
+        try:
+            stats = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            log.warning("%s: unreadable (%s)", path, exc)
+            return {}
+        lock = stats.get("lockstep") or {}
+        if lock.get("timeouts_total"):
+            self.console.print(
+                f"[yellow]lockstep: {lock['timeouts_total']} step(s) went on without a "
+                "companion's answer[/]"
+            )
+        return {"emulator": stats}
 
     def _report(self, vdirs: dict[str, Path], rcs: dict[str, int | None], wall: float) -> int:
         from companion.cli.simulate import succeeded, summary_table
@@ -699,11 +732,13 @@ class Supervisor:
             autopilot=self.opts.autopilot,
             sim=self.opts.sim,
             link=self.opts.link,
-            speedup=self.opts.speedup,
+            speedup="max" if math.isinf(self.opts.speedup) else self.opts.speedup,
+            lockstep=self.opts.lockstep,
             companion_exit_status=rcs,
             swarm_bus=bus_security_counters(vdirs),
             stop_reason=self.stop_reason(),
             **self.opts.record,
+            **self._emulator_stats(),
             **flight_stats(mission, vdirs),
         )
         self.console.print(summary_table(summary))

@@ -102,7 +102,7 @@ class MavlinkLink:
         self._unix_minus_boot: float | None = None
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._params: dict[str, asyncio.Future[float]] = {}
-        self._count: dict[str, int] = {"setpoints": 0, "statustext": 0}
+        self._count: dict[str, int] = {"setpoints": 0, "statustext": 0, "step_answers": 0}
         self._gate = TelemetryGate()
         # TIMESYNC requests in flight: our ts1 -> the freshest telemetry's time_boot at sending
         self._timesync_sent: dict[int, float] = {}
@@ -307,6 +307,11 @@ class MavlinkLink:
         )
         self._count["setpoints"] += 1
         self._send(msg)
+
+    def answer_step(self, time_boot_s: float) -> None:
+        ts1 = int(round(time_boot_s * 1000.0)) * 1_000_000
+        self._count["step_answers"] += 1
+        self._send(self._codec.mav.timesync_encode(0, ts1))
 
     # -- commands ---------------------------------------------------------------------------
 

@@ -69,6 +69,9 @@ async def _serve(args: argparse.Namespace) -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    from companion.fly.parent import watch_parent
+
+    watch_parent(stop.set)  # a broker of `iapf run` ends with it
     port = args.port
     async with embedded_broker(port, password_file=args.password_file, certfile=args.cert,
                                keyfile=args.key):  # fmt: skip

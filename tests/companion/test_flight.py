@@ -13,37 +13,59 @@ import os
 import signal
 import socket
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import aiomqtt
 import numpy as np
+import pytest
 
 from companion.errors import MalformedMessage
+from companion.fly.log import load_samples
 from companion.fly.merge import read_events
 from companion.mavlink.codec import MavCodec
 from companion.mavlink.flavour import Flavour
 from companion.security.envelope import split
 from companion.swarm.bus import parse_broker_url
-from companion.swarm.codec import decode_status
+from companion.swarm.codec import decode_state, decode_status
 from companion.swarm.topics import Topics
 from tests.companion.conftest import Mosquitto
 from tests.support import free_udp_port_range, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "missions" / "demo.yaml"
+# a ceiling: the runs are in lockstep, so a busy machine makes them slower, never different
 SPEEDUP = "8"
+# whole flights in lockstep take what the machine gives them (about 1-2x real time on 2 cores)
+pytestmark = pytest.mark.timeout(400)
+GO_WAIT_S = 240.0  # wall s until a vehicle is in go (boot, takeoff, assembly at lockstep speed)
+_STARTED: list[asyncio.subprocess.Process] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_run_outlives_its_test() -> Iterator[None]:
+    """A test that fails while its `iapf run` flies kills it (its children die with it):
+    a run left flying would share the next test's broker under the same client ids."""
+    yield
+    while _STARTED:
+        proc = _STARTED.pop()
+        if proc.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
 
 
 async def start_run(out: Path, *extra: str) -> asyncio.subprocess.Process:
-    return await asyncio.create_subprocess_exec(
+    proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "companion", "run", str(DEMO), "--speedup", SPEEDUP,
         "--out", str(out), "--no-plots", *extra,
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
+    _STARTED.append(proc)
+    return proc
 
 
-async def finish(proc: asyncio.subprocess.Process, timeout_s: float = 100.0) -> tuple[int, str]:
+async def finish(proc: asyncio.subprocess.Process, timeout_s: float = 300.0) -> tuple[int, str]:
     async with asyncio.timeout(timeout_s):
         out, _ = await proc.communicate()
     assert proc.returncode is not None
@@ -67,6 +89,7 @@ class Watch:
     def __init__(self, url: str) -> None:
         self.url = parse_broker_url(url)
         self.status: dict[str, Any] = {}
+        self.state_t: dict[str, float] = {}  # newest state time of each vehicle (swarm clock)
         self.topics = Topics("demo")
 
     async def run(self) -> None:
@@ -74,12 +97,18 @@ class Watch:
             try:
                 async with aiomqtt.Client(self.url.host, self.url.port) as c:
                     await c.subscribe(self.topics.all_status, qos=1)
+                    await c.subscribe(self.topics.all_state, qos=0)
                     async for m in c.messages:
                         parsed = self.topics.parse(str(m.topic))
-                        if parsed and isinstance(m.payload, bytes) and m.payload:
-                            # an observer: the signature is the companions' to check
-                            with contextlib.suppress(MalformedMessage):  # attack tests' garbage
-                                self.status[parsed[0]] = decode_status(split(m.payload)[0])
+                        if not (parsed and isinstance(m.payload, bytes) and m.payload):
+                            continue
+                        if parsed[1] == "status":
+                            self.status[parsed[0]] = decode_status(split(m.payload)[0])
+                        else:
+                            with contextlib.suppress(MalformedMessage):  # the garbage test's
+                                st = decode_state(split(m.payload)[0])
+                                t = max(self.state_t.get(parsed[0], 0.0), st.t_s)
+                                self.state_t[parsed[0]] = t
             except aiomqtt.MqttError:
                 await asyncio.sleep(0.2)
 
@@ -137,7 +166,7 @@ async def test_ardupilot_through_mosquitto_with_garbage_on_the_links(
     watch = Watch(mosquitto.url)
     async with asyncio.TaskGroup() as tg:
         w = tg.create_task(watch.run())
-        await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
+        await wait_until(lambda: watch.phase("L") == "go", GO_WAIT_S, "leader in go")
         # garbage on the bus (the leader's state topic) and on every vehicle's MAVLink port
         async with aiomqtt.Client("127.0.0.1", mosquitto.port) as raw:
             for _ in range(20):
@@ -187,7 +216,7 @@ async def test_killed_companion_leaves_its_vehicle_in_failsafe_and_the_swarm_goe
     try:
         async with asyncio.TaskGroup() as tg:
             w = tg.create_task(watch.run())
-            await wait_until(lambda: watch.phase("F2") == "go", 60.0, "F2 in go")
+            await wait_until(lambda: watch.phase("F2") == "go", GO_WAIT_S, "F2 in go")
             assert modes.get(3) == "OFFBOARD"
             os.kill(companion_pid(proc.pid, "F2"), signal.SIGKILL)
             await wait_until(
@@ -215,7 +244,7 @@ async def test_broker_restart_mid_flight_is_rejoined(tmp_path: Path, mosquitto: 
     watch = Watch(mosquitto.url)
     async with asyncio.TaskGroup() as tg:
         w = tg.create_task(watch.run())
-        await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
+        await wait_until(lambda: watch.phase("L") == "go", GO_WAIT_S, "leader in go")
         await asyncio.to_thread(mosquitto.stop)
         await asyncio.to_thread(mosquitto.start)
         rc, text = await finish(proc)
@@ -282,7 +311,7 @@ async def test_swarm_land_command_lands_every_vehicle(tmp_path: Path, mosquitto:
     watch = Watch(mosquitto.url)
     async with asyncio.TaskGroup() as tg:
         w = tg.create_task(watch.run())
-        await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
+        await wait_until(lambda: watch.phase("L") == "go", GO_WAIT_S, "leader in go")
         # the operator's signed command, with the key `iapf run` made in the run folder
         op = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "companion", "security", "command", str(DEMO), "land",
@@ -325,6 +354,7 @@ async def test_obstructed_slot_arrives_on_the_stack_as_in_the_ideal_model(tmp_pa
         "--out", str(out), "--no-plots", "--fidelity", "ideal",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
+    _STARTED.append(proc)
     rc, text = await finish(proc)
     assert rc in (0, 1), text
     s = summary(out)
@@ -388,12 +418,13 @@ async def test_a_killed_follower_is_flown_round_by_the_one_behind(
         "--out", str(out), "--no-plots", "--broker", mosquitto.url, "--gcs-port", str(gcs),
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
+    _STARTED.append(proc)
     watch = Watch(mosquitto.url)
     watch.topics = Topics("line")
     try:
         async with asyncio.TaskGroup() as tg:
             w = tg.create_task(watch.run())
-            await wait_until(lambda: watch.phase("F2") == "go", 60.0, "F2 in go")
+            await wait_until(lambda: watch.phase("F2") == "go", GO_WAIT_S, "F2 in go")
             await wait_until(lambda: bool(f1_pos) and f1_pos[-1][0] > 4.0, 60.0, "F1 under way")
             os.kill(companion_pid(proc.pid, "F1"), signal.SIGKILL)
             rc, text = await finish(proc)
@@ -409,3 +440,39 @@ async def test_a_killed_follower_is_flown_round_by_the_one_behind(
     assert closest >= 2.0, f"F2 came within {closest:.2f} m of the stopped F1"
     ends = end_event(out, "F2")
     assert ends["outcome"] == "success", text
+
+
+async def test_sigkill_keeps_the_log_to_the_last_second_and_takes_every_child_along(
+    tmp_path: Path, mosquitto: Mosquitto
+) -> None:
+    """A companion killed with SIGKILL mid-flight leaves its samples on disk up to within 1 s
+    of its last state on the bus; `iapf run` killed with SIGKILL takes its broker, emulator
+    and companions with it (the kernel's parent-death signal, their own parent watch)."""
+    out = tmp_path / "run"
+    proc = await start_run(out, "--broker", mosquitto.url)
+    watch = Watch(mosquitto.url)
+    async with asyncio.TaskGroup() as tg:
+        w = tg.create_task(watch.run())
+        await wait_until(lambda: watch.phase("F2") == "go", GO_WAIT_S, "F2 in go")
+        t_go = watch.state_t["F2"]
+        await wait_until(lambda: watch.state_t["F2"] >= t_go + 3.0, 60.0, "F2 3 s into go")
+        f2 = companion_pid(proc.pid, "F2")
+        os.kill(f2, signal.SIGKILL)
+        await wait_until(
+            lambda: (s := watch.status.get("F2")) is not None and not s.online,
+            30.0, "F2's last-will",
+        )  # fmt: skip
+        last_state_t = watch.state_t["F2"]
+        kids = [pid for pid in children_of(proc.pid) if pid != f2]
+        assert len(kids) == 3  # the emulator, L and F1 (the broker is the test's mosquitto)
+        proc.kill()
+        await proc.wait()
+        await wait_until(
+            lambda: not any(alive(pid) for pid in kids), 20.0, "the run's children gone"
+        )
+        w.cancel()
+    samples = load_samples(out / "vehicles" / "F2")
+    assert samples is not None
+    assert not (out / "vehicles" / "F2" / "samples.npz").exists()  # it never exited cleanly
+    assert float(samples["t_s"][-1]) >= last_state_t - 1.0
+    assert np.all(np.diff(samples["t_s"]) > 0)  # the parts in order, none twice
