@@ -235,7 +235,7 @@ def test_a_bad_pymavlink_string_is_named_as_written() -> None:
 
 def test_companion_takes_a_pymavlink_string() -> None:
     r = iapf("companion", "--mission", str(DEMO), "--vehicle", "F9", "--connect",
-             "udp:127.0.0.1:14540", "--broker", "mqtt://127.0.0.1:1883")  # fmt: skip
+             "udp:127.0.0.1:14540", "--broker", "mqtt://127.0.0.1:1883", "--insecure")  # fmt: skip
     one_line_exit_2(r, "'F9': not in mission")  # the URL passed; the vehicle id did not
 
 

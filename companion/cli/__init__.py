@@ -41,7 +41,24 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue  # subcommand not built yet
         module.register(sub)
+    show_defaults(parser)
     return parser
+
+
+def show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Every option that takes a value says its default in its help (as
+    ArgumentDefaultsHelpFormatter does, but once, and "none" rather than "None")."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                show_defaults(child)
+            continue
+        if not action.option_strings or action.nargs == 0 or action.required:
+            continue
+        if action.help in (None, argparse.SUPPRESS) or "default" in action.help:
+            continue
+        shown = "none" if action.default is None else "%(default)s"
+        action.help = f"{action.help} (default: {shown})"
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -176,7 +176,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 # iapf emulate's fault options, as the mission's sim.faults names them
 FAULT_OPTIONS: tuple[tuple[str, str, str], ...] = (
-    ("loss", "P", "drop each datagram with probability P, both ways [0..1)"),
+    ("loss", "P", "drop each datagram with probability P, both ways [probability: 0 <= P < 1]"),
     ("latency_ms", "MS", "one-way link latency [ms]"),
     ("jitter_ms", "MS", "extra uniform latency 0..J [ms]"),
     ("gps_noise_m", "M", "white noise on GPS_RAW_INT positions, 1 sigma [m]"),

@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "to its own machine only) and DIR/swarm.keys (public keys by id: copy it everywhere).",
     )
     k.add_argument("mission", type=Path, metavar="MISSION", help="mission YAML file")
-    k.add_argument("--out", type=Path, required=True, metavar="DIR")
+    k.add_argument("--out", type=Path, required=True, metavar="DIR", help="key folder to write")
     k.set_defaults(func=_keys)
 
     m = s.add_parser(
@@ -40,7 +40,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "0600, for --broker-credentials).",
     )
     m.add_argument("mission", type=Path, metavar="MISSION", help="mission YAML file")
-    m.add_argument("--out", type=Path, required=True, metavar="DIR")
+    m.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="folder for the password file, ACL, config and credentials")  # fmt: skip
     m.add_argument("--port", type=int, default=8883, help="listener port [8883]")
     m.add_argument("--cert", type=Path, default=None, help="broker certificate (PEM): TLS on")
     m.add_argument("--cert-key", type=Path, default=None, help="the certificate's key (PEM)")
@@ -56,7 +57,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     c.add_argument("--keys", type=Path, default=None, metavar="DIR",
                    help="key folder: DIR/operator.key and DIR/swarm.keys")  # fmt: skip
     c.add_argument("--key", type=Path, default=None, metavar="FILE", help="operator key")
-    c.add_argument("--swarm-keys", type=Path, default=None, metavar="FILE")
+    c.add_argument("--swarm-keys", type=Path, default=None, metavar="FILE",
+                   help="public keys by id (checks that --key is the operator's)")  # fmt: skip
     c.add_argument("--insecure", action="store_true", help="send it unsigned")
     add_broker_options(c)
     c.set_defaults(func=_command)
