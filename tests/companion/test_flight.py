@@ -102,10 +102,13 @@ class Watch:
                         parsed = self.topics.parse(str(m.topic))
                         if not (parsed and isinstance(m.payload, bytes) and m.payload):
                             continue
+                        # an observer: the signature is the companions' to check; the attack
+                        # and garbage tests' payloads are skipped
                         if parsed[1] == "status":
-                            self.status[parsed[0]] = decode_status(split(m.payload)[0])
+                            with contextlib.suppress(MalformedMessage):
+                                self.status[parsed[0]] = decode_status(split(m.payload)[0])
                         else:
-                            with contextlib.suppress(MalformedMessage):  # the garbage test's
+                            with contextlib.suppress(MalformedMessage):
                                 st = decode_state(split(m.payload)[0])
                                 t = max(self.state_t.get(parsed[0], 0.0), st.t_s)
                                 self.state_t[parsed[0]] = t
