@@ -318,7 +318,8 @@ class Companion:
                        broker=str(self.broker), signed=self.auth is not None)  # fmt: skip
             topics = Topics(self.mission.name)
             bus = SwarmBus(self.broker, topics, self.id, self.sources, auth=self.auth,
-                           future_limit=self._future_limit, vehicles=self.ids)  # fmt: skip
+                           future_limit=self._future_limit, on_stamp=self._on_stamp,
+                           vehicles=self.ids)  # fmt: skip
             try:
                 async with (
                     bus,
@@ -663,19 +664,27 @@ class Companion:
             return None
         return self._swarm_now - self.clocks.offset(vid) + self.cfg.future_slack_s
 
+    def _on_stamp(self, vid: str, t_msg_s: float) -> None:
+        """Every authentic state's stamp, as it arrives: an offset sample once our own clock is
+        on UNIX time (our clock at the last tick: at most a tick behind)."""
+        if self._swarm_now is None:
+            return
+        if self.clocks.observe_offset(vid, t_msg_s, self._swarm_now):
+            off = self.clocks.offset(vid)
+            if abs(off) > self.clocks.resolvable_s:
+                log.warning(
+                    "%s: %s's clock is %+.2f s off ours; its states are moved onto our clock",
+                    self.id, vid, -off,
+                )  # fmt: skip
+            self.vlog.event(None, "clock_offset", vehicle=vid, offset_s=-off)
+
     def _observe_clocks(self, t: float, now: float) -> None:
-        # offsets only once our own swarm clock is on UNIX time; receipts always
+        # the receipts (liveness) once per tick; the offsets come with each state (_on_stamp),
+        # once our own swarm clock is on UNIX time
         unix = self.link.unix_minus_boot_s() is not None
         self._swarm_now = now if unix else None
         for vid, st in self.bus.neighbours.items():
-            if self.clocks.observe(vid, st.seq, st.t_s, now, offset=unix):
-                off = self.clocks.offset(vid)
-                if abs(off) > self.clocks.resolvable_s:
-                    log.warning(
-                        "%s: %s's clock is %+.2f s off ours; its states are moved onto our clock",
-                        self.id, vid, -off,
-                    )  # fmt: skip
-                self.vlog.event(t, "clock_offset", vehicle=vid, offset_s=-off)
+            self.clocks.observe(vid, st.seq, st.t_s, now, offset=False)
 
     def _preflight(self, q: np.ndarray, now: float, armed: bool) -> str | None:
         """Why this vehicle must not arm: too far from its start, or too close to another."""

@@ -51,6 +51,13 @@ class ClockOffsets:
         tr.seen_s = now_s
         if not offset:
             return False
+        return self.observe_offset(vehicle_id, t_msg_s, now_s)
+
+    def observe_offset(self, vehicle_id: str, t_msg_s: float, now_s: float) -> bool:
+        """An offset sample only (no receipt): every authentic message, also one that is then
+        refused as stamped too far ahead, so a neighbour whose clock runs seconds ahead is
+        learnt instead of refused for ever. True as ``observe``."""
+        tr = self._tracks.setdefault(vehicle_id, _Track())
         tr.samples.append((now_s, now_s - t_msg_s))
         while tr.samples and tr.samples[0][0] < now_s - self.window_s:
             tr.samples.popleft()

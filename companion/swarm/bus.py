@@ -43,8 +43,9 @@ class SwarmBus:
     with the key of the vehicle whose topic it is on (commands: the operator's key), and be
     newer than the last one on that topic (security/envelope.py). ``future_limit(vid)`` is the
     latest state time to accept from ``vid`` now on our clock (None: no limit known yet); a
-    state stamped later is dropped as ``future`` so it cannot hold back the real ones.
-    ``vehicles`` are the mission's ids: statuses of others are not kept.
+    state stamped later is dropped as ``future`` so it cannot hold back the real ones;
+    ``on_stamp(vid, t_s)`` sees every authentic state's stamp first (the clock offset that
+    limit comes from is measured on them all). ``vehicles`` are the mission's ids: statuses of others are not kept.
     """
 
     def __init__(
@@ -60,6 +61,7 @@ class SwarmBus:
         client_prefix: str = "iapf",
         auth: BusAuth | None = None,
         future_limit: Callable[[str], float | None] | None = None,
+        on_stamp: Callable[[str, float], None] | None = None,
         vehicles: Iterable[str] | None = None,
     ) -> None:
         self._broker = broker
@@ -72,6 +74,7 @@ class SwarmBus:
         self._auth = auth
         self._tls = broker.tls_context()  # bad TLS files are a usage error now, not in the loop
         self._future_limit = future_limit
+        self._on_stamp = on_stamp
         self._vehicles = None if vehicles is None else frozenset(vehicles)
         self._entered = False
         self._task: asyncio.Task[None] | None = None
@@ -321,6 +324,8 @@ class SwarmBus:
         st = codec.state_from(self._load(topic, vid, payload, "state"))
         if st.vehicle_id != vid:
             raise MalformedMessage(f"state of {st.vehicle_id!r} on {topic}", reason="wrong_topic")
+        if self._on_stamp is not None:
+            self._on_stamp(vid, st.t_s)  # the clock offset is measured on every authentic state
         limit = self._future_limit(vid) if self._future_limit is not None else None
         if limit is not None and st.t_s > limit:
             raise MalformedMessage(
