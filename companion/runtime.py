@@ -933,7 +933,10 @@ class Companion:
                 continue
             track = self._lost_tracks.get(vid)
             if track is None or track[0] != st.seq:
-                model = CoastModel.for_autopilot(self.link.flavour.name, self.params.a_max_m_s2)
+                model = CoastModel.for_autopilot(
+                    self.link.flavour.name, self.params.a_max_m_s2, self.params.v_max_m_s
+                )
+                home = self.mission.vehicles[self.ids.index(vid)].start_m
                 track = (
                     st.seq,
                     predict(
@@ -942,6 +945,7 @@ class Companion:
                         None if st.a_m_s2 is None else np.asarray(st.a_m_s2, dtype=float),
                         model,
                         self.params.v_max_m_s,
+                        home_m=np.asarray(home, dtype=float),
                     ),
                 )
                 self._lost_tracks[vid] = track

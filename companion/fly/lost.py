@@ -7,11 +7,11 @@ autopilot's own timeout, and then brakes:
   its shaper integrates the acceleration into the target velocity, so the vehicle keeps
   speeding up, then it stops (SITL: 2.8 -> 3.9 m/s, stopped 15 m on, 5.5 s after the kill);
 - PX4 OFFBOARD keeps the last setpoint for COM_OF_LOSS_T (1 s), then its failsafe brakes
-  (SITL: 4-6 m on) and, by default, returns home.
+  (SITL: 4-6 m on) and, by default (COM_OBL_RC_ACT), returns home: straight back at about its
+  altitude, through where the formation behind it flies (SITL: F2 came 1.9 m from it).
 
-The others treat it as a ball moving along that prediction and stopping where the vehicle
-would stop, with a radius that grows with the prediction's spread and the state's age. The
-return flight of PX4's default failsafe (COM_OBL_RC_ACT) is not predicted: docs/companion.md.
+The others treat it as a ball moving along that prediction (home: its mission start), with a
+radius that grows with the distance predicted and the state's age.
 """
 
 from __future__ import annotations
@@ -34,19 +34,22 @@ class CoastModel:
     coast_s: float
     keeps_acceleration: bool
     brake_m_s2: float
+    return_m_s: float = 0.0  # then flies home at this speed (PX4's RTL), 0: stays
 
     @classmethod
-    def for_autopilot(cls, name: str, a_max_m_s2: float) -> CoastModel:
-        if name == "px4":
-            return cls(coast_s=1.0, keeps_acceleration=False, brake_m_s2=0.5 * a_max_m_s2)
+    def for_autopilot(cls, name: str, a_max_m_s2: float, v_max_m_s: float = 5.0) -> CoastModel:
+        if name == "px4":  # RTL at MPC_XY_CRUISE (5 m/s) or the mission's limit
+            return cls(1.0, False, 0.5 * a_max_m_s2, return_m_s=min(5.0, v_max_m_s))
         return cls(coast_s=3.0, keeps_acceleration=True, brake_m_s2=0.5 * a_max_m_s2)
 
 
 @dataclass(frozen=True, slots=True)
 class LostTrack:
-    """The predicted positions (K, 3) every STEP_S from the last state until it stops."""
+    """The predicted positions (K, 3) every STEP_S from the last state until it stops, and
+    the path length flown to each (K,)."""
 
     q_m: FloatArray
+    path_m: FloatArray
 
     def at(self, age_s: float) -> FloatArray:
         k = min(max(age_s, 0.0) / STEP_S, self.q_m.shape[0] - 1.0)
@@ -55,6 +58,10 @@ class LostTrack:
         w = k - k0
         out: FloatArray = (1.0 - w) * self.q_m[k0] + w * self.q_m[k1]
         return out
+
+    def flown(self, age_s: float) -> float:
+        k = min(max(age_s, 0.0) / STEP_S, self.q_m.shape[0] - 1.0)
+        return float(np.interp(k, np.arange(self.path_m.size), self.path_m))
 
     @property
     def stop_m(self) -> FloatArray:
@@ -68,8 +75,10 @@ def predict(
     a_m_s2: FloatArray | None,
     model: CoastModel,
     v_max_m_s: float,
+    home_m: FloatArray | None = None,
 ) -> LostTrack:
-    """The track of a vehicle last seen at ``q_m, v_m_s`` commanding ``a_m_s2``."""
+    """The track of a vehicle last seen at ``q_m, v_m_s`` commanding ``a_m_s2``, returning to
+    above ``home_m`` when the model says its autopilot does."""
     q = np.asarray(q_m, dtype=float).copy()
     v = np.asarray(v_m_s, dtype=float).copy()
     a = np.zeros(3) if a_m_s2 is None or not model.keeps_acceleration else np.asarray(a_m_s2)
@@ -90,7 +99,16 @@ def predict(
         q = q + 0.5 * (v + v_next) * STEP_S
         v, speed = v_next, speed - dv
         pts.append(q.copy())
-    return LostTrack(np.asarray(pts))
+    if home_m is not None and model.return_m_s > 0.0:
+        home = np.array([home_m[0], home_m[1], q[2]])  # back at about its altitude
+        step = model.return_m_s * STEP_S
+        while float(np.linalg.norm(home - q)) > step:
+            q = q + (home - q) / float(np.linalg.norm(home - q)) * step
+            pts.append(q.copy())
+        pts.append(home)
+    arr = np.asarray(pts)
+    path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(arr, axis=0), axis=1))])
+    return LostTrack(arr, path)
 
 
 def lost_ball(
@@ -102,9 +120,9 @@ def lost_ball(
     radius_max_m: float,
 ) -> tuple[FloatArray, float]:
     """Centre and radius of the ball that holds the silent vehicle ``age_s`` after its last
-    state: on the prediction, widened by a quarter of the distance predicted so far (the
+    state: on the prediction, widened by a quarter of the path predicted so far (the
     prediction's error) and by ``growth_m_s`` per second of age."""
     centre = track.at(age_s)
-    spread = 0.25 * float(np.linalg.norm(centre - track.q_m[0]))
+    spread = 0.25 * track.flown(age_s)
     radius = vehicle_radius_m + spread + growth_m_s * max(age_s, 0.0)
     return centre, min(radius, radius_max_m)

@@ -37,3 +37,16 @@ def test_the_ball_grows_with_the_age_and_the_distance_predicted() -> None:
     assert r0 == 0.5 and np.allclose(c0, 0.0)
     assert r5 == pytest.approx(0.5 + 0.25 * float(c5[0]) + 1.0)
     assert lost_ball(track, 1e3, **kw)[1] == 10.0
+
+
+def test_px4_then_flies_home_at_its_altitude() -> None:
+    # PX4 SITL: after braking, COM_OBL_RC_ACT's default (RTL) flew the killed F1 back at 10 m to
+    # its home 8 m behind its start, through where F2 flew
+    model = CoastModel.for_autopilot("px4", a_max_m_s2=2.0, v_max_m_s=3.0)
+    track = predict(
+        np.array([0.0, 0.0, 10.0]), np.array([3.0, 0.0, 0.0]), None, model, 3.0,
+        home_m=np.array([-8.0, 0.0, 0.0]),
+    )  # fmt: skip
+    assert np.allclose(track.stop_m, [-8.0, 0.0, 10.0])
+    assert float(track.q_m[:, 0].max()) == pytest.approx(7.5, abs=0.2)
+    assert track.flown(1e3) == pytest.approx(7.5 + 15.5, abs=0.3)
