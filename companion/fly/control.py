@@ -209,6 +209,13 @@ class Controller:
         q_i, v_i = world.q_m[i], world.v_m_s[i]
         ahead = max(0.0, ahead_s)
         t_eff = world.t_s + ahead
+        if self._t_prev is not None and t_eff < self._t_prev - 1.0:
+            self.reset_reference()  # the vehicle's clock went back (a reboot): start over
+        if self._t_prev is not None and t_eff < self._t_prev:
+            # the measured delay shrank: the reference does not go back in time (its history
+            # stays in order); it waits for the measurement to catch up
+            t_eff = self._t_prev
+            ahead = t_eff - world.t_s
         dt = 0.0 if self._t_prev is None else min(max(0.0, t_eff - self._t_prev), 0.2)
         self._t_prev = t_eff
         zero = np.zeros(3)
