@@ -69,3 +69,23 @@ def out_dir_problem(path: Path) -> str | None:
     except OSError as exc:
         return f"--out {path}: cannot write there ({exc.strerror or exc})"
     return None
+
+
+def add_companion_options(p: argparse.ArgumentParser) -> None:
+    """The options `iapf run` and `iapf fly` hand to every companion they start."""
+    p.add_argument(
+        "--escape",
+        choices=("none", "rotating"),
+        default=None,
+        help="local-minimum escape: none = traditional APF, rotating = IAPF (default: the file's)",
+    )
+    p.add_argument(
+        "--link",
+        choices=("pymavlink", "mavsdk"),
+        default="pymavlink",
+        help="the companions' MAVLink backend (mavsdk: PX4 only)",
+    )
+    p.add_argument("--rate", type=float, default=25.0, help="companion control rate [Hz]")
+    p.add_argument(
+        "--state-rate", type=float, default=10.0, help="companion state messages on the bus [Hz]"
+    )

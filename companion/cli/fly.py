@@ -7,7 +7,7 @@ import asyncio
 import sys
 from pathlib import Path
 
-from companion.cli.common import load_or_report, out_dir_problem
+from companion.cli.common import add_companion_options, load_or_report, out_dir_problem
 from companion.errors import IapfError, MissionError, UsageError
 
 
@@ -44,22 +44,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="store_true",
         help="the companions wait for a pilot to arm and take off each vehicle",
     )
-    p.add_argument(
-        "--escape",
-        choices=("none", "rotating"),
-        default=None,
-        help="local-minimum escape: none = traditional APF, rotating = IAPF (default: the file's)",
-    )
-    p.add_argument(
-        "--link",
-        choices=("pymavlink", "mavsdk"),
-        default="pymavlink",
-        help="the companions' MAVLink backend (mavsdk: PX4 only)",
-    )
-    p.add_argument("--rate", type=float, default=25.0, help="companion control rate [Hz]")
-    p.add_argument(
-        "--state-rate", type=float, default=10.0, help="companion state messages on the bus [Hz]"
-    )
+    add_companion_options(p)
     p.add_argument(
         "--out",
         type=Path,
