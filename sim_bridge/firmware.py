@@ -73,9 +73,13 @@ PX4_ESTIMATOR = EstimatorSpec(
     pos_sigma_xy_m=0.25,
     pos_sigma_z_m=0.12,
 )
-#: ArduCopter EKF3 in SITL: a few cm of position error, hundredths of a m/s, self-consistent.
+#: ArduCopter EKF3 in SITL, self-consistent: the recorded GUIDED hover reports 3-5 mm of
+#: position std and 0.003-0.005 m/s of velocity std (tests/data/sitl/arducopter), while the
+#: truth wanders 5-10 cm under the held estimate (the 6-12 cm the first SITL flights saw).
+#: A slow error (20 s) of 1 cm/s gives both: the controller holds the estimate, the airframe
+#: follows the error. A 3 cm/s, 4 s error doubled the emulator's velocity error in flight.
 ARDU_ESTIMATOR = EstimatorSpec(
-    vel_sigma_xy_m_s=0.03, vel_sigma_z_m_s=0.02, vel_tau_s=1.0, pos_tau_s=4.0, coupled=True
+    vel_sigma_xy_m_s=0.01, vel_sigma_z_m_s=0.005, vel_tau_s=2.0, pos_tau_s=20.0, coupled=True
 )
 
 

@@ -6,7 +6,9 @@ the same protocol handlers a client reaches over UDP.
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +16,8 @@ import pytest
 from sim_bridge import replay
 from sim_bridge.firmware import ARDU_ESTIMATOR, PX4_ESTIMATOR, Estimator, sqrt_controller
 from sim_bridge.vehicle import Mode
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "sitl"
 
 
 def _accel(f: replay.Flown, axis: int = 0) -> np.ndarray:
@@ -86,7 +90,7 @@ def test_px4_circle_with_feed_forward_is_flown_slower_than_commanded() -> None:
 
 @pytest.mark.parametrize(
     ("spec", "lo", "hi", "v_lo", "v_hi"),
-    [(PX4_ESTIMATOR, 0.15, 0.4, 0.05, 0.2), (ARDU_ESTIMATOR, 0.03, 0.1, 0.01, 0.06)],
+    [(PX4_ESTIMATOR, 0.15, 0.4, 0.05, 0.2), (ARDU_ESTIMATOR, 0.03, 0.1, 0.005, 0.02)],
 )
 def test_estimator_error_has_the_measured_size_and_is_slow(
     spec: object, lo: float, hi: float, v_lo: float, v_hi: float
@@ -134,6 +138,11 @@ def test_arducopter_hover_is_off_by_centimetres() -> None:
     true, rep, target = _hover("ardupilot", 30.0)
     off_true = np.linalg.norm(true[:, :2] - target[:2], axis=1)
     assert 0.01 < float(np.mean(off_true)) < 0.2
+    # Reported: the recorded SITL GUIDED hover has std 3/5/1 mm (N/E/D), max 1.6 cm horizontal.
+    sitl = json.loads((DATA / "arducopter" / "summary.json").read_text())["cases"]["hover"]
+    std = np.std(rep, axis=0)
+    assert np.all(std < 3.0 * np.array(sitl["std_ned_m"]) + 0.002)
+    assert float(np.max(np.linalg.norm(rep[:, :2] - rep[:, :2].mean(0), axis=1))) < 0.05
 
 
 def test_arducopter_guided_timeout_stops_and_holds_where_the_shaped_path_stops() -> None:
