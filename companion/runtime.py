@@ -100,7 +100,19 @@ class CompanionConfig:
     # lockstep with an emulator (docs/emulator.md): answer every telemetry step, and exchange
     # each step's states with the neighbours before computing it (waiting this many wall s)
     lockstep: bool = False
-    lockstep_wait_s: float = 1.0
+    lockstep_wait_s: float = 5.0
+
+
+@contextlib.asynccontextmanager
+async def _lockstep_member(link: VehicleLink, lockstep: bool) -> AsyncIterator[None]:
+    """In lockstep, say goodbye to the emulator on the way out (``leave_lockstep``): it stops
+    waiting for this vehicle at once instead of after its wall-clock bound, which would stall
+    every other vehicle of the run."""
+    try:
+        yield
+    finally:
+        if lockstep:
+            link.leave_lockstep()
 
 
 @contextlib.asynccontextmanager
@@ -325,6 +337,7 @@ class Companion:
                     bus,
                     tlog.arecording(folder / TLOG if folder else None, tlog.gcs_address(cfg.gcs)),
                     open_link(cfg, self.id) as link,
+                    _lockstep_member(link, cfg.lockstep),
                 ):
                     self.bus, self.link = bus, link
                     vlog.event(None, "connected", peer=link.peer, flavour=link.flavour.name)
@@ -408,7 +421,9 @@ class Companion:
     async def _loop(self, tg: asyncio.TaskGroup) -> None:
         m = self.machine
         while not m.finished:
-            kin = await self.link.next_kinematics(timeout_s=5.0)
+            # in lockstep simulated time stands while the emulator waits for a silent member
+            # (up to its --lockstep-wait-s, 10 s), so no telemetry comes meanwhile
+            kin = await self.link.next_kinematics(timeout_s=15.0 if self.cfg.lockstep else 5.0)
             if not finite_kinematics(kin):
                 # one NaN sample must not become a NaN setpoint: drop it, count it, fly on
                 self.nonfinite_telemetry += 1

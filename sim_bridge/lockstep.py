@@ -30,6 +30,10 @@ import numpy as np
 JOIN_WINDOW_MS = 1000
 #: Stamps and questions are whole milliseconds; an answer this far below the question counts.
 STAMP_TOLERANCE_MS = 1
+#: A TIMESYNC request (tc1 = 0) with this ``ts1`` is a member saying goodbye (a companion that
+#: ends): it stops being waited for at once instead of after the wall-clock bound. Any
+#: autopilot just answers it as the TIMESYNC it is.
+LEAVE_TS1 = -1
 
 
 @dataclass
@@ -46,6 +50,8 @@ class Lockstep:
     timeouts: np.ndarray = field(init=False)
     #: per vehicle: answers received
     answers: np.ndarray = field(init=False)
+    #: members that said goodbye (``left``)
+    leaves: int = 0
     #: how often simulated time had to wait for an answer, and for how long in all [wall s]
     waits: int = 0
     wait_wall_s: float = 0.0
@@ -102,6 +108,14 @@ class Lockstep:
         rows = np.flatnonzero(self._open() & (self.asked_ms / 1000.0 < limit - 1e-9))
         return [int(i) for i in rows]
 
+    def left(self, i: int) -> None:
+        """Vehicle ``i``'s member said goodbye: stop waiting for it (its next answer joins it
+        again)."""
+        if self.member[i]:
+            self.member[i] = False
+            self.leaves += 1
+            self._horizon = None
+
     def give_up(self, vehicles: list[int]) -> None:
         """The wall-clock bound passed: drop these members (counted) and step on."""
         for i in vehicles:
@@ -117,4 +131,5 @@ class Lockstep:
             "wait_wall_s": round(self.wait_wall_s, 3),
             "timeouts": [int(x) for x in self.timeouts],
             "timeouts_total": int(self.timeouts.sum()),
+            "leaves": self.leaves,
         }

@@ -41,7 +41,7 @@ from .firmware import (
     Px4PosControl,
 )
 from .geo import Layout, layout, ned_to_geodetic
-from .lockstep import Lockstep
+from .lockstep import LEAVE_TS1, Lockstep
 from .params import ParamStore
 from .physics import Physics
 from .protocol import PERSONALITIES, VehicleLink
@@ -369,8 +369,14 @@ class Emulator:
             return
         now_ms = int(round(self.phys.t_s * 1000.0))
         for msg in msgs:
-            stamp_ms = int(msg.ts1) // 1_000_000 if msg.get_type() == "TIMESYNC" else -1
-            if stamp_ms >= 0 and msg.tc1 == 0 and self.lockstep.answered(i, stamp_ms, now_ms):
+            if msg.get_type() != "TIMESYNC" or msg.tc1 != 0:
+                continue
+            if msg.ts1 == LEAVE_TS1:
+                self.lockstep.left(i)
+                self._answer.set()
+                continue
+            stamp_ms = int(msg.ts1) // 1_000_000
+            if stamp_ms >= 0 and self.lockstep.answered(i, stamp_ms, now_ms):
                 self._answer.set()
 
     def _receive(self, i: int, data: bytes, addr: Addr) -> None:

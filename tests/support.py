@@ -13,10 +13,17 @@ from companion.fly.supervisor import free_tcp_port, free_udp_base
 __all__ = ["free_tcp_port", "free_udp_port_range", "wait_until"]
 
 
+#: Every wait's bound is a safety net, not a verdict: lockstep runs slow down on a busy machine
+#: instead of changing their outcome, so the nets are stretched (IAPF_TEST_TIMEOUT_SCALE).
+TIMEOUT_SCALE = float(os.environ.get("IAPF_TEST_TIMEOUT_SCALE", "4"))
+
+
 async def wait_until(
     predicate: Callable[[], bool | Awaitable[bool]], timeout_s: float, what: str = "condition"
 ) -> None:
-    """Poll ``predicate`` until it is true; fail the test naming ``what`` after ``timeout_s``."""
+    """Poll ``predicate`` until it is true; fail the test naming ``what`` after
+    ``timeout_s`` x ``TIMEOUT_SCALE`` wall seconds."""
+    timeout_s *= TIMEOUT_SCALE
     deadline = time.monotonic() + timeout_s
     while True:
         result = predicate()

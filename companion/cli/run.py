@@ -54,6 +54,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help=f"PX4 SITL: the build folder with bin/px4 and etc/ (default: env {ENV_VARS['px4']})",
     )
     p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="emulator: seed of its random draws (estimator error, EKF origins, faults); "
+        "another seed flies another sample of the same noise",
+    )
+    p.add_argument(
         "--fidelity",
         choices=("firmware", "ideal"),
         default="firmware",
@@ -311,6 +319,7 @@ def run(args: argparse.Namespace) -> int:
             sitl_instance_base=args.sitl_instance_base,
             emulator_faults=faults,
             fidelity=args.fidelity,
+            seed=args.seed,
             insecure=args.insecure,
             keys_dir=args.keys,
             broker_options=bopts,

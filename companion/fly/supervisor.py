@@ -79,6 +79,7 @@ class RunOptions:
     firmware: sitl.Firmware | None = None  # for sim arducopter / px4
     sitl_instance_base: int = 0
     fidelity: Literal["firmware", "ideal"] = "firmware"  # the emulator's
+    seed: int = 0  # the emulator's random draws
     sitl_ready_timeout_s: float = 150.0
     emulator_faults: tuple[str, ...] = ()  # iapf emulate's fault options, e.g. --latency-ms 250
     # swarm security: sign with the keys in keys_dir (None: fresh ones in out_dir/keys), or not
@@ -475,6 +476,7 @@ class Supervisor:
                 "--autopilot", opts.autopilot,
                 "--speedup", "max" if math.isinf(opts.speedup) else f"{opts.speedup:g}",
                 "--fidelity", opts.fidelity,
+                "--seed", str(opts.seed),
                 "--stats-out", str(opts.out_dir / EMULATOR_STATS),
                 *(["--lockstep"] if opts.lockstep else []),
                 *(["--gcs-port", str(opts.gcs_port)] if opts.gcs_port else []),
@@ -550,6 +552,7 @@ class Supervisor:
             "speedup": "max" if math.isinf(opts.speedup) else opts.speedup,
             "lockstep": opts.lockstep,
             "emulator_faults": list(opts.emulator_faults),
+            "emulator_seed": opts.seed,
             "sitl_instance_base": opts.sitl_instance_base if opts.sim != "emulator" else None,
             "firmware": str(opts.firmware.binary) if opts.firmware else None,
             "started_unix_s": time.time(),

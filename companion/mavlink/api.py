@@ -7,6 +7,9 @@ from typing import Protocol
 from companion.mavlink.flavour import Flavour
 from companion.mavlink.types import Attitude, GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
 
+#: Lockstep goodbye: a TIMESYNC request (tc1 = 0) with this ts1 (docs/emulator.md, Lockstep).
+LEAVE_TS1 = -1
+
 
 class VehicleLink(Protocol):
     """One autopilot, seen from its companion. All vectors are local NED at the EKF origin.
@@ -80,6 +83,11 @@ class VehicleLink(Protocol):
     def answer_step(self, time_boot_s: float) -> None:
         """Lockstep: TIMESYNC (tc1 = 0) stamped with the step at ``time_boot_s`` (vehicle
         time): "this step is answered" to an emulator in lockstep (docs/emulator.md)."""
+        ...
+
+    def leave_lockstep(self) -> None:
+        """Lockstep: TIMESYNC (tc1 = 0, ts1 = -1), "do not wait for me any more" (a companion
+        that ends; docs/emulator.md)."""
         ...
 
     def counters(self) -> dict[str, int]: ...

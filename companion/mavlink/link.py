@@ -15,6 +15,7 @@ from typing import Any, Self
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.errors import CommandRejected, UsageError, WaitTimeout
+from companion.mavlink.api import LEAVE_TS1
 from companion.mavlink.codec import MavCodec, MAVLinkMessage
 from companion.mavlink.flavour import Flavour, ModeRequest, flavour_from_heartbeat
 from companion.mavlink.gate import ClockJump, TelemetryGate
@@ -312,6 +313,9 @@ class MavlinkLink:
         ts1 = int(round(time_boot_s * 1000.0)) * 1_000_000
         self._count["step_answers"] += 1
         self._send(self._codec.mav.timesync_encode(0, ts1))
+
+    def leave_lockstep(self) -> None:
+        self._send(self._codec.mav.timesync_encode(0, LEAVE_TS1))
 
     # -- commands ---------------------------------------------------------------------------
 

@@ -13,6 +13,7 @@ from types import TracebackType
 from typing import Any, Self
 
 from companion.errors import CommandRejected, UsageError, WaitTimeout
+from companion.mavlink.api import LEAVE_TS1
 from companion.mavlink.flavour import Flavour
 from companion.mavlink.gate import TelemetryGate
 from companion.mavlink.link import TYPE_MASK_VEL_ACC, _result_name
@@ -459,4 +460,14 @@ class MavsdkLink:
         msg = MavlinkMessage("TIMESYNC", 0, 0, self._sysid, 1, json.dumps(fields))
         self._direct._plugin.send_message(msg)
         self._count["step_answers"] += 1
+        self._count["tx"] += 1
+
+    def leave_lockstep(self) -> None:
+        if self._direct is None:
+            return
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkMessage
+
+        fields = {"tc1": 0, "ts1": LEAVE_TS1}
+        msg = MavlinkMessage("TIMESYNC", 0, 0, self._sysid, 1, json.dumps(fields))
+        self._direct._plugin.send_message(msg)
         self._count["tx"] += 1

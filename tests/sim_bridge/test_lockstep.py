@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import statistics
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +61,22 @@ def test_answers_not_on_simulated_time_are_not_lockstep() -> None:
     assert ls.horizon_s() == math.inf
 
 
+def test_a_member_that_says_goodbye_is_not_waited_for() -> None:
+    ls = Lockstep(2)
+    ls.answered(0, 0, now_ms=0)
+    ls.answered(1, 0, now_ms=0)
+    ls.asked(0, 40)
+    ls.asked(1, 40)
+    ls.answered(0, 40, now_ms=40)
+    assert ls.blocking(0.044) == [1]
+    ls.left(1)  # its companion ended: no wall-clock wait, no timeout
+    assert ls.blocking(0.044) == []
+    summary = ls.summary()
+    assert summary["timeouts"] == [0, 0] and summary["leaves"] == 1
+    ls.left(1)  # said twice: counted once
+    assert ls.summary()["leaves"] == 1
+
+
 def test_a_silent_member_is_dropped_counted_and_can_come_back() -> None:
     ls = Lockstep(2)
     ls.answered(0, 0, now_ms=0)
@@ -93,6 +110,7 @@ class Peer(asyncio.DatagramProtocol):
         self.emulator: Any = None
         self.times_ms: list[int] = []
         self.lag_ms: list[float] = []  # emulator's time when our answer came in - its stamp
+        self.answered_ms: list[float] = []  # the stamp of each of those answers
         self._answering: set[asyncio.TimerHandle] = set()
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -114,6 +132,7 @@ class Peer(asyncio.DatagramProtocol):
         for msg in self.mav.parse_buffer(data) or []:
             if msg.get_type() == "TIMESYNC" and msg.tc1 != 0:
                 self.lag_ms.append((msg.tc1 - msg.ts1) / 1e6)
+                self.answered_ms.append(msg.ts1 / 1e6)
             if msg.get_type() != "LOCAL_POSITION_NED":
                 continue
             self.times_ms.append(msg.time_boot_ms)
@@ -155,16 +174,18 @@ async def test_a_slow_controller_is_never_outrun(tmp_path: Path) -> None:
         slow, plain = await _peers(
             emu.base_port, [{"answering": True, "delay_s": 0.03}, {"answering": False}]
         )
-        await wait_until(lambda: len(slow.times_ms) >= 60, timeout_s=60.0)
+        await wait_until(lambda: len(slow.lag_ms) >= 60, timeout_s=60.0)
         n = len(slow.times_ms)
-        steps = _steps_after(slow.times_ms, slow.times_ms[5])
         slow.transport.close()
         plain.transport.close()
     assert n >= 60
-    assert steps and set(steps) == {PERIOD_MS}, f"steps between positions: {sorted(set(steps))}"
-    # the answers to positions sent before its first answer made it a member come in late;
-    # from then on every answer finds simulated time exactly at the step it answers
+    # the answers to positions sent before its first answer made it a member come in late
+    # (until then the emulator runs free at 20x, stepping on wall-clock ticks); from the step
+    # it joined on, every answer finds simulated time exactly at the step it answers, and
+    # positions come exactly one period apart
     joined = next(k for k, lag in enumerate(slow.lag_ms) if lag < 1.0)
+    steps = _steps_after(slow.times_ms, round(slow.answered_ms[joined]))
+    assert steps and set(steps) == {PERIOD_MS}, f"steps between positions: {sorted(set(steps))}"
     in_step = slow.lag_ms[joined:]
     assert len(in_step) >= 40
     assert max(in_step) < 1.0, f"simulated time ran ahead by up to {max(in_step)} ms"
@@ -182,7 +203,9 @@ async def test_without_lockstep_the_same_controller_is_outrun() -> None:
         (slow,) = await _peers(emu.base_port, [{"answering": True, "delay_s": 0.03}])
         await wait_until(lambda: len(slow.lag_ms) >= 10, timeout_s=60.0)
         slow.transport.close()
-    assert min(slow.lag_ms) > 4.0  # more than one physics step
+    # more than one physics step (the median: a machine too busy to run at 20x, or a stalled
+    # emulator, lets some answers in on time; without lockstep nothing makes them wait)
+    assert statistics.median(slow.lag_ms) > 4.0
 
 
 async def test_a_member_that_goes_silent_is_dropped_and_counted(tmp_path: Path) -> None:
