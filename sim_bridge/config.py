@@ -33,6 +33,8 @@ class Config:
     gcs_port: int | None = None
     #: MAVLink 2 signing key (32 bytes): start provisioned, as if SETUP_SIGNING had been sent
     signing_key: bytes | None = None
+    #: per vehicle (by index) a key of its own, instead of ``signing_key`` (missing: that one)
+    vehicle_signing_keys: tuple[bytes | None, ...] = ()
     speedup: float = 1.0
     seed: int = 0
     faults: FaultConfig = FaultConfig()
@@ -104,6 +106,30 @@ def _signing_key(path: Path) -> bytes:
     if len(key) != 32:
         raise ConfigError(f"--signing-key {path}: expected 32 bytes or 64 hex digits")
     return key
+
+
+def _signing_keys(
+    given: list[str], ids: tuple[str, ...]
+) -> tuple[bytes | None, tuple[bytes | None, ...]]:
+    """``--signing-key [ID=]FILE`` options: the key of every vehicle without its own, and each
+    vehicle's own key by index (None: the common one)."""
+    common: bytes | None = None
+    own: dict[str, bytes] = {}
+    for text in given:
+        vid, sep, rest = text.partition("=")
+        if sep and _ID.match(vid) and not Path(text).exists():
+            if vid not in ids:
+                raise ConfigError(
+                    f"--signing-key {text}: no vehicle {vid!r} (vehicles: {', '.join(ids)})"
+                )
+            if vid in own:
+                raise ConfigError(f"--signing-key {text}: vehicle {vid} has a key already")
+            own[vid] = _signing_key(Path(rest))
+        elif common is not None:
+            raise ConfigError(f"--signing-key {text}: one key for every vehicle was given already")
+        else:
+            common = _signing_key(Path(text))
+    return common, tuple(own.get(vid) for vid in ids) if own else ()
 
 
 def load_mission(path: Path) -> tuple[Geodetic, tuple[str, ...], F64]:
@@ -213,11 +239,12 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--signing-key",
-        type=Path,
+        action="append",
         default=None,
-        metavar="FILE",
+        metavar="[ID=]FILE",
         help="start with MAVLink 2 signing set up with this key (64 hex digits or 32 bytes): "
-        "unsigned messages are refused, as by a provisioned PX4 / ArduPilot",
+        "unsigned messages are refused, as by a provisioned PX4 / ArduPilot; ID=FILE gives "
+        "vehicle ID a key of its own (repeat the option), a plain FILE every other vehicle",
     )
     p.add_argument(
         "--origin",
@@ -426,6 +453,7 @@ def from_args(ns: argparse.Namespace) -> Config:
         ns.base_port + len(ids) - 1 <= 65535,
         f"--base-port: {ns.base_port}+{len(ids)} vehicles exceeds 65535",
     )
+    common_key, vehicle_keys = _signing_keys(ns.signing_key or [], ids)
     wind, wind_dir = _wind(ns.wind) if ns.wind is not None else (0.0, 270.0)
     faults = FaultConfig(
         loss=ns.loss,
@@ -444,7 +472,8 @@ def from_args(ns: argparse.Namespace) -> Config:
         world=world,
         base_port=ns.base_port,
         gcs_port=ns.gcs_port,
-        signing_key=_signing_key(ns.signing_key) if ns.signing_key is not None else None,
+        signing_key=common_key,
+        vehicle_signing_keys=vehicle_keys,
         speedup=ns.speedup,
         seed=ns.seed,
         faults=faults,

@@ -297,6 +297,8 @@ class Counters:
     setpoints_rejected: int = 0
     unknown_params: int = 0
     signature_rejected: int = 0  # MAVLink 2 signing set up: unsigned / wrong key / replayed
+    signed: int = 0  # frames taken with a valid signature
+    unsigned_accepted: int = 0  # signing set up, taken unsigned all the same (RADIO_STATUS...)
     by_type: dict[str, int] = field(default_factory=dict)
 
     def summary(self) -> str:
@@ -305,7 +307,8 @@ class Counters:
             f"other_compid={self.other_component} ignored={self.ignored} "
             f"unsupported_cmds={self.unsupported_commands} setpoints={self.setpoints} "
             f"setpoints_rejected={self.setpoints_rejected} unknown_params={self.unknown_params} "
-            f"signature_rejected={self.signature_rejected}"
+            f"signature_rejected={self.signature_rejected} signed={self.signed} "
+            f"unsigned_accepted={self.unsigned_accepted}"
         )
 
 

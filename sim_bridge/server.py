@@ -150,7 +150,11 @@ class Emulator:
                     self.schedule.set_rate(i, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0.0, 0.0)
         self.links: list[VehicleLink] = []
         self.encoders: list[mav.MAVLink] = []
-        self.signing = [VehicleSigning(cfg.autopilot, cfg.signing_key) for _ in range(n)]
+        own = cfg.vehicle_signing_keys
+        self.signing = [
+            VehicleSigning(cfg.autopilot, (own[i] if i < len(own) else None) or cfg.signing_key)
+            for i in range(n)
+        ]
         for i in range(n):
             self.phys.place(i, self.layout.start_ned[i])
             params = ParamStore(personality.params, personality.encoding)
@@ -404,6 +408,11 @@ class Emulator:
             if msg.get_type() == "BAD_DATA" and "signature" in str(getattr(msg, "reason", "")):
                 link.counters.signature_rejected += 1  # unsigned, another key, or replayed
                 continue
+            if self.signing[i].active and msg.get_type() != "BAD_DATA":
+                if msg.get_signed():
+                    link.counters.signed += 1
+                else:
+                    link.counters.unsigned_accepted += 1
             if msg.get_type() == "SETUP_SIGNING":
                 if msg.target_system in (0, link.sysid):
                     ok = self.signing[i].setup(msg)
@@ -647,6 +656,15 @@ class Emulator:
             "speedup_ceiling": None if math.isinf(self.cfg.speedup) else self.cfg.speedup,
             "clock_slipped_s": self.clock.slipped_s,
             "lockstep": None if self.lockstep is None else self.lockstep.summary(),
+            "signing": {
+                vid: {
+                    "active": self.signing[i].active,
+                    "signed": link.counters.signed,
+                    "unsigned_accepted": link.counters.unsigned_accepted,
+                    "signature_rejected": link.counters.signature_rejected,
+                }
+                for i, (vid, link) in enumerate(zip(self.cfg.ids, self.links, strict=True))
+            },
         }
         return out
 

@@ -72,7 +72,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from companion.fly.fleet import load_fleet
-    from companion.fly.supervisor import RunOptions, Supervisor
+    from companion.fly.supervisor import MAVSDK_UNSIGNED, RunOptions, Supervisor
     from companion.mavlink.tlog import gcs_address
     from companion.swarm.bus import parse_broker_url
 
@@ -94,11 +94,15 @@ def run(args: argparse.Namespace) -> int:
     except UsageError as exc:
         print(f"iapf fly: {exc}", file=sys.stderr)
         return 2
+    signing_keys = fleet.signing_keys(args.fleet.parent)
     why = out_dir_problem(out)
     try:
         gcs_address(args.gcs)
     except UsageError as exc:
         why = str(exc)
+    if args.link == "mavsdk" and signing_keys:
+        why = (f"{MAVSDK_UNSIGNED}: the fleet signs {', '.join(sorted(signing_keys))} "
+               "(use --link pymavlink, or drop their signing_key)")  # fmt: skip
     if why is not None:
         print(f"iapf fly: {why}", file=sys.stderr)
         return 2
@@ -116,12 +120,15 @@ def run(args: argparse.Namespace) -> int:
         sim="fleet",
         connect_urls={vid: v.connect for vid, v in fleet.vehicles.items()},
         no_arm=args.no_arm,
+        signing_keys=signing_keys,
+        provision_signing=fleet.provision_signing(),
         gcs=args.gcs,
         producer="iapf fly",
         record={
             "fleet": str(args.fleet.resolve()),
             "fleet_autopilots": {vid: v.autopilot for vid, v in fleet.vehicles.items()},
             "fleet_connections": {vid: v.connect for vid, v in fleet.vehicles.items()},
+            "fleet_signing_keys": {vid: str(p) for vid, p in signing_keys.items()},
         },
     )
     try:

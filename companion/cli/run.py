@@ -96,10 +96,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=None,
         metavar="DIR",
         help="sign the bus with these keys (`iapf security keys`); default: fresh keys in the "
-        "run folder's keys/",
+        "run folder's keys/ (the emulator's MAVLink 2 signing keys are always fresh ones there)",
     )
     p.add_argument(
-        "--insecure", action="store_true", help="fly with an unsigned swarm bus (no keys)"
+        "--insecure",
+        action="store_true",
+        help="fly with an unsigned swarm bus and unsigned MAVLink (no keys)",
     )
     p.add_argument(
         "--autopilot",

@@ -6,11 +6,15 @@
       L:  {connect: "serial:///dev/ttyUSB0:57600", autopilot: px4}
       F1: {connect: "udpin://0.0.0.0:14541", autopilot: ardupilot}
       F2: "udp:0.0.0.0:14542"                # shorthand: the connection only
+      F3: {connect: "udpin://0.0.0.0:14543", signing_key: keys/F3.key, provision: true}
     security: {}                             # bus security settings, passed through as given
 
 Connections take MAVSDK's URLs or pymavlink's strings (companion.mavlink.url). ``autopilot``
 is what the vehicle is expected to be, recorded in the run folder; the companion itself reads
-the real one from the HEARTBEAT.
+the real one from the HEARTBEAT. ``signing_key`` (a path relative to the fleet file) signs that
+vehicle's MAVLink 2 (its companion's ``--signing-key``); ``provision: true`` first sends the key
+to the autopilot over SETUP_SIGNING (``--provision-signing``; only over a link nobody else hears).
+The file is read as hostile input, like a mission file (companion.mission.yamlread).
 """
 
 from __future__ import annotations
@@ -23,8 +27,9 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
 
 from companion.errors import MissionError, UsageError
+from companion.mavlink.signing import load_key
 from companion.mavlink.url import parse_link_url
-from companion.mission import Mission
+from companion.mission import Mission, yamlread
 from companion.mission.loader import format_error, loc_path
 from companion.swarm.bus import parse_broker_url
 
@@ -38,6 +43,8 @@ class _Model(BaseModel):
 class FleetVehicle(_Model):
     connect: Annotated[str, Strict()]
     autopilot: Literal["px4", "ardupilot"] | None = None
+    signing_key: Annotated[str, Strict(), Field(min_length=1, max_length=4096)] | None = None
+    provision: Annotated[bool, Strict()] = False
 
     @model_validator(mode="before")
     @classmethod
@@ -53,15 +60,29 @@ class Fleet(_Model):
     vehicles: dict[Ident, FleetVehicle]
     security: dict[str, Any] = Field(default_factory=dict)
 
+    def signing_keys(self, folder: Path) -> dict[str, Path]:
+        """Each signed vehicle's MAVLink 2 key file; relative paths start at ``folder``, the
+        fleet file's."""
+        return {vid: folder / v.signing_key
+                for vid, v in self.vehicles.items() if v.signing_key is not None}  # fmt: skip
+
+    def provision_signing(self) -> frozenset[str]:
+        """The vehicles whose autopilot gets its key over SETUP_SIGNING first."""
+        return frozenset(vid for vid, v in self.vehicles.items() if v.provision)
+
 
 def load_fleet(path: Path, mission: Mission) -> Fleet:
     """Read and validate ``path`` against ``mission``; raise MissionError listing every problem
     (one line each, naming the field and what was expected)."""
     source = str(path)
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = yamlread.construct(yamlread.compose(yamlread.read_text(path)))
     except OSError as exc:
         raise MissionError(source, [f"cannot read fleet file ({exc.strerror or exc})"]) from None
+    except UnicodeDecodeError:
+        raise MissionError(source, ["not UTF-8 text (expected a fleet YAML file)"]) from None
+    except yamlread.YamlRefused as exc:
+        raise MissionError(source, [str(exc).replace("mission file", "fleet file")]) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}: " if mark is not None else ""
@@ -70,7 +91,7 @@ def load_fleet(path: Path, mission: Mission) -> Fleet:
         fleet = Fleet.model_validate(data)
     except ValidationError as exc:
         raise MissionError(source, [_problem(e) for e in exc.errors()]) from None
-    problems = cross_check(fleet, mission)
+    problems = cross_check(fleet, mission, path.parent)
     if problems:
         raise MissionError(source, problems)
     return fleet
@@ -84,8 +105,9 @@ def _problem(err: Mapping[str, Any]) -> str:
     return format_error(err)
 
 
-def cross_check(fleet: Fleet, mission: Mission) -> list[str]:
-    """What the schema cannot see: URLs, and the fleet against the mission's vehicles."""
+def cross_check(fleet: Fleet, mission: Mission, folder: Path = Path()) -> list[str]:
+    """What the schema cannot see: URLs, key files (relative to ``folder``), and the fleet
+    against the mission's vehicles."""
     out: list[str] = []
     if fleet.broker is not None:
         try:
@@ -97,6 +119,14 @@ def cross_check(fleet: Fleet, mission: Mission) -> list[str]:
             parse_link_url(veh.connect)
         except UsageError as exc:
             out.append(f"vehicles.{vid}.connect: {exc}")
+    for vid, veh in fleet.vehicles.items():
+        if veh.provision and veh.signing_key is None:
+            out.append(f"vehicles.{vid}.provision: needs a signing_key to send")
+    for vid, key_path in fleet.signing_keys(folder).items():
+        try:
+            load_key(key_path)
+        except UsageError as exc:
+            out.append(f"vehicles.{vid}.signing_key: {str(exc).removeprefix('--signing-key ')}")
     ids = mission.vehicle_ids
     missing = [vid for vid in ids if vid not in fleet.vehicles]
     if missing:

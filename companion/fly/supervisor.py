@@ -40,6 +40,7 @@ from companion.fly import sitl
 from companion.fly.merge import flight_stats, merge_logs, read_events
 from companion.fly.operator import KEYS, key_help, operator_command, send_command
 from companion.fly.parent import PARENT_PID_ENV
+from companion.mavlink.signing import write_new_key
 from companion.mission import Mission
 from companion.security import envelope
 from companion.security.config import BrokerOptions, bus_auth, listener_auth, resolve
@@ -56,6 +57,9 @@ SimKind = Literal["emulator", "arducopter", "px4", "fleet"]
 RUN_RECORD = "run.json"  # in the run folder: how it was made, read back by `iapf report`
 MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was flown
 EMULATOR_STATS = "emulator_stats.json"  # in the run folder: the emulator's clock and lockstep
+MAVLINK_KEY_SUFFIX = ".mavlink.key"  # RUN/keys/<id>.mavlink.key: an emulated vehicle's key
+#: why --link mavsdk flies unsigned MAVLink
+MAVSDK_UNSIGNED = "--link mavsdk cannot sign (MAVSDK's Python binding has no signing API)"
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,6 +95,10 @@ class RunOptions:
     record: Mapping[str, Any] = field(default_factory=dict)  # more for run.json and summary
     gcs: str | None = None  # every companion forwards its autopilot's MAVLink there (udpout)
     lockstep: bool = False  # the emulator and the companions in lockstep (docs/emulator.md)
+    # MAVLink 2 signing: sim "fleet": each vehicle's key file (missing: unsigned) and those to
+    # provision over SETUP_SIGNING first; the emulator gets fresh keys unless ``insecure``
+    signing_keys: Mapping[str, Path] = field(default_factory=dict)
+    provision_signing: frozenset[str] = frozenset()
 
 
 def free_tcp_port() -> int:
@@ -404,6 +412,7 @@ class Supervisor:
         py = sys.executable
         stack = contextlib.AsyncExitStack()  # the SITL fleet: stopped after the companions
         security = self._security_argv()
+        signing = self._mavlink_signing()
         try:
             if opts.broker is None:
                 port = free_tcp_port()
@@ -418,7 +427,7 @@ class Supervisor:
             else:
                 broker_url = opts.broker
             if opts.sim == "emulator":
-                urls = await self._start_emulator(pumps, children)
+                urls = await self._start_emulator(pumps, children, signing)
             elif opts.sim == "fleet":
                 assert opts.connect_urls is not None
                 urls = dict(opts.connect_urls)
@@ -442,6 +451,8 @@ class Supervisor:
                     "--escape", opts.escape,
                     *(["--raise-limits"] if opts.raise_limits else []),
                     *security,
+                    *(["--signing-key", str(signing[vid])] if vid in signing else []),
+                    *(["--provision-signing"] if vid in opts.provision_signing else []),
                     *(["--no-arm"] if opts.no_arm else []),
                     *(["--gcs", opts.gcs] if opts.gcs else []),
                     *(["--lockstep"] if opts.lockstep else []),
@@ -460,10 +471,43 @@ class Supervisor:
                 for c in reversed(children):
                     await c.stop(5.0)
 
+    def _mavlink_signing(self) -> dict[str, Path]:
+        """Each vehicle's MAVLink 2 signing key file (a vehicle not in it flies unsigned): the
+        fleet's, or for the emulator a fresh key per vehicle in RUN/keys/ID.mavlink.key, the
+        emulator's vehicles set up with them (none with ``insecure``, or with --link mavsdk,
+        which cannot sign). SITL firmware flies unsigned."""
+        opts = self.opts
+        if opts.sim == "fleet":
+            return dict(opts.signing_keys)
+        if opts.sim == "emulator" and not opts.insecure and opts.link == "mavsdk":
+            self.console.print(
+                f"[yellow]warning:[/] MAVLink unsigned: {MAVSDK_UNSIGNED}; the emulated "
+                "vehicles take commands from anyone who reaches their ports",
+                soft_wrap=True,
+            )
+        keys = opts.out_dir / "keys"
+        out: dict[str, Path] = {}
+        for vid in self._signed_vehicles():
+            keys.mkdir(parents=True, exist_ok=True)
+            path = keys / f"{vid}{MAVLINK_KEY_SUFFIX}"
+            path.unlink(missing_ok=True)  # a run folder flown again: fresh keys
+            write_new_key(path)
+            out[vid] = path
+        return out
+
+    def _signed_vehicles(self) -> list[str]:
+        """The vehicles whose MAVLink is signed in this run (for run.json)."""
+        opts = self.opts
+        if opts.sim == "fleet":
+            return sorted(opts.signing_keys)
+        signs = opts.sim == "emulator" and not opts.insecure and opts.link != "mavsdk"
+        return list(self.mission.vehicle_ids) if signs else []
+
     async def _start_emulator(
-        self, pumps: asyncio.TaskGroup, children: list[Child]
+        self, pumps: asyncio.TaskGroup, children: list[Child], signing: Mapping[str, Path]
     ) -> dict[str, str]:
-        """Start sim_bridge with the mission's vehicles; each vehicle's connect URL."""
+        """Start sim_bridge with the mission's vehicles (those in ``signing`` set up with their
+        MAVLink 2 key); each vehicle's connect URL."""
         opts, mission = self.opts, self.mission
         base = opts.base_port or free_udp_base(len(mission.vehicles))
         emu = Child(
@@ -479,6 +523,7 @@ class Supervisor:
                 *(["--lockstep"] if opts.lockstep else []),
                 *(["--gcs-port", str(opts.gcs_port)] if opts.gcs_port else []),
                 *opts.emulator_faults,
+                *(a for vid, key in signing.items() for a in ("--signing-key", f"{vid}={key}")),
             ],
             opts.out_dir / "emulator.log",
         )  # fmt: skip
@@ -552,6 +597,7 @@ class Supervisor:
             "emulator_faults": list(opts.emulator_faults),
             "sitl_instance_base": opts.sitl_instance_base if opts.sim != "emulator" else None,
             "firmware": str(opts.firmware.binary) if opts.firmware else None,
+            "mavlink_signing": self._signed_vehicles(),
             "started_unix_s": time.time(),
             **opts.record,
         }
@@ -636,6 +682,7 @@ class Supervisor:
     def _broker_arg(self, url: str) -> str:
         """``url`` as the companions get it: without credentials (they are in the env)."""
         return self.opts.broker_options.parse(url).public if self._child_env else url
+
     async def _keys(self, fd: int | None, broker_url: str) -> None:
         """The live view's keys, signed with the run's operator key on a signed bus."""
         signer = None
@@ -685,6 +732,7 @@ class Supervisor:
         if lead is not None and lead.detail:
             return lead.detail.removeprefix("exited: ")
         return "companions exited"
+
     def _emulator_stats(self) -> dict[str, Any]:
         """The emulator's own counters for summary.json (``emulator``): simulated and wall
         time, achieved speed-up, lockstep waits and timeouts (a timeout: a companion that did

@@ -13,9 +13,11 @@ from pathlib import Path
 import pytest
 import yaml
 from pymavlink import mavutil
+from pymavlink.dialects.v20.ardupilotmega import MAVLINK_IFLAG_SIGNED
 
 from companion.fly.merge import read_events
 from companion.mavlink.codec import MavCodec
+from companion.mavlink.signing import write_new_key
 from tests.support import free_udp_port_range
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -35,8 +37,16 @@ def iapf(*args: str) -> subprocess.CompletedProcess[str]:
 async def vehicles(tmp_path: Path) -> AsyncIterator[dict[str, int]]:
     """One emulator process per vehicle of the demo, each booted at that vehicle's start, in
     real time (as real autopilots run); yields each vehicle's UDP port. Vehicle i has sysid
-    i + 1 as in a real fleet: its process also emulates the i vehicles before it (unused)."""
+    i + 1 as in a real fleet: its process also emulates the i vehicles before it (unused).
+
+    MAVLink 2 signing as a field crew might have it: L's autopilot is provisioned with
+    keys/L.key, F1's is not (keys/F1.key is for its companion to provision), F2 flies unsigned.
+    """
     doc = yaml.safe_load(DEMO.read_text())
+    keys = tmp_path / "keys"
+    keys.mkdir()
+    for vid in ("L", "F1"):
+        write_new_key(keys / f"{vid}.key")
     ports: dict[str, int] = {}
     procs: list[asyncio.subprocess.Process] = []
     try:
@@ -51,6 +61,7 @@ async def vehicles(tmp_path: Path) -> AsyncIterator[dict[str, int]]:
                 sys.executable, "-m", "sim_bridge", "--mission", str(one),
                 "--autopilot", PERSONALITY[vid], "--base-port", str(base),
                 "--fidelity", "ideal", "--seed", str(len(procs)),
+                *(["--signing-key", str(keys / "L.key")] if vid == "L" else []),
                 stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
             )  # fmt: skip
             procs.append(proc)
@@ -75,8 +86,10 @@ def write_fleet(tmp_path: Path, ports: dict[str, int]) -> Path:
     fleet.write_text(
         "fleet_version: 1\n"
         "vehicles:\n"
-        f"  L: {{connect: 'udpin://127.0.0.1:{ports['L']}', autopilot: px4}}\n"
-        f"  F1: {{connect: 'udp:127.0.0.1:{ports['F1']}', autopilot: ardupilot}}\n"
+        f"  L: {{connect: 'udpin://127.0.0.1:{ports['L']}', autopilot: px4, "
+        "signing_key: keys/L.key}\n"
+        f"  F1: {{connect: 'udp:127.0.0.1:{ports['F1']}', autopilot: ardupilot, "
+        "signing_key: keys/F1.key, provision: true}\n"
         f"  F2: 'udpin:127.0.0.1:{ports['F2']}'\n"
         "security: {signing: placeholder}\n"
     )
@@ -126,11 +139,23 @@ async def test_iapf_fly_flies_a_fleet_of_separately_started_autopilots(
         assert ends and ends[-1]["outcome"] == "success", vid
         log = mavutil.mavlink_connection(str(out / "vehicles" / vid / "mavlink.tlog"))
         seen: set[tuple[str, int]] = set()
+        signed: list[bool] = []  # each LOCAL_POSITION_NED's signature flag, as it came
         while (m := log.recv_match()) is not None:
             seen.add((m.get_type(), m.get_srcSystem()))
+            if m.get_type() == "LOCAL_POSITION_NED":
+                signed.append(bool(m.get_header().incompat_flags & MAVLINK_IFLAG_SIGNED))
         log.close()
         assert ("HEARTBEAT", sysid) in seen and ("LOCAL_POSITION_NED", sysid) in seen, vid
         assert any(t == "SET_POSITION_TARGET_LOCAL_NED" for t, _ in seen), vid  # ours
+        # the fleet's signing: L signed throughout, F1 signed once provisioned, F2 never
+        if vid == "L":
+            assert all(signed), vid
+        elif vid == "F1":
+            assert signed[-1] and signed.count(True) > 0.9 * len(signed), vid
+        else:
+            assert not any(signed), vid
+    assert record["fleet_signing_keys"].keys() == {"L", "F1"}
+    assert record["mavlink_signing"] == ["F1", "L"]
 
 
 def test_a_bad_fleet_file_gets_one_line_per_problem_and_exit_2(tmp_path: Path) -> None:
@@ -155,3 +180,52 @@ def test_a_bad_fleet_file_gets_one_line_per_problem_and_exit_2(tmp_path: Path) -
     assert "no connection for F2 of mission demo" in text
     assert "vehicles: X9 not in mission demo" in text
     assert len(text.strip().splitlines()) == 4
+
+
+def test_fleet_signing_keys_are_checked_and_mavsdk_cannot_sign(tmp_path: Path) -> None:
+    fleet = tmp_path / "fleet.yaml"
+    (tmp_path / "keys").mkdir()
+    write_new_key(tmp_path / "keys" / "L.key")
+    (tmp_path / "keys" / "F1.key").write_text("not a key\n")
+    fleet.write_text(
+        "fleet_version: 1\nvehicles:\n"
+        "  L: {connect: 'udpin://0.0.0.0:14540', signing_key: keys/L.key}\n"
+        "  F1: {connect: 'udpin://0.0.0.0:14541', signing_key: keys/F1.key}\n"
+        "  F2: {connect: 'udpin://0.0.0.0:14542', provision: true}\n"
+    )
+    r = iapf("fly", str(DEMO), "--fleet", str(fleet))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert lines == [
+        f"{fleet}: vehicles.F2.provision: needs a signing_key to send",
+        f"{fleet}: vehicles.F1.signing_key: {tmp_path / 'keys' / 'F1.key'}: expected 32 "
+        "bytes, or 64 hex digits (write one with `iapf signing-key --out FILE`)",
+    ], lines
+    # a signed fleet and --link mavsdk: refused before anything starts, in one line
+    fleet.write_text(
+        "fleet_version: 1\nvehicles:\n"
+        "  L: {connect: 'udpin://0.0.0.0:14540', signing_key: keys/L.key}\n"
+        "  F1: 'udpin://0.0.0.0:14541'\n  F2: 'udpin://0.0.0.0:14542'\n"
+    )
+    r = iapf("fly", str(DEMO), "--fleet", str(fleet), "--link", "mavsdk",
+             "--out", str(tmp_path / "run"))  # fmt: skip
+    assert r.returncode == 2
+    assert r.stderr.strip() == (
+        "iapf fly: --link mavsdk cannot sign (MAVSDK's Python binding has no signing API): "
+        "the fleet signs L (use --link pymavlink, or drop their signing_key)"
+    )
+
+
+def test_fleet_files_are_read_as_hostile_input(tmp_path: Path) -> None:
+    fleet = tmp_path / "fleet.yaml"
+    bomb = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"{c}: &{c} [*{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}]\n"
+        for p, c in zip("abcdefgh", "bcdefghi", strict=True)
+    )
+    fleet.write_text(bomb)
+    r = iapf("fly", str(DEMO), "--fleet", str(fleet))
+    assert r.returncode == 2
+    assert r.stderr.strip() == (
+        f"{fleet}: line 2, column 8: YAML aliases (*a) are not allowed in fleet files "
+        "(write the value out)"
+    )

@@ -159,3 +159,36 @@ async def test_the_companion_provisions_the_emulator_over_setup_signing(tmp_path
             await link.next_kinematics(5.0)
         assert link.counters()["signature_rejected"] == before
     assert any("SETUP_SIGNING" in line and "applied" in line for line in errors)
+
+
+def test_signing_keys_per_vehicle_and_for_the_rest(tmp_path: Path) -> None:
+    from sim_bridge.config import from_args, parser
+
+    (a, b) = (tmp_path / "a.key", tmp_path / "b.key")
+    write_new_key(a)
+    write_new_key(b)
+    cfg = from_args(parser().parse_args(
+        ["--vehicles", "3", "--signing-key", f"v1={a}", "--signing-key", str(b)]
+    ))  # fmt: skip
+    assert cfg.vehicle_signing_keys == (None, load_key(a), None)
+    assert cfg.signing_key == load_key(b)  # v0 and v2
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--signing-key", "v7={a}"], "--signing-key v7={a}: no vehicle 'v7' (vehicles: v0, v1)"),
+        (["--signing-key", "v1={a}", "--signing-key", "v1={a}"], "vehicle v1 has a key already"),
+        (["--signing-key", "{a}", "--signing-key", "{a}"], "one key for every vehicle was given"),
+        (["--signing-key", "v0={a}.missing"], "--signing-key {a}.missing: cannot read"),
+    ],
+)
+def test_bad_signing_keys_are_one_line(tmp_path: Path, args: list[str], needle: str) -> None:
+    from sim_bridge.config import from_args, parser
+    from sim_bridge.errors import ConfigError
+
+    a = tmp_path / "a.key"
+    write_new_key(a)
+    with pytest.raises(ConfigError) as exc:
+        from_args(parser().parse_args(["--vehicles", "2", *(x.format(a=a) for x in args)]))
+    assert needle.format(a=a) in str(exc.value) and "\n" not in str(exc.value)
