@@ -132,10 +132,54 @@ def _signing_keys(
     return common, tuple(own.get(vid) for vid in ids) if own else ()
 
 
+# A mission file is hostile input (the companion's reader, companion/mission/yamlread.py, has
+# the same limits; the two packages meet only on the wire, so this is its own reader).
+MAX_FILE_BYTES = 1 << 20
+MAX_DEPTH = 64
+MAX_NODES = 100_000
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when it is built in
+
+
+def _read_yaml(path: Path) -> Any:
+    """The mission file's YAML, refusing what could cost time or memory before it is built:
+    files over MAX_FILE_BYTES (not read whole), aliases (an alias bomb grows 9x per level),
+    nesting deeper than MAX_DEPTH, more than MAX_NODES values. ConfigError in one line."""
+    with path.open("rb") as f:
+        data = f.read(MAX_FILE_BYTES + 1)
+    if len(data) > MAX_FILE_BYTES:
+        raise ConfigError(
+            f"{path}: larger than {MAX_FILE_BYTES // 1024} KiB (expected a mission file)"
+        )
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text (expected a mission file)") from None
+    depth = nodes = 0
+    for event in yaml.parse(text, Loader=_YAML_LOADER):  # events only: nothing is built yet
+        mark = event.start_mark
+        where = f"{path}: line {mark.line + 1}, column {mark.column + 1}"
+        if isinstance(event, yaml.AliasEvent):
+            raise ConfigError(f"{where}: YAML aliases (*{event.anchor}) are not allowed")
+        if isinstance(event, yaml.ScalarEvent | yaml.CollectionStartEvent):
+            nodes += 1
+            if nodes > MAX_NODES:
+                raise ConfigError(f"{where}: expected at most {MAX_NODES} YAML values")
+        if isinstance(event, yaml.CollectionStartEvent):
+            depth += 1
+            if depth > MAX_DEPTH:
+                raise ConfigError(f"{where}: expected at most {MAX_DEPTH} levels of nesting")
+        elif isinstance(event, yaml.CollectionEndEvent):
+            depth -= 1
+    try:
+        return yaml.load(text, Loader=_YAML_LOADER)  # noqa: S506 - a safe loader
+    except ValueError as exc:  # e.g. an integer of 5000 digits (CPython refuses to convert it)
+        raise ConfigError(f"{path}: a value cannot be read ({str(exc)[:80]})") from None
+
+
 def load_mission(path: Path) -> tuple[Geodetic, tuple[str, ...], F64]:
     """Read only ``origin`` and ``vehicles[*].id/start_m`` of a mission file."""
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+        doc = _read_yaml(path)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the mission file ({exc.strerror})") from None
     except yaml.YAMLError as exc:

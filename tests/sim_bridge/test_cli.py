@@ -33,6 +33,10 @@ vehicles:
   - {id: L, start_m: [0, 0, 20]}
   - {id: F1, start_m: [-8.66, -5, 20]}
 """
+ALIAS_BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"{c}: &{c} [*{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}]\n"
+    for p, c in zip("abcdefgh", "bcdefghi", strict=True)
+)
 
 
 @pytest.mark.parametrize(
@@ -83,7 +87,17 @@ def test_bad_options_are_one_line_exit_2(args: list[str], needle: str) -> None:
         (GOOD.replace("id: F1", "id: 'bad id'"), "vehicles[1].id"),
         ("origin: [1, 2\n", "not valid YAML"),
         ("- just a list\n", "mapping"),
+        # hostile files (docs/security-mavlink.md): refused before they cost time or memory
+        (ALIAS_BOMB, "line 2, column 8: YAML aliases (*a) are not allowed"),
+        ("[" * 10_000 + "]" * 10_000, "line 1, column 65: expected at most 64 levels"),
+        ("[" + ",".join(["1"] * 100_001) + "]", "expected at most 100000 YAML values"),
+        ("a: " + "x" * (1 << 20), "larger than 1024 KiB"),
+        ("origin: {lat_deg: " + "1" * 5000 + "}\n", "a value cannot be read"),
+        (GOOD.replace("47.4", ".nan"), "origin.lat_deg: expected a number"),
+        (GOOD.replace("-5, 20]", "-5, .inf]"), "vehicles[1].start_m"),
+        ("!!python/object/apply:os.system [ls]\n", "not valid YAML"),
     ],
+    ids=lambda v: v[:24] if isinstance(v, str) else None,
 )
 def test_bad_mission_files_name_the_field(tmp_path: Path, text: str, needle: str) -> None:
     path = _mission(tmp_path, text)
