@@ -24,9 +24,11 @@ from rich.live import Live
 from companion.fly.log import SAMPLE_FIELDS_1, SAMPLE_FIELDS_3
 from companion.fly.supervisor import Progress, command_keys
 from companion.mission import Mission
-from companion.swarm.bus import parse_broker_url
+from companion.security.config import BrokerOptions
+from companion.security.envelope import Signer
 from companion.swarm.codec import StateMsg
 from companion.swarm.topics import Topics
+from companion.swarm.url import client_id
 
 
 class BusRecorder:
@@ -77,9 +79,20 @@ class Monitor:
     """Watch ``mission`` on ``broker_url`` until every vehicle's companion has exited (its
     retained status says "exited"), Ctrl-C, or ``timeout_s``; then write the report."""
 
-    def __init__(self, mission: Mission, broker_url: str, out_dir: Path, timeout_s: float) -> None:
+    def __init__(
+        self,
+        mission: Mission,
+        broker_url: str,
+        out_dir: Path,
+        timeout_s: float,
+        *,
+        broker_options: BrokerOptions | None = None,
+        signer: Signer | None = None,
+    ) -> None:
         self.mission = mission
         self.broker_url = broker_url
+        self.broker = (broker_options or BrokerOptions()).parse(broker_url)
+        self.signer = signer  # the operator's: signs the keys' commands
         self.out_dir = out_dir
         self.timeout_s = timeout_s
         self.progress = Progress(mission)
@@ -115,9 +128,7 @@ class Monitor:
         try:
             async with asyncio.TaskGroup() as tg:
                 watcher = tg.create_task(self._watch(live, t0, stop))
-                keys = tg.create_task(
-                    command_keys(fd, parse_broker_url(self.broker_url), self.progress)
-                )
+                keys = tg.create_task(command_keys(fd, self.broker, self.progress, self.signer))
                 try:
                     async with asyncio.timeout(self.timeout_s):
                         await stop.wait()
@@ -134,13 +145,14 @@ class Monitor:
         return self._report(time.perf_counter() - t0)
 
     async def _watch(self, live: Live | None, t0: float, stop: asyncio.Event) -> None:
-        b = parse_broker_url(self.broker_url)
+        b = self.broker
         topics = Topics(self.mission.name)
         while True:
             try:
                 async with aiomqtt.Client(
-                    b.host, b.port, identifier=f"iapf-monitor-{self.mission.name}-{id(self)}"
-                ) as client:
+                    b.host, b.port, identifier=client_id("iapf-monitor", self.mission.name, "view"),
+                    username=b.username, password=b.password, tls_context=b.tls_context(),
+                ) as client:  # fmt: skip
                     await client.subscribe(topics.all_state, qos=0)
                     await client.subscribe(topics.all_status, qos=1)
                     last = 0.0

@@ -57,6 +57,10 @@ SimKind = Literal["emulator", "arducopter", "px4", "fleet"]
 RUN_RECORD = "run.json"  # in the run folder: how it was made, read back by `iapf report`
 MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was flown
 EMULATOR_STATS = "emulator_stats.json"  # in the run folder: the emulator's clock and lockstep
+#: why the live view's keys send nothing to a signed swarm without the operator's key
+UNSIGNED_REFUSED = (
+    "the swarm is signed and no operator key was given (--keys DIR or --operator-key FILE)"
+)
 MAVLINK_KEY_SUFFIX = ".mavlink.key"  # RUN/keys/<id>.mavlink.key: an emulated vehicle's key
 #: why --link mavsdk flies unsigned MAVLink
 MAVSDK_UNSIGNED = "--link mavsdk cannot sign (MAVSDK's Python binding has no signing API)"
@@ -247,10 +251,13 @@ class Progress:
         self.note = ""  # what the last key did
 
     auth: BusAuth | None = None  # set: only messages signed by their vehicle are shown
+    signed_seen = False  # a signed message was heard: the swarm is signed
 
     def _load(self, topic: str, vid: str, payload: bytes, kind: str) -> dict[str, Any]:
         if self.auth is None:
-            return codec.load(envelope.split(payload)[0], kind)
+            body, signature = envelope.split(payload)
+            self.signed_seen = self.signed_seen or signature is not None
+            return codec.load(body, kind)
         return self.auth.verifier.open(topic, vid, payload, kind)
 
     def on_message(self, topics: Topics, topic: str, payload: bytes) -> tuple[str, str] | None:
@@ -342,6 +349,10 @@ async def command_keys(
             for key in (await pressed.get()).decode(errors="replace").lower():
                 cmd = KEYS.get(key)
                 if cmd is None:
+                    continue
+                if signer is None and progress.signed_seen:
+                    progress.note = f"[{key}] {cmd} NOT sent: {UNSIGNED_REFUSED}"
+                    log.warning("live view: %s", progress.note)
                     continue
                 progress.note = f"[{key}] sending {cmd}..."
                 try:
