@@ -193,6 +193,7 @@ class Child:
                             )
                         self._log.write(line)
                         if line.strip() == b"READY":
+                            self._log.flush()  # what it said starting up, readable at once
                             break
             except TimeoutError:
                 raise UsageError(
