@@ -139,3 +139,26 @@ async def test_mavlink_attacks_in_a_signed_flight_change_nothing(tmp_path: Path)
         assert mav["foreign_address"] >= sent[vid], (vid, sent[vid], mav)
         assert mav["time_future"] == 0 and mav["reboots"] == 0 and mav["clock_resyncs"] == 0
         assert mav["bad_signature"] == 0 and mav["signature_rejected"] == 0, mav
+
+
+def test_run_signing_keys_per_vehicle_and_mavsdk_unsigned_with_a_warning(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from companion.fly.supervisor import MAVSDK_UNSIGNED, RunOptions, Supervisor
+    from companion.mission import load_mission
+    from tests.companion.test_flight import DEMO
+
+    mission = load_mission(DEMO)
+    keys = Supervisor(mission, RunOptions(DEMO, tmp_path / "a"))._mavlink_signing()
+    assert keys == {vid: tmp_path / "a" / "keys" / f"{vid}.mavlink.key" for vid in IDS}
+    assert len({load_key(p) for p in keys.values()}) == 3  # one key per vehicle
+    assert all(p.stat().st_mode & 0o777 == 0o600 for p in keys.values())
+    assert (
+        Supervisor(mission, RunOptions(DEMO, tmp_path / "b", insecure=True))._mavlink_signing()
+        == {}
+    )
+    capsys.readouterr()
+    mavsdk = Supervisor(mission, RunOptions(DEMO, tmp_path / "c", link="mavsdk"))
+    assert mavsdk._mavlink_signing() == {}
+    said = capsys.readouterr().out
+    assert said.startswith("warning: MAVLink unsigned: ") and MAVSDK_UNSIGNED in said, said
