@@ -351,7 +351,7 @@ async def command_keys(
                 cmd = KEYS.get(key)
                 if cmd is None:
                     continue
-                if signer is None and progress.signed_seen:
+                if signer is None and (progress.signed_seen or progress.auth is not None):
                     progress.note = f"[{key}] {cmd} NOT sent: {UNSIGNED_REFUSED}"
                     log.warning("live view: %s", progress.note)
                     continue

@@ -133,16 +133,18 @@ async def test_monitor_keys_send_commands_signed_with_the_operator_key(
         listener_auth(keys / SWARM_KEYS).verifier.open(T.cmd, "L", bus.commands[0], "cmd")
 
 
+@pytest.mark.parametrize("given", ["nothing", "swarm keys"])
 @pytest.mark.timeout(120)
 async def test_monitor_keys_refuse_a_signed_swarm_without_the_operator_key(
-    tmp_path: Path, mosquitto: Mosquitto
+    tmp_path: Path, mosquitto: Mosquitto, given: str
 ) -> None:
     keys = tmp_path / "keys"
     generate(IDS, keys, mission="demo")
     bus = Bus(mosquitto.port, keys)
+    extra = ["--swarm-keys", str(keys / SWARM_KEYS)] if given == "swarm keys" else []
     async with asyncio.TaskGroup() as tg:
         listener = tg.create_task(bus.run())
-        async with monitor(mosquitto.port, tmp_path / "mon") as (tty, errors):
+        async with monitor(mosquitto.port, tmp_path / "mon", *extra) as (tty, errors):
 
             def refused() -> bool:
                 return any(UNSIGNED_REFUSED.encode() in line for line in errors)
