@@ -7,8 +7,9 @@ decoding the same message unsigned. Per companion at N vehicles (the bench_compa
 states at --state-rate Hz): it signs its own states and verifies the states of its graph
 sources (neighbours and leader, from the mission's adjacency), so its extra CPU is
 rate_out * sign + rate_in * (verify - decode). With --fly it also flies each size once with
-`iapf run --insecure` and once signed at real time and prints the companions' measured CPU
-(from their end events) for both.
+`iapf run --insecure` and once signed at real time (the signed bus and MAVLink 2 signing,
+`iapf run`'s default) and prints the companions' measured CPU (from their end events) for both.
+Numbers measured: docs/security.md, Cost.
 """
 
 from __future__ import annotations
