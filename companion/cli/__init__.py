@@ -18,7 +18,7 @@ from companion.cli.common import Parser
 
 # Module names under companion.cli, in the order `iapf --help` lists them.
 SUBCOMMANDS = (
-    "check", "simulate", "emulate", "companion", "run", "fly", "monitor", "swarm", "homes",
+    "check", "simulate", "emulate", "companion", "run", "preflight", "fly", "monitor", "swarm", "homes",
     "report", "signing_key", "security",
 )  # fmt: skip
 

@@ -6,9 +6,14 @@ import argparse
 import asyncio
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from companion.cli.common import add_companion_options, load_or_report, out_dir_problem
 from companion.errors import IapfError, MissionError, UsageError
+
+if TYPE_CHECKING:
+    from companion.fly.fleet import Fleet
+    from companion.mission import Mission
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -61,6 +66,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (faster)")
     p.add_argument(
+        "--skip-preflight",
+        action="store_true",
+        help="fly without `iapf preflight` first (it runs by default and a failing vehicle "
+        "stops the flight before anything arms)",
+    )
+    p.add_argument(
         "--timeout",
         type=float,
         default=None,
@@ -102,6 +113,12 @@ def run(args: argparse.Namespace) -> int:
     if why is not None:
         print(f"iapf fly: {why}", file=sys.stderr)
         return 2
+    try:
+        if not preflight_passed(args, mission, fleet):
+            return 1
+    except UsageError as exc:
+        print(f"iapf fly: {exc}", file=sys.stderr)
+        return 2
     opts = RunOptions(
         mission_path=args.file,
         out_dir=out,
@@ -132,3 +149,24 @@ def run(args: argparse.Namespace) -> int:
     except IapfError as exc:
         print(f"iapf fly: {exc}", file=sys.stderr)
         return 1
+
+
+def preflight_passed(args: argparse.Namespace, mission: Mission, fleet: Fleet) -> bool:
+    """`iapf preflight` on the fleet with its default thresholds; False (and why, on screen)
+    when a vehicle fails. ``--skip-preflight`` skips it, loudly."""
+    from companion.cli.preflight import check_fleet, preflight_defaults
+
+    if args.skip_preflight:
+        print(
+            "iapf fly: WARNING: --skip-preflight: no vehicle was checked before arming",
+            file=sys.stderr,
+        )
+        return True
+    targets = {vid: v.connect for vid, v in fleet.vehicles.items()}
+    expected = {vid: v.autopilot for vid, v in fleet.vehicles.items() if v.autopilot}
+    pre = preflight_defaults(signing_key=getattr(args, "signing_key", None))
+    if check_fleet(mission, targets, expected, pre):
+        return True
+    print("iapf fly: preflight failed (above): nothing armed; fix it or --skip-preflight",
+          file=sys.stderr)  # fmt: skip
+    return False

@@ -107,6 +107,11 @@ class MavlinkLink:
         # TIMESYNC requests in flight: our ts1 -> the freshest telemetry's time_boot at sending
         self._timesync_sent: dict[int, float] = {}
         self._delays: deque[float] = deque(maxlen=9)
+        # link quality (preflight): TIMESYNC round trips on our clock, sequence gaps, signing
+        self._rtts: deque[float] = deque(maxlen=32)
+        self._seq: int | None = None
+        self._quality = {"seq_rx": 0, "seq_gaps": 0, "signed_rx": 0}
+        self._watched: dict[str, MAVLinkMessage | None] = {}
 
     # -- lifetime -----------------------------------------------------------------------
 
@@ -508,6 +513,7 @@ class MavlinkLink:
         t_asked = self._timesync_sent.pop(msg.ts1, None) if msg.tc1 != 0 else None
         if t_asked is None:  # the autopilot's own request, or not an answer to us
             return
+        self._rtts.append((time.monotonic_ns() - msg.ts1) / 1e9)
         delay = msg.tc1 / 1e9 - t_asked
         if 0.0 <= delay < 5.0:
             self._delays.append(delay)
@@ -515,6 +521,24 @@ class MavlinkLink:
     def command_delay_s(self) -> float | None:
         """Median of the last TIMESYNC delays (see ``_send_timesync``) [s], None before one."""
         return statistics.median(self._delays) if self._delays else None
+
+    def round_trip_s(self) -> float | None:
+        """Median TIMESYNC round trip on this machine's clock [s], None before one."""
+        return statistics.median(self._rtts) if self._rtts else None
+
+    def quality(self) -> dict[str, int]:
+        """Since connecting: messages from our autopilot (``seq_rx``), the sequence numbers
+        missing between them (``seq_gaps``: lost on the way) and how many were signed."""
+        return dict(self._quality)
+
+    def watch(self, *kinds: str) -> None:
+        """Keep the latest message of each of ``kinds`` from our autopilot (``latest``)."""
+        for kind in kinds:
+            self._watched.setdefault(kind, None)
+
+    def latest(self, kind: str) -> MAVLinkMessage | None:
+        """The newest ``kind`` message since ``watch(kind)``, None before one."""
+        return self._watched.get(kind)
 
     def _on_data(self, data: bytes, source: object) -> None:
         if not self._gate.admit_source(source):
@@ -548,10 +572,23 @@ class MavlinkLink:
             self._on_clock_jump(jump)
         if not ok:
             return False
+        self._count_sequence(msg)
+        if kind in self._watched:
+            self._watched[kind] = msg
         handler = _HANDLERS.get(kind)
         if handler is not None:
             handler(self, msg, rx)
         return True
+
+    def _count_sequence(self, msg: MAVLinkMessage) -> None:
+        q = self._quality
+        seq = msg.get_seq()
+        if self._seq is not None:
+            q["seq_gaps"] += (seq - self._seq - 1) % 256
+        self._seq = seq
+        q["seq_rx"] += 1
+        if msg.get_signed():
+            q["signed_rx"] += 1
 
     def _on_clock_jump(self, jump: ClockJump) -> None:
         """The vehicle clock moved to a confirmed new timeline: re-sync what depends on it."""

@@ -105,6 +105,8 @@ async def test_iapf_fly_flies_a_fleet_of_separately_started_autopilots(
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "companion", "fly", str(DEMO), "--fleet", str(fleet),
             "--out", str(out), "--no-plots", "--gcs", f"udpout://127.0.0.1:{gcs_port}",
+            # F1 is declared an ArduCopter on purpose (write_fleet): preflight would refuse it
+            "--skip-preflight",
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
         )  # fmt: skip
         async with asyncio.timeout(280.0):
