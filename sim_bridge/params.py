@@ -77,6 +77,10 @@ PX4_PARAMS: tuple[ParamSpec, ...] = (
     _f("MPC_JERK_AUTO", 4.0, 1.0, 80.0),  # auto-mode jerk limit [m/s^3]
     _f("MC_ROLL_P", 6.5, 0.0, 12.0),  # attitude P gain [1/s] (sets the attitude lag)
     _f("COM_FAIL_ACT_T", 5.0, 0.0, 25.0),  # hold this long before the failsafe action [s]
+    # Geofence: a cylinder around home (0 = that limit off); the action on breach
+    _i("GF_ACTION", 2, 0, 5),  # 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land
+    _f("GF_MAX_HOR_DIST", 0.0, 0.0, 10000.0),  # from home [m]
+    _f("GF_MAX_VER_DIST", 0.0, 0.0, 10000.0),  # above home [m]
 )
 
 #: ArduCopter 4.5 types: AP_Float -> REAL32, AP_Int8/16/32 -> INT8/16/32 (clients such as MAVSDK
@@ -109,6 +113,13 @@ ARDUCOPTER_PARAMS: tuple[ParamSpec, ...] = (
     _i("PILOT_SPEED_UP", 250, 50, 500, MAV_PARAM_TYPE_INT16),  # pilot climb rate [cm/s]
     _i("PILOT_SPEED_DN", 0, 0, 500, MAV_PARAM_TYPE_INT16),  # pilot descent, 0 = SPEED_UP [cm/s]
     _i("THR_DZ", 100, 0, 300, MAV_PARAM_TYPE_INT16),  # throttle dead zone around mid [PWM]
+    # AC_Fence: circle around home and maximum altitude (polygons are not emulated)
+    _i("FENCE_ENABLE", 0, 0, 1, MAV_PARAM_TYPE_INT8),
+    _i("FENCE_TYPE", 7, 0, 15, MAV_PARAM_TYPE_INT8),  # 1 max alt, 2 circle, 4 polygon, 8 min alt
+    _i("FENCE_ACTION", 1, 0, 7, MAV_PARAM_TYPE_INT8),  # 0 report, 1 RTL or land, 2 land, 4 brake
+    _f("FENCE_ALT_MAX", 100.0, 10.0, 1000.0),  # above home [m]
+    _f("FENCE_RADIUS", 300.0, 30.0, 10000.0),  # from home [m]
+    _f("FENCE_MARGIN", 2.0, 1.0, 10.0),  # [m] (avoidance only; not emulated)
 )
 
 

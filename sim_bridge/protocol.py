@@ -184,6 +184,7 @@ class Px4(Personality):
         "failsafe_action": ((M.MAV_SEVERITY_CRITICAL, "Failsafe activated: No offboard signal"),),
         "armed": ((M.MAV_SEVERITY_INFO, "Armed by external command"),),
         "disarmed": ((M.MAV_SEVERITY_INFO, "Disarmed by external command"),),
+        "fence_breach": ((M.MAV_SEVERITY_CRITICAL, "Geofence violated: {fence}"),),
     }
 
     def streams_origin(self) -> bool:
@@ -272,6 +273,8 @@ class ArduCopter(Personality):
         "takeoff_detected": (
             (M.MAV_SEVERITY_INFO, "EKF3 IMU0 MAG0 in-flight yaw alignment complete"),
         ),
+        "fence_breach": ((M.MAV_SEVERITY_CRITICAL, "Fence Breached: {fence}"),),
+        "fence_clear": ((M.MAV_SEVERITY_INFO, "Fence breach cleared"),),
     }
 
     def result(self, r: Result) -> int:
@@ -279,6 +282,9 @@ class ArduCopter(Personality):
             return int(M.MAV_RESULT_FAILED)
         return int(_RESULT[r])
 
+
+#: events whose STATUSTEXT both fidelities send
+ALWAYS_TEXTS = frozenset({"fence_breach", "fence_clear"})
 
 PERSONALITIES: dict[str, type[Personality]] = {"px4": Px4, "ardupilot": ArduCopter}
 
@@ -590,12 +596,13 @@ class VehicleLink:
     def event_messages(self, events: list[str], snap: SnapshotFn) -> list[Msg]:
         """STATUSTEXT (and one-shot messages) for the vehicle's events (``firmware`` only)."""
         out: list[Msg] = []
-        if not self.firmware:
-            return out
+        if not self.firmware:  # the safety messages only (a GCS must hear of a fence breach)
+            events = [ev for ev in events if ev in ALWAYS_TEXTS]
         hold_s = self.vehicle.params.values.get("COM_FAIL_ACT_T", 0.0)
+        fence = self.vehicle.fence_breach
         for ev in events:
             for severity, text in self.personality.TEXTS.get(ev, ()):
-                out.append(statustext(severity, text.format(hold_s=int(hold_s))))
+                out.append(statustext(severity, text.format(hold_s=int(hold_s), fence=fence)))
             if ev == "origin_set" and not self.personality.streams_origin():
                 origin = tm.build_gps_global_origin(self, snap())
                 if origin is not None:

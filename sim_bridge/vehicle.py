@@ -124,6 +124,9 @@ class Vehicle:
     follows_throttle: bool = False
     throttle_pwm: float = THROTTLE_NO_RC
     throttle_at_s: float = -math.inf
+    #: the fence the vehicle is outside of ("" inside, or no fence), see ``_watch_fence``
+    fence_breach: str = ""
+    fence_breaches: int = 0
     _booted: int = 0
     _failsafe_mode: Mode | None = None
     _failsafe_at_s: float = math.inf
@@ -336,6 +339,7 @@ class Vehicle:
             self._watch_boot(now_s)
         if self.armed:
             self._watch_ground(now_s)
+            self._watch_fence(now_s)
         ph.armed[i] = self.armed
         ph.direct_sp[i] = self.firmware and self.mode is Mode.OFFBOARD
         if self.mode is Mode.OFFBOARD and now_s - self.setpoint_at_s > self.params["COM_OF_LOSS_T"]:
@@ -389,6 +393,61 @@ class Vehicle:
         # PX4 holds for COM_FAIL_ACT_T ("entering Hold for 5 seconds"), then acts.
         self._failsafe_mode = mode
         self._failsafe_at_s = now_s + self.params["COM_FAIL_ACT_T"]
+
+    def _outside_fence(self) -> str:
+        """Which of the autopilot's fences (a cylinder around home) the vehicle is outside of:
+        ArduCopter FENCE_* (circle, max altitude), PX4 GF_MAX_HOR_DIST / GF_MAX_VER_DIST."""
+        p = self.params.values
+        d = self.pos - self.home_ned
+        horizontal, up = float(np.hypot(d[0], d[1])), float(-d[2])
+        if self.flavour is Flavour.ARDUCOPTER:
+            if not p["FENCE_ENABLE"]:
+                return ""
+            kind = int(p["FENCE_TYPE"])
+            if kind & 2 and horizontal > p["FENCE_RADIUS"]:
+                return "Circle"
+            if kind & 1 and up > p["FENCE_ALT_MAX"]:
+                return "Max Alt"
+            return ""
+        if p["GF_ACTION"] == 0:
+            return ""
+        if 0 < p["GF_MAX_HOR_DIST"] < horizontal:
+            return "max distance from home"
+        if 0 < p["GF_MAX_VER_DIST"] < up:
+            return "max altitude above home"
+        return ""
+
+    def _watch_fence(self, now_s: float) -> None:
+        """Armed and in the air: a new breach takes the fence action once (as both autopilots:
+        the pilot may fly back in); back inside clears it."""
+        if self.on_ground:
+            return
+        what = self._outside_fence()
+        if not what or self.fence_breach:
+            if not what and self.fence_breach:
+                self.fence_breach = ""
+                self.events.append("fence_clear")
+            return
+        self.fence_breach = what
+        self.fence_breaches += 1
+        self.failsafe = f"geofence: {what}"
+        self.events.append("fence_breach")
+        p = self.params.values
+        if self.flavour is Flavour.ARDUCOPTER:
+            act = int(p["FENCE_ACTION"])
+            mode = {0: None, 2: Mode.LAND, 4: Mode.HOLD}.get(act, Mode.RTL)
+        else:
+            act = int(p["GF_ACTION"])
+            if act == 4:
+                log.warning("vehicle %d: geofence %s: terminating", self.i, what)
+                self.disarm(now_s, force=True, why="geofence: terminate")
+                return
+            mode = {1: None, 2: Mode.HOLD, 3: Mode.RTL, 5: Mode.LAND}.get(act)
+        log.warning("vehicle %d: geofence breach (%s): %s", self.i, what,
+                    mode.name if mode else "report only")  # fmt: skip
+        if mode is not None:
+            self._failsafe_mode = None
+            self._set_mode(mode)
 
     def _watch_ground(self, now_s: float) -> None:
         if not self.on_ground:

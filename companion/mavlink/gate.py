@@ -103,7 +103,9 @@ class TelemetryGate:
         if src != self.target:
             self.counts["foreign" if src[0] != self.target[0] else "foreign_component"] += 1
             return False, None
-        for name in CHECKED_FLOATS.get(msg.get_type(), ()):
+        kind = msg.get_type()
+        bytewise_int = kind == "PARAM_VALUE" and getattr(msg, "param_type", 0) in range(1, 7)
+        for name in () if bytewise_int else CHECKED_FLOATS.get(kind, ()):  # PX4: -1 is a NaN
             value = getattr(msg, name, None)
             if not isinstance(value, int | float) or not math.isfinite(value):
                 self.counts["non_finite"] += 1

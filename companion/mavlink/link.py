@@ -7,6 +7,7 @@ import contextlib
 import logging
 import math
 import statistics
+import struct
 import time
 from collections import deque
 from types import TracebackType
@@ -26,6 +27,7 @@ log = logging.getLogger(__name__)
 
 TYPE_MASK_VEL_ACC = 3079  # 0x0C07: ignore position, yaw, yaw rate (DESIGN.md §4)
 _NAN = float("nan")
+_INT_PARAM_TYPES = frozenset(range(1, 7))  # MAV_PARAM_TYPE_UINT8 .. INT32
 SIGNING_LINK_ID = 1  # this companion's link id in its signed frames (0 is the autopilot's)
 
 
@@ -102,6 +104,7 @@ class MavlinkLink:
         self._unix_minus_boot: float | None = None
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._params: dict[str, asyncio.Future[float]] = {}
+        self._param_types: dict[str, int] = {}  # MAV_PARAM_TYPE of each PARAM_VALUE seen
         self._count: dict[str, int] = {"setpoints": 0, "statustext": 0, "step_answers": 0}
         self._gate = TelemetryGate()
         # TIMESYNC requests in flight: our ts1 -> the freshest telemetry's time_boot at sending
@@ -373,19 +376,23 @@ class MavlinkLink:
         )
 
     async def set_param(self, name: str, value: float) -> None:
-        """PARAM_SET (REAL32) until a PARAM_VALUE with the same name and value comes back."""
+        """PARAM_SET until a PARAM_VALUE with the same name and value comes back. In the
+        parameter's own type: PX4 refuses another and sends integers bytewise (the int's
+        bytes in the float field), so a parameter never read before is read first there."""
         assert self._target is not None
+        if self.flavour.name == "px4" and name not in self._param_types:
+            await self.get_param(name)
+        kind = self._param_types.get(name, mavlink.MAV_PARAM_TYPE_REAL32)
+        raw = value
+        if self.flavour.name == "px4" and kind in _INT_PARAM_TYPES:
+            raw = struct.unpack("<f", struct.pack("<i", int(round(value))))[0]
         fut: asyncio.Future[float] = asyncio.get_running_loop().create_future()
         self._params[name] = fut
         try:
             for _ in range(self._cmd_retries + 1):
                 self._send(
                     self._codec.mav.param_set_encode(
-                        self._target[0],
-                        self._target[1],
-                        name.encode(),
-                        value,
-                        mavlink.MAV_PARAM_TYPE_REAL32,
+                        self._target[0], self._target[1], name.encode(), raw, kind
                     )
                 )
                 try:
@@ -692,9 +699,17 @@ class MavlinkLink:
 
     def _on_param(self, msg: Any, rx: float) -> None:
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-        fut = self._params.get(name.rstrip("\x00"))
+        name = name.rstrip("\x00")
+        value = float(msg.param_value)
+        if msg.param_type in _INT_PARAM_TYPES and self._flavour is not None:
+            self._param_types[name] = msg.param_type
+            if self._flavour.name == "px4":  # bytewise: the int's bytes in the float
+                value = float(struct.unpack("<i", struct.pack("<f", value))[0])
+        elif 0 < msg.param_type <= 10:
+            self._param_types[name] = msg.param_type
+        fut = self._params.get(name)
         if fut is not None and not fut.done():
-            fut.set_result(float(msg.param_value))
+            fut.set_result(value)
 
     def _on_statustext(self, msg: Any, rx: float) -> None:
         self._count["statustext"] += 1
