@@ -34,7 +34,9 @@ from companion.fly.phases import (
 )
 from companion.mavlink import tlog
 from companion.mavlink.api import VehicleLink
+from companion.mavlink.fence import upload_fence
 from companion.mavlink.limits import AutopilotLimits, raise_limits, read_limits
+from companion.mavlink.param_journal import ParamJournal
 from companion.mavlink.types import GeoPoint, Kinematics
 from companion.mavlink.url import parse_link_url
 from companion.mission import Mission, load_mission
@@ -260,7 +262,7 @@ class Companion:
         lim = self.mission.limits
         if self.cfg.raise_limits:
             want = AutopilotLimits(lim.v_max_m_s, lim.climb_m_s, lim.descent_m_s, lim.a_max_m_s2)
-            ap = await raise_limits(link, want)
+            ap = await raise_limits(link, want, self.journal)
         else:
             ap = await read_limits(link)
 
@@ -307,6 +309,21 @@ class Companion:
             self.params = eff
         self.controller = self._make_controller(shaping)
 
+    async def _upload_fence(self, link: VehicleLink) -> None:
+        """The mission's geofence as the autopilot's own (companion.mavlink.fence), around
+        this vehicle's start; a refusal is logged and flown without (the clamp stays)."""
+        fence = self.mission.limits.geofence
+        if fence is None:
+            return
+        home = (float(self.start_m[0]), float(self.start_m[1]), 0.0)
+        try:
+            params = await upload_fence(link, fence, home, self.tol.start_m, self.journal)
+        except (CommandRejected, WaitTimeout) as exc:
+            log.error("%s: geofence not uploaded: %s", self.id, exc)
+            self.vlog.event(None, "fence_failed", error=str(exc))
+            return
+        self.vlog.event(None, "fence", action=fence.breach_action, params=params)
+
     # -- the top ---------------------------------------------------------------------------
 
     async def run(self) -> int:
@@ -314,6 +331,7 @@ class Companion:
         folder = cfg.log_dir
         with VehicleLog(folder, self.id) as vlog:
             self.vlog = vlog
+            self.journal = ParamJournal(self.id, on_event=vlog.event)
             vlog.event(None, "start", mission=self.mission.name, connect=cfg.connect, link=cfg.link,
                        broker=str(self.broker), signed=self.auth is not None)  # fmt: skip
             topics = Topics(self.mission.name)
@@ -325,10 +343,12 @@ class Companion:
                     bus,
                     tlog.arecording(folder / TLOG if folder else None, tlog.gcs_address(cfg.gcs)),
                     open_link(cfg, self.id) as link,
+                    self.journal.restoring(link),  # every changed parameter, at any exit
                 ):
                     self.bus, self.link = bus, link
                     vlog.event(None, "connected", peer=link.peer, flavour=link.flavour.name)
                     await self._adopt_limits(link)
+                    await self._upload_fence(link)
                     try:
                         async with asyncio.TaskGroup() as tg:
                             await self._loop(tg)
@@ -762,6 +782,8 @@ class Companion:
         link = self.link
         kin = link.kinematics()
         t0 = kin.time_boot_s if kin is not None else 0.0
+        if link.flavour.name == "px4":  # its takeoff writes MIS_TAKEOFF_ALT: restored at the end
+            await self.journal.remember(link, "MIS_TAKEOFF_ALT")
         while True:
             try:
                 await link.takeoff(self._alt_rel)

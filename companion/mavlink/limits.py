@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 from companion.errors import CommandRejected, WaitTimeout
 from companion.mavlink.api import VehicleLink
+from companion.mavlink.param_journal import ParamJournal
 
 log = logging.getLogger(__name__)
 
@@ -58,15 +59,21 @@ async def read_limits(link: VehicleLink) -> AutopilotLimits:
     return AutopilotLimits(**values)
 
 
-async def raise_limits(link: VehicleLink, wanted: AutopilotLimits) -> AutopilotLimits:
-    """Raise every autopilot limit that is below ``wanted`` (never lowers one); re-read."""
+async def raise_limits(
+    link: VehicleLink, wanted: AutopilotLimits, journal: ParamJournal | None = None
+) -> AutopilotLimits:
+    """Raise every autopilot limit that is below ``wanted`` (never lowers one); re-read.
+    Through ``journal`` (when given) each change is recorded, to be restored at the end."""
     have = await read_limits(link)
     for key, (name, scale) in PARAMS[link.flavour.name].items():
         want, got = getattr(wanted, key), getattr(have, key)  # None: not asked for
         if want is not None and got is not None and got < want - 1e-6:
             log.info("%s: raising %s from %g to %g", link.peer, name, got / scale, want / scale)
             try:
-                await link.set_param(name, want / scale)
+                if journal is not None:
+                    await journal.set(link, name, want / scale)
+                else:
+                    await link.set_param(name, want / scale)
             except CommandRejected as exc:  # e.g. clamped to the parameter's maximum
                 log.warning("%s: %s", link.peer, exc)
     return await read_limits(link)

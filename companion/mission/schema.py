@@ -205,6 +205,14 @@ class Box(_Model):
     max_m: Vec3
 
 
+class Geofence(Box):
+    """The box the swarm stays in: the companions clamp their setpoints to it, and each
+    autopilot gets a fence that holds the whole box (companion/mavlink/fence.py) with
+    ``breach_action`` (the autopilots' own default: return to launch, landing if it cannot)."""
+
+    breach_action: Literal["rtl", "land", "hold", "report"] = "rtl"
+
+
 class Limits(_Model):
     v_max_m_s: Speed = 5.0
     a_max_m_s2: Annotated[float, Strict(), Field(gt=0, le=1000)] = 4.0
@@ -212,7 +220,7 @@ class Limits(_Model):
     descent_m_s: Speed = 2.0
     min_separation_m: NonNegNum = 2.0
     vehicle_radius_m: NonNegNum = 0.5
-    geofence: Box | None = None
+    geofence: Geofence | None = None
 
 
 class Escape(_Model):
