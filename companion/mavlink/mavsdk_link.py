@@ -359,9 +359,15 @@ class MavsdkLink:
     async def get_param(self, name: str) -> float:
         from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
 
+        param = ParamAsync(self._system)
         try:
             async with asyncio.timeout(10.0):
-                return float(await ParamAsync(self._system).get_param_float(name))
+                try:
+                    return float(await param.get_param_float(name))
+                except ParamError as exc:
+                    if getattr(exc.result, "name", "") != "WRONG_TYPE":
+                        raise
+                    return float(await param.get_param_int(name))  # e.g. PX4's GF_ACTION
         except TimeoutError:
             raise WaitTimeout(f"parameter {name} from {self.peer}") from None
         except ParamError as exc:
@@ -370,9 +376,15 @@ class MavsdkLink:
     async def set_param(self, name: str, value: float) -> None:
         from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
 
+        param = ParamAsync(self._system)
         try:
             async with asyncio.timeout(10.0):
-                await ParamAsync(self._system).set_param_float(name, value)
+                try:
+                    await param.set_param_float(name, value)
+                except ParamError as exc:
+                    if getattr(exc.result, "name", "") != "WRONG_TYPE":
+                        raise
+                    await param.set_param_int(name, int(round(value)))
         except TimeoutError:
             raise WaitTimeout(f"parameter {name} set on {self.peer}") from None
         except ParamError as exc:

@@ -181,3 +181,62 @@ async def test_after_a_companion_run_every_parameter_it_changed_reads_as_before(
     restored = next(e for e in events if e["event"] == "params_restored")
     assert set(restored["params"]) == set(names) and restored["failed"] == []
     assert after == before
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("solo_emulator", ["px4"], indirect=True)
+async def test_a_companion_stopped_by_sigterm_in_the_air_restores_its_parameters(
+    solo_emulator: tuple[str, Path, int, int], tmp_path: Path, mosquitto: Mosquitto
+) -> None:
+    autopilot, mission, base, gcs = solo_emulator
+    names = CHANGED[autopilot]
+    logs = tmp_path / "L"
+    async with MavlinkLink(parse_link_url(f"udpin://127.0.0.1:{gcs}"), name="gcs",
+                           component_id=190) as ground:  # fmt: skip
+        await ground.wait_connected(60.0)
+        before = {n: await ground.get_param(n) for n in names}
+        comp = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "companion", "companion", "--lockstep", "--mission",
+            str(mission), "--vehicle", "L", "--connect", f"udpin://127.0.0.1:{base}",
+            "--broker", mosquitto.url, "--log", str(logs), "--insecure", "--raise-limits",
+            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
+        )  # fmt: skip
+        try:
+            await wait_until(
+                lambda: any(e["event"] == "action_done" and e["action"] == "arm_takeoff"
+                            for e in read_events(logs)),
+                120.0, "armed and taking off",
+            )  # fmt: skip
+            during = await ground.get_param("MIS_TAKEOFF_ALT")
+            assert during != before["MIS_TAKEOFF_ALT"], "the takeoff changed it"
+            comp.terminate()
+            async with asyncio.timeout(60):
+                rc = await comp.wait()
+        finally:
+            if comp.returncode is None:
+                comp.kill()
+                await comp.wait()
+        assert rc == 130
+        after = {n: await ground.get_param(n) for n in names}
+    assert after == before
+    restored = [e for e in read_events(logs) if e["event"] == "params_restored"]
+    assert restored and restored[-1]["failed"] == []
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("emulator", ["px4"], indirect=True)
+async def test_the_mavsdk_backend_uploads_and_restores_the_fence_too(
+    emulator: tuple[str, int],
+) -> None:
+    """GF_ACTION is an INT32: MAVSDK's float calls refuse it (WRONG_TYPE), the int ones work."""
+    from companion.mavlink.mavsdk_link import MavsdkLink
+
+    _, port = emulator
+    async with MavsdkLink(parse_link_url(f"udpin://127.0.0.1:{port}"), name="t") as link:
+        await link.wait_connected(30.0)
+        before = {n: await link.get_param(n) for n in FENCE_PARAMS["px4"]}
+        journal = ParamJournal("t")
+        written = await upload_fence(link, BOX, (0.0, 0.0, 0.0), 3.0, journal)
+        assert {n: await link.get_param(n) for n in written} == written
+        assert all(r.ok for r in await journal.restore(link))
+        assert {n: await link.get_param(n) for n in FENCE_PARAMS["px4"]} == before
