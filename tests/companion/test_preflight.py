@@ -194,3 +194,14 @@ def test_preflight_bad_input_is_one_line_and_exit_2(tmp_path: Path) -> None:
     assert r.returncode == 2 and "not in mission demo" in r.stderr
     r = run(str(DEMO), "--connect", "bogus://x", "--vehicle", "L")
     assert r.returncode == 2 and "Traceback" not in r.stderr and "vehicle L" in r.stderr
+
+
+def test_a_vehicle_that_never_answers_fails_within_the_bound(tmp_path: Path) -> None:
+    port = free_udp_port_range(1)
+    r = subprocess.run(
+        [sys.executable, "-m", "companion", "preflight", str(DEMO), "--connect",
+         f"udpin://127.0.0.1:{port}", "--vehicle", "F2", "--connect-timeout", "1"],
+        capture_output=True, text=True, cwd=ROOT, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert f"FAIL F2 link: no autopilot HEARTBEAT on udpin://127.0.0.1:{port}" in r.stdout
