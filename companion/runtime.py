@@ -53,7 +53,10 @@ LinkKind = Literal["pymavlink", "mavsdk"]
 TLOG = "mavlink.tlog"  # in --log: both directions of the autopilot link (companion.mavlink.tlog)
 LATENCY_BIN_MS = 0.1
 LATENCY_BINS = 20_000  # the last bin holds everything above 2 s
-ARRIVAL_MARGIN = 0.8  # a companion's own arrival test uses 80 % of the mission's tolerances
+#: A companion's arrival test uses the mission's tolerances as they are: the report takes the
+#: companions' verdict (companion.fly.verdict), so no margin is needed for the two to agree,
+#: and 80 % of them made PX4 arrivals (estimate wander near the 0.5 m slot tolerance) 30 s late.
+ARRIVAL_MARGIN = 1.0
 # refusals that mean "not yet" (MAV_RESULT, and MAVSDK's names for it)
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
 # a silent neighbour last seen in one of these may still be in the air: an obstacle
@@ -597,10 +600,10 @@ class Companion:
         if m.phase is Phase.GO or m.phase is Phase.ARRIVED:
             # the core's arrival rules, on this vehicle's view of the swarm: a follower at an
             # obstructed slot counts once settled there, and then the leader may be displaced;
-            # on the measured states (the report's), not on the references, and with the
-            # tolerances shrunk by ARRIVAL_MARGIN: this view (neighbours a message old and
-            # extrapolated) differs from the report's time-aligned logs by a few centimetres,
-            # which on PX4 (errors near the 0.5 m tolerance) made the verdicts disagree
+            # on the measured states (the report's), not on the references; this view
+            # (neighbours a message old and extrapolated) differs from the report's
+            # time-aligned logs by a few centimetres, and the report keeps both
+            # (``arrival_on_logs``)
             world, _ = self._world(now, q, v, reference=False)
             pa = dataclasses.replace(
                 p,

@@ -68,6 +68,7 @@ def mission_file(run_dir: Path, given: Path | None, record: dict[str, Any]) -> P
 def run(args: argparse.Namespace) -> int:
     from companion.cli.simulate import succeeded, summary_table
     from companion.fly.merge import flight_stats, merge_logs, read_events
+    from companion.fly.verdict import swarm_verdict
     from companion.report.writer import write_report
 
     run_dir: Path = args.run_dir
@@ -122,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         companion_outcome=outcomes,
         missing_vehicle_logs=missing,
         **flight_stats(mission, vdirs),
+        **swarm_verdict(mission, vdirs, traj),
         **extra,
     )
     from rich.console import Console

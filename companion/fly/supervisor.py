@@ -40,6 +40,7 @@ from companion.fly import sitl
 from companion.fly.merge import flight_stats, merge_logs, read_events
 from companion.fly.operator import KEYS, key_help, operator_command, send_command
 from companion.fly.parent import PARENT_PID_ENV
+from companion.fly.verdict import swarm_verdict
 from companion.mavlink.signing import write_new_key
 from companion.mission import Mission
 from companion.security import envelope
@@ -803,6 +804,7 @@ class Supervisor:
             **self.opts.record,
             **self._emulator_stats(),
             **flight_stats(mission, vdirs),
+            **swarm_verdict(mission, vdirs, traj),
         )
         self.console.print(summary_table(summary))
         ok = succeeded(summary) and all(rc == 0 for rc in rcs.values())
