@@ -25,6 +25,7 @@ from companion.fly.frames import VehicleFrame, geodetic_to_mission
 from companion.fly.log import VehicleLog
 from companion.fly.lost import CoastModel, LostTrack, lost_ball, predict
 from companion.fly.phases import (
+    STARTUP_PHASES,
     SWARM_READY_PHASES,
     Action,
     Observation,
@@ -38,6 +39,7 @@ from companion.mavlink.limits import AutopilotLimits, raise_limits, read_limits
 from companion.mavlink.types import GeoPoint, Kinematics
 from companion.mavlink.url import parse_link_url
 from companion.mission import Mission, load_mission
+from companion.mission.digest import mission_digest
 from companion.security.config import BrokerOptions, SecurityOptions, bus_auth
 from companion.swarm.bus import SwarmBus
 from companion.swarm.codec import StateMsg, StatusMsg
@@ -59,6 +61,8 @@ _AIRBORNE_PHASES = frozenset(
     p.value
     for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
 ) | {Phase.PAUSED.value, Phase.RTL.value}
+# a vehicle whose status shows one of these during the swarm's start-up has ended its mission
+_ENDED_PHASES = frozenset({"failed", "hold", "land", "rtl", "done"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,13 +202,17 @@ class Companion:
             is_leader=self.is_leader,
             on_arrival=self.mission.on_arrival,
             no_arm=cfg.no_arm,
-            timeouts=Timeouts(swarm_s=cfg.swarm_timeout_s, go_s=sim.t_max_s),
+            timeouts=Timeouts(
+                gate_s=cfg.swarm_timeout_s, swarm_s=cfg.swarm_timeout_s, go_s=sim.t_max_s
+            ),
         )
+        self.digest = mission_digest(self.mission)  # in every status: the arming gate
         self._origin = GeoPoint(
             self.mission.origin.lat_deg, self.mission.origin.lon_deg, self.mission.origin.alt_m
         )
         self._frame: VehicleFrame | None = None
         self._action_done: Action | None = None
+        self._action_task: asyncio.Task[None] | None = None  # the vehicle action running
         self._action_failed: tuple[Action, str] | None = None
         self._streaming_since: float | None = None
         self._obstructed = False  # follower: settled off an obstructed slot (published)
@@ -343,6 +351,8 @@ class Companion:
                     except BaseExceptionGroup as eg:
                         await self._safe_stop(f"error: {eg.exceptions[0]}")
                         raise eg.exceptions[0] from None
+                    if not self.machine.success and self.machine.outcome:
+                        log.error("%s: %s", self.id, self.machine.outcome)
                     self._final_status(bus, self.machine.outcome or "")
                     await self._drain_status()
             except (WaitTimeout, PeerError, CommandRejected) as exc:
@@ -382,7 +392,10 @@ class Companion:
 
     def _final_status(self, bus: SwarmBus, detail: str) -> None:
         bus.set_status(
-            StatusMsg(self.id, False, self.machine.phase.value, None, f"exited: {detail}")
+            StatusMsg(
+                self.id, False, self.machine.phase.value, None, f"exited: {detail}",
+                digest=self.digest,
+            )  # fmt: skip
         )
 
     async def _drain_status(self) -> None:
@@ -437,7 +450,7 @@ class Companion:
             if m.phase is not prev:
                 self._on_phase(prev, m.phase, obs.t_s, q)
             if action is not None:
-                tg.create_task(self._run_action(action))
+                self._start_action(tg, action)
             if self.cfg.lockstep and obs.connected:
                 await self._share_step(self._swarm_t(kin.time_boot_s), q, v)
             self._maybe_control(kin, obs, q, v)
@@ -495,7 +508,6 @@ class Companion:
         home = link.home() if hasattr(link, "home") else None
         ground_z = geodetic_to_mission(home, self._origin)[2] if home is not None else 0.0
         self._alt_rel = float(self.start_m[2] - ground_z)
-        tol = self.tol.takeoff_m
         now = self._swarm_t(t)
         self._observe_clocks(t, now)
         for severity, text in link.take_statustexts():
@@ -615,15 +627,17 @@ class Companion:
         cmd = commands[-1].command if commands else None
         if commands:
             self.vlog.event(t, "command", command=cmd, sender=commands[-1].sender)
+        gate_open, gate_waiting, start_refused = (
+            self._gate(now) if m.phase in STARTUP_PHASES else (False, "", None)
+        )
         obs = Observation(
             t_s=t,
             connected=True,
-            healthy=st.gps_ok
-            and st.home_set
-            and st.prearm_ok
-            and all(vid in bus.neighbours for vid in self.sources if vid != self.id),
+            healthy=st.gps_ok and st.home_set and st.prearm_ok,
             armed=st.armed,
-            at_altitude=st.armed and q[2] >= self.start_m[2] - tol,
+            # the take-off's own tolerance (real autopilots level off 0.1-0.3 m short), not
+            # the assembly's
+            at_altitude=st.armed and q[2] >= self.start_m[2] - self.tol.takeoff_m,
             offboard_mode=st.mode == link.flavour.offboard.name,
             streaming_since_s=self._streaming_since,
             swarm_ready=swarm_ready,
@@ -634,8 +648,11 @@ class Companion:
             leader_success=leader_success,
             arrived=arrived,
             preflight_error=self._preflight(q, now, st.armed)
-            if m.phase in (Phase.CONNECT, Phase.HEALTHY)
+            if m.phase in (Phase.CONNECT, Phase.HEALTHY, Phase.GATE)
             else None,
+            gate_open=gate_open,
+            gate_waiting=gate_waiting,
+            start_refused=start_refused,
             stalled=stalled,
             landed=st.landed_state == 1 or not st.armed,
             command=cmd,
@@ -645,6 +662,41 @@ class Companion:
         self._action_done = None
         self._action_failed = None
         return obs, q, v
+
+    def _gate(self, now: float) -> tuple[bool, str, str | None]:
+        """The arming gate on this vehicle's view of the bus: (open, what it waits for, why
+        the swarm's start-up is over). Open once the bus is up and every vehicle of the
+        mission is online with a fresh status, healthy and on this mission's digest, and the
+        state of every vehicle this one flies on has come in. A digest mismatch, or a vehicle
+        seen online in this run that ended its mission or went away, ends the start-up."""
+        bus = self.bus
+        if not bus.connected:
+            return False, f"swarm bus not connected (broker {self.broker})", None
+        waiting: list[str] = []
+        for vid in self.ids:
+            if vid == self.id:
+                continue
+            su = bus.statuses.get(vid)
+            seen = vid in self._seen_online
+            if su is not None and su.digest and su.digest != self.digest:
+                return False, "", (
+                    f"{vid} flies mission digest {su.digest}, {self.id} {self.digest} "
+                    f"({self.mission.name}): not the same mission file"
+                )
+            if seen and su is not None and (su.phase in _ENDED_PHASES or vid in self._lost):
+                why = su.detail or su.phase
+                return False, "", f"{vid} ended its start-up ({why})"
+            if su is None or not su.online:
+                waiting.append(f"{vid} offline")
+            elif not su.digest:
+                waiting.append(f"{vid} has sent no mission digest")
+            elif not su.healthy:
+                waiting.append(f"{vid} not healthy ({su.phase})")
+            elif su.t_s is None or abs(now - su.t_s) >= 5.0:
+                waiting.append(f"{vid}'s status is stale")
+            elif vid in self.sources and vid not in bus.neighbours:
+                waiting.append(f"no state from {vid}")
+        return not waiting, ", ".join(waiting), None
 
     def _ready(self, su: StatusMsg | None, now: float) -> bool:
         if su is None or not su.online or su.phase not in SWARM_READY_PHASES:
@@ -733,7 +785,20 @@ class Companion:
             self.controller.escape = self.controller.escape.__class__.initial(self.params.n, t)
             self._best_dist, self._best_t = float("inf"), t
 
-    async def _run_action(self, action: Action) -> None:
+    def _start_action(self, tg: asyncio.TaskGroup, action: Action) -> None:
+        """One vehicle action at a time: a new one (a land on a failed start-up, a hold on a
+        swarm command) supersedes the one still running (its retries are cancelled first)."""
+        before = self._action_task
+        if before is not None and not before.done():
+            self.vlog.event(None, "action_superseded", action=action)
+            before.cancel()
+        else:
+            before = None
+        self._action_task = tg.create_task(self._run_action(action, after=before))
+
+    async def _run_action(self, action: Action, after: asyncio.Task[None] | None = None) -> None:
+        if after is not None:
+            await asyncio.wait([after])  # the superseded action's command is off the link first
         link = self.link
         t0 = time.perf_counter()
         try:
@@ -975,6 +1040,9 @@ class Companion:
                 detail=m.outcome or "",
                 in_slot=bool(getattr(self, "_in_slot", False)),
                 obstructed=self._obstructed,
+                digest=self.digest,
+                # passed its own pre-arm checks (past the healthy phase, not failed)
+                healthy=m.phase not in (Phase.CONNECT, Phase.HEALTHY, Phase.FAILED),
             )
         )
 

@@ -1,9 +1,11 @@
 """The mission phase machine of one companion: pure, on vehicle time, no I/O.
 
-connect -> healthy -> takeoff (or operator, with --no-arm) -> offboard -> wait_swarm
+connect -> healthy -> gate -> takeoff (or operator, with --no-arm) -> offboard -> wait_swarm
 -> assemble -> ready -> go -> arrived -> hold | land -> done.
 A failed phase ends in a defined outcome (hold in the air, land, or stay on the ground),
-never in silence; swarm commands abort, land and rtl end the mission the same way. The swarm
+never in silence. Start-up is all or nothing: nobody arms before the gate opens (every vehicle
+of the mission online on the bus, healthy, flying the same mission), and once one vehicle
+fails its start-up the others do not arm, or land if they are already in the air; swarm commands abort, land and rtl end the mission the same way. The swarm
 command hold pauses a flying vehicle in the autopilot's hold (phase paused) until resume takes
 it back (offboard again, then the phase it left) or land / rtl / abort end it.
 """
@@ -18,6 +20,7 @@ from typing import Literal
 class Phase(StrEnum):
     CONNECT = "connect"
     HEALTHY = "healthy"  # waiting for GPS, home, pre-arm checks
+    GATE = "gate"  # healthy; waiting for every vehicle online, healthy, on the same mission
     TAKEOFF = "takeoff"  # arm + take off to the start altitude
     OPERATOR = "operator"  # --no-arm: wait for a pilot to arm and take off
     OFFBOARD = "offboard"  # stream hold setpoints, then switch to OFFBOARD / GUIDED
@@ -44,6 +47,10 @@ Action = Literal["arm_takeoff", "enter_offboard", "hold", "land", "rtl"]
 SwarmCommand = Literal["abort", "hold", "land", "rtl", "resume"]  # = swarm.codec.Command
 # where the swarm command hold pauses (and resume returns); elsewhere it ends the mission
 PAUSABLE_PHASES = FLYING_PHASES
+# start-up: a vehicle of the mission failing in these ends the others' start-up too
+STARTUP_PHASES = frozenset(
+    {Phase.HEALTHY, Phase.GATE, Phase.TAKEOFF, Phase.OFFBOARD, Phase.WAIT_SWARM}
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,6 +59,7 @@ class Timeouts:
 
     connect_s: float = 30.0
     healthy_s: float = 60.0
+    gate_s: float = 60.0  # healthy, waiting for the rest of the swarm before arming
     takeoff_s: float = 60.0
     operator_s: float = 600.0
     offboard_s: float = 15.0
@@ -86,6 +94,11 @@ class Observation:
     arrived: bool = False  # leader: the core's arrived test holds
     landed: bool = False
     preflight_error: str | None = None  # why this vehicle must not arm (far from its start...)
+    gate_open: bool = False  # bus up; every vehicle of the mission online, healthy, same mission
+    gate_waiting: str = ""  # what the closed gate waits for ("F2 offline"), for the timeout
+    # why the swarm's start-up is over (a mission digest mismatch, a vehicle that failed its
+    # start-up): nobody arms, whoever is in the air lands
+    start_refused: str | None = None
     command: SwarmCommand | None = None
     action_done: Action | None = None
     action_failed: tuple[Action, str] | None = None
@@ -131,6 +144,13 @@ class PhaseMachine:
         self._to(Phase.LAND if then == "land" else Phase.HOLD, obs.t_s, why)
         return self._act(then)
 
+    def _gate(self, obs: Observation) -> Action | None:
+        """The arming gate: arm and take off once it is open, else wait in the gate."""
+        if not obs.gate_open:
+            return None
+        self._to(Phase.TAKEOFF, obs.t_s, "every vehicle online, healthy, same mission")
+        return self._act("arm_takeoff")
+
     @property
     def finished(self) -> bool:
         return self.phase in (Phase.DONE, Phase.FAILED)
@@ -156,7 +176,7 @@ class PhaseMachine:
             self._to(Phase.PAUSED, obs.t_s, "swarm command hold")
             return True, self._act("hold")
         self.resume_to = None
-        airborne = obs.armed and p not in (Phase.CONNECT, Phase.HEALTHY)
+        airborne = obs.armed and p not in (Phase.CONNECT, Phase.HEALTHY, Phase.GATE)
         if cmd == "rtl" and airborne:
             self.outcome, self.success = "swarm command rtl", False
             self._to(Phase.RTL, obs.t_s, "swarm command rtl")
@@ -180,7 +200,9 @@ class PhaseMachine:
             airborne = obs.armed and self.phase != Phase.HEALTHY and action != "arm_takeoff"
             if action == "arm_takeoff" and obs.armed:
                 return self._fail(obs, f"takeoff failed: {why}", True, "land")
-            return self._fail(obs, f"{action} failed: {why}", airborne)
+            # a start-up that fails in the air lands (a resumed vehicle holds where it was)
+            startup = self.phase in STARTUP_PHASES and self.resume_to is None
+            return self._fail(obs, f"{action} failed: {why}", airborne, "land" if startup else "hold")
         if self.finished:
             return None
         age = obs.t_s - self.since_s
@@ -189,6 +211,17 @@ class PhaseMachine:
             handled, started = self._on_command(obs, obs.command)
             if handled:
                 return started
+        if (
+            obs.start_refused is not None
+            and self.phase in STARTUP_PHASES
+            and self.resume_to is None
+        ):
+            # an arming still under way counts as airborne: the landing supersedes it
+            airborne = (obs.armed or self.pending == "arm_takeoff") and self.phase not in (
+                Phase.HEALTHY,
+                Phase.GATE,
+            )
+            return self._fail(obs, f"refused to start: {obs.start_refused}", airborne, "land")
         if flying and not self.is_leader:
             if obs.leader_success and self.phase is Phase.GO:
                 self._to(Phase.ARRIVED, obs.t_s, "leader arrived")
@@ -214,10 +247,20 @@ class PhaseMachine:
                 if self.no_arm:
                     self._to(Phase.OPERATOR, obs.t_s)
                 else:
-                    self._to(Phase.TAKEOFF, obs.t_s)
-                    return self._act("arm_takeoff")
+                    self._to(Phase.GATE, obs.t_s)
+                    return self._gate(obs)
             elif age > t.healthy_s:
                 return self._fail(obs, "vehicle not healthy (GPS, home, pre-arm)", False)
+        elif p is Phase.GATE:
+            if obs.preflight_error is not None:
+                return self._fail(obs, f"refused to start: {obs.preflight_error}", False)
+            if not obs.healthy:
+                self._to(Phase.HEALTHY, obs.t_s, "no longer healthy")
+            elif age > t.gate_s and not obs.gate_open:
+                waiting = f": {obs.gate_waiting}" if obs.gate_waiting else ""
+                return self._fail(obs, f"swarm not ready to arm in time{waiting}", False)
+            else:
+                return self._gate(obs)
         elif p is Phase.TAKEOFF:
             if obs.at_altitude and self.pending is None:
                 self._to(Phase.OFFBOARD, obs.t_s)
@@ -239,12 +282,14 @@ class PhaseMachine:
             ):
                 return self._act("enter_offboard")
             elif age > t.offboard_s:
-                return self._fail(obs, "offboard mode not entered", True)
+                # start-up failed in the air: land (a resumed vehicle holds where it was)
+                after: Literal["hold", "land"] = "hold" if self.resume_to else "land"
+                return self._fail(obs, "offboard mode not entered", True, after)
         elif p is Phase.WAIT_SWARM:
             if obs.swarm_ready:
                 self._to(Phase.ASSEMBLE, obs.t_s)
             elif age > t.swarm_s:
-                return self._fail(obs, "swarm not ready in time", True)
+                return self._fail(obs, "swarm not ready in time", True, "land")
         elif p in (Phase.ASSEMBLE, Phase.READY):
             if not flying_ok(obs):
                 return self._fail(obs, "left offboard mode", True)

@@ -69,6 +69,11 @@ class StatusMsg:
     detail: str = ""
     in_slot: bool = False  # follower within its slot tolerance / leader at its goal
     obstructed: bool = False  # follower settled off an obstructed slot (counts as in_slot)
+    # the arming gate (issue 10): the digest of the mission the sender flies
+    # (companion.mission.digest, 16 hex digits; "" before it says) and whether it passed its
+    # own pre-arm checks (GPS, home, estimator, start position)
+    digest: str = ""
+    healthy: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,6 +137,8 @@ def status_body(m: StatusMsg) -> dict[str, Any]:
     }
     body.update({"phase": m.phase, "t": m.t_s, "detail": m.detail, "in_slot": m.in_slot})
     body["obstructed"] = m.obstructed
+    body["digest"] = m.digest
+    body["healthy"] = m.healthy
     return body
 
 
@@ -301,7 +308,20 @@ def status_from(obj: dict[str, Any]) -> StatusMsg:
         detail=detail[:200],
         in_slot=_bool(obj, "in_slot") if "in_slot" in obj else False,
         obstructed=_bool(obj, "obstructed") if "obstructed" in obj else False,
+        digest=_digest(obj),
+        healthy=_bool(obj, "healthy") if "healthy" in obj else False,
     )
+
+
+_DIGEST = re.compile(r"[0-9a-f]{16}")
+
+
+def _digest(obj: dict[str, Any]) -> str:
+    """A status's mission digest: 16 lowercase hex digits, or "" (absent: an older sender)."""
+    d = obj.get("digest", "")
+    if not isinstance(d, str) or (d and _DIGEST.fullmatch(d) is None):
+        raise MalformedMessage(f"digest: expected 16 hex digits (got {_short(d)})")
+    return d
 
 
 def decode_command(payload: bytes) -> CommandMsg:

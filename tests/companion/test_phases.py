@@ -20,7 +20,11 @@ def drive_to_wait_swarm(m: PhaseMachine) -> None:
     assert m.phase is Phase.CONNECT
     m.update(Observation(t_s=0.1, connected=True))
     assert m.phase is Phase.HEALTHY
-    assert m.update(Observation(t_s=0.2, connected=True, healthy=True)) == "arm_takeoff"
+    assert m.update(Observation(t_s=0.2, connected=True, healthy=True)) is None
+    assert m.phase is Phase.GATE, "healthy: waits in the arming gate"
+    assert m.update(Observation(t_s=0.3, connected=True, healthy=True, gate_open=True)) == (
+        "arm_takeoff"
+    )
     assert m.phase is Phase.TAKEOFF
     m.update(Observation(t_s=5.0, connected=True, healthy=True, armed=True, at_altitude=True))
     assert m.phase is Phase.TAKEOFF, "waits for the takeoff action to complete"
@@ -72,7 +76,10 @@ def test_follower_follows_the_leader_phases_and_lands_on_arrival() -> None:
 def test_refused_arm_on_the_ground_fails_without_flying() -> None:
     m = PhaseMachine(is_leader=True, on_arrival="hold")
     m.update(Observation(t_s=0.0, connected=True))
-    assert m.update(Observation(t_s=0.1, connected=True, healthy=True)) == "arm_takeoff"
+    m.update(Observation(t_s=0.1, connected=True, healthy=True))
+    assert m.update(Observation(t_s=0.2, connected=True, healthy=True, gate_open=True)) == (
+        "arm_takeoff"
+    )
     out = m.update(
         Observation(t_s=0.5, connected=True, healthy=True,
                     action_failed=("arm_takeoff", "MAV_CMD_COMPONENT_ARM_DISARM refused: DENIED (2)"))
@@ -82,23 +89,23 @@ def test_refused_arm_on_the_ground_fails_without_flying() -> None:
     assert m.outcome is not None and "DENIED" in m.outcome
 
 
-def test_refused_offboard_holds_in_the_air() -> None:
+def test_refused_offboard_lands_a_start_up_in_the_air() -> None:
     m = PhaseMachine(is_leader=False, on_arrival="hold")
     drive_to_wait_swarm(m)
     m2 = PhaseMachine(is_leader=False, on_arrival="hold")
     m2.update(Observation(t_s=0.0, connected=True))
-    m2.update(Observation(t_s=0.1, connected=True, healthy=True))
+    m2.update(Observation(t_s=0.1, connected=True, healthy=True, gate_open=True))
     m2.update(flying(3.0, action_done="arm_takeoff", offboard_mode=False, streaming_since_s=None))
     assert m2.phase is Phase.OFFBOARD
     assert m2.update(flying(5.0, offboard_mode=False)) == "enter_offboard"
     out = m2.update(flying(5.2, offboard_mode=False, action_failed=("enter_offboard", "DENIED")))
-    assert out == "hold" and m2.phase is Phase.HOLD and not m2.success
+    assert out == "land" and m2.phase is Phase.LAND and not m2.success
 
 
 def test_timeouts_and_swarm_commands_have_defined_outcomes() -> None:
     m = PhaseMachine(is_leader=True, on_arrival="hold")
     drive_to_wait_swarm(m)
-    assert m.update(flying(6.6 + 61.0)) == "hold"
+    assert m.update(flying(6.6 + 61.0)) == "land", "a start-up that fails in the air lands"
     assert m.outcome == "swarm not ready in time"
     m = PhaseMachine(is_leader=True, on_arrival="hold")
     drive_to_wait_swarm(m)

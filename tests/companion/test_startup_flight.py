@@ -1,0 +1,166 @@
+"""The arming gate on real processes: the emulator, a real broker, one `iapf companion` per
+vehicle. A companion given another mission file, or a broker nobody can reach, and nothing
+arms; every companion says why and exits 1."""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.fly.merge import read_events
+from companion.mavlink.codec import MavCodec
+from tests.companion.conftest import Mosquitto
+from tests.support import free_tcp_port, free_udp_port_range
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "missions" / "demo.yaml"
+pytestmark = pytest.mark.timeout(180)
+
+
+class Heartbeats(asyncio.DatagramProtocol):
+    """A ground station on the emulator's GCS port: whether any vehicle was ever armed."""
+
+    def __init__(self) -> None:
+        self.codec = MavCodec(255, 190)
+        self.seen: set[int] = set()
+        self.armed: set[int] = set()
+
+    def datagram_received(self, data: bytes, addr: object) -> None:
+        for m in self.codec.decode(data):
+            if m.get_type() == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                self.seen.add(m.get_srcSystem())
+                if m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED:
+                    self.armed.add(m.get_srcSystem())
+
+
+async def emulator(mission: Path, base: int, gcs: int) -> asyncio.subprocess.Process:
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "sim_bridge", "--mission", str(mission), "--base-port", str(base),
+        "--gcs-port", str(gcs), "--speedup", "5", "--lockstep",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    async with asyncio.timeout(30):
+        while (await proc.stdout.readline()).strip() != b"READY":
+            pass
+    return proc
+
+
+async def companion(
+    mission: Path, vid: str, port: int, broker: str, logs: Path, *extra: str
+) -> asyncio.subprocess.Process:
+    return await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "companion", "companion", "--lockstep", "--mission", str(mission),
+        "--vehicle", vid, "--connect", f"udpin://127.0.0.1:{port}", "--broker", broker,
+        "--log", str(logs), "--insecure", *extra,
+        stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE, cwd=ROOT,
+    )  # fmt: skip
+
+
+@pytest.fixture
+async def gcs() -> AsyncIterator[tuple[int, Heartbeats]]:
+    port = free_udp_port_range(1)
+    hb = Heartbeats()
+    transport, _ = await asyncio.get_running_loop().create_datagram_endpoint(
+        lambda: hb, local_addr=("127.0.0.1", port)
+    )
+    try:
+        yield port, hb
+    finally:
+        transport.close()
+
+
+def outcome(logs: Path) -> str:
+    ends = [e for e in read_events(logs) if e["event"] == "end"]
+    assert ends, f"no end event in {logs}"
+    return str(ends[-1]["outcome"])
+
+
+def commanded(logs: Path) -> list[dict[str, object]]:
+    return [
+        e for e in read_events(logs) if e["event"] in ("action_done", "action_failed", "arm_retry")
+    ]
+
+
+async def test_a_companion_on_another_mission_file_and_nobody_arms(
+    tmp_path: Path, mosquitto: Mosquitto, gcs: tuple[int, Heartbeats]
+) -> None:
+    gcs_port, hb = gcs
+    other = tmp_path / "other.yaml"
+    other.write_text(DEMO.read_text().replace("target_m: [80.0", "target_m: [70.0"))
+    base = free_udp_port_range(3)
+    emu = await emulator(DEMO, base, gcs_port)
+    procs: dict[str, asyncio.subprocess.Process] = {}
+    try:
+        for i, vid in enumerate(("L", "F1", "F2")):
+            mission = other if vid == "F2" else DEMO
+            procs[vid] = await companion(mission, vid, base + i, mosquitto.url, tmp_path / vid)
+        errs = {}
+        async with asyncio.timeout(120):
+            for vid, p in procs.items():
+                _, err = await p.communicate()
+                errs[vid] = err.decode(errors="replace")
+        assert {vid: p.returncode for vid, p in procs.items()} == {"L": 1, "F1": 1, "F2": 1}
+        for vid in procs:
+            said = outcome(tmp_path / vid)
+            assert said.startswith("refused to start: "), (vid, said)
+            assert "not the same mission file" in said, (vid, said)
+            assert commanded(tmp_path / vid) == [], f"{vid} commanded its autopilot"
+            lines = [ln for ln in errs[vid].splitlines() if "not the same mission file" in ln]
+            assert lines, errs[vid]
+        # the vehicles' own side: each names F2 and both digests
+        said_l = outcome(tmp_path / "L")
+        assert "F2 flies mission digest" in said_l
+        digests = [w.rstrip(",") for w in said_l.split() if len(w.rstrip(",")) == 16]
+        assert len(set(digests)) == 2, said_l
+        assert "flies mission digest" in outcome(tmp_path / "F2")
+        assert hb.seen == {1, 2, 3} and hb.armed == set(), "nothing armed"
+    finally:
+        for p in (*procs.values(), emu):
+            if p.returncode is None:
+                p.kill()
+                await p.wait()
+
+
+SOLO = """
+schema_version: 1
+name: solo_gate
+origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}
+vehicles:
+  - {id: L, start_m: [0.0, 0.0, 10.0]}
+leader: L
+target_m: [25.0, 0.0, 10.0]
+limits: {geofence: {min_m: [-20.0, -20.0, 2.0], max_m: [60.0, 20.0, 30.0]}}
+"""
+
+
+async def test_with_the_broker_unreachable_nothing_arms(
+    tmp_path: Path, gcs: tuple[int, Heartbeats]
+) -> None:
+    gcs_port, hb = gcs
+    mission = tmp_path / "solo.yaml"
+    mission.write_text(SOLO)
+    base = free_udp_port_range(1)
+    emu = await emulator(mission, base, gcs_port)
+    dead = f"mqtt://127.0.0.1:{free_tcp_port()}"  # nobody listens there
+    logs = tmp_path / "L"
+    comp = await companion(mission, "L", base, dead, logs, "--swarm-timeout", "10")
+    try:
+        async with asyncio.timeout(120):
+            _, err = await comp.communicate()
+        assert comp.returncode == 1
+        said = outcome(logs)
+        assert said == f"swarm not ready to arm in time: swarm bus not connected (broker {dead})"
+        assert said in err.decode(errors="replace")
+        assert commanded(logs) == []
+        assert hb.seen == {1} and hb.armed == set()
+    finally:
+        for p in (comp, emu):
+            if p.returncode is None:
+                p.kill()
+                await p.wait()
