@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from .errors import ConfigError
 from .faults import FaultConfig
@@ -153,6 +154,19 @@ def load_mission(path: Path) -> tuple[Geodetic, tuple[str, ...], F64]:
     return Geodetic(lat, lon, alt), tuple(ids), np.array(starts, dtype=np.float64)
 
 
+def _commands(text: str) -> tuple[int, ...]:
+    """``--drop-ack``'s MAV_CMD names (with or without MAV_CMD_) or numbers."""
+    known = mav.enums["MAV_CMD"]
+    by_name = {e.name: k for k, e in known.items()}
+    out = []
+    for item in (t.strip().upper() for t in text.split(",")):
+        cmd = int(item) if item.isdigit() else by_name.get(item, by_name.get(f"MAV_CMD_{item}"))
+        if cmd is None or cmd not in known:
+            raise ConfigError(f"--drop-ack: {item!r} is not a MAV_CMD name or number")
+        out.append(cmd)
+    return tuple(out)
+
+
 def _wind(text: str) -> tuple[float, float]:
     parts = text.split(",")
     try:
@@ -266,6 +280,13 @@ def parser() -> argparse.ArgumentParser:
         help="mean wind in m/s, blowing from FROM_DEG (default 270)",
     )
     f.add_argument("--gust-m-s", type=float, default=0.0, help="gust intensity (1 sigma, m/s)")
+    f.add_argument(
+        "--drop-ack",
+        default=None,
+        metavar="CMD[,CMD...]",
+        help="never send the COMMAND_ACK of these commands (MAV_CMD names or numbers, e.g. "
+        "MAV_CMD_NAV_TAKEOFF or 22); the commands are still carried out",
+    )
     m = p.add_argument_group("model")
     m.add_argument(
         "--lag-s", type=float, default=0.25, help="velocity-loop time constant (default 0.25 s)"
@@ -436,6 +457,7 @@ def from_args(ns: argparse.Namespace) -> Config:
         wind_m_s=wind,
         wind_dir_deg=wind_dir,
         gust_m_s=ns.gust_m_s,
+        drop_ack=_commands(ns.drop_ack) if ns.drop_ack else (),
     )
     return Config(
         autopilot=ns.autopilot,

@@ -26,6 +26,9 @@ class FaultConfig:
     wind_m_s: float = 0.0  # mean wind speed [m/s]
     wind_dir_deg: float = 270.0  # direction the wind blows FROM, clockwise from north [deg]
     gust_m_s: float = 0.0  # gust intensity (1 sigma) [m/s]
+    # MAV_CMD ids whose COMMAND_ACK is never sent (the command itself is carried out): a
+    # companion must judge such a command by the vehicle's state
+    drop_ack: tuple[int, ...] = ()
 
     @property
     def any_wind(self) -> bool:
@@ -51,6 +54,7 @@ class Faults:
         self.gust = np.zeros((n, 3))
         self.dropped_in = 0
         self.dropped_out = 0
+        self.dropped_acks = 0
 
     def drop_in(self) -> bool:
         if self.cfg.loss > 0.0 and self.rng.random() < self.cfg.loss:
@@ -61,6 +65,13 @@ class Faults:
     def drop_out(self) -> bool:
         if self.cfg.loss > 0.0 and self.rng.random() < self.cfg.loss:
             self.dropped_out += 1
+            return True
+        return False
+
+    def drops_ack(self, command: int) -> bool:
+        """Whether the COMMAND_ACK for ``command`` is withheld (counted)."""
+        if command in self.cfg.drop_ack:
+            self.dropped_acks += 1
             return True
         return False
 

@@ -422,6 +422,8 @@ class Emulator:
                 )
                 continue
             for reply in replies:
+                if reply.get_type() == "COMMAND_ACK" and self.faults.drops_ack(reply.command):
+                    continue
                 enc.send(reply)
                 self.messages_sent += 1
 
@@ -669,7 +671,8 @@ class Emulator:
         f = self.faults
         if f.cfg.loss > 0:
             log.info(
-                "faults: dropped %d inbound, %d outbound datagrams", f.dropped_in, f.dropped_out
+                "faults: dropped %d inbound, %d outbound datagrams, withheld %d COMMAND_ACKs",
+                f.dropped_in, f.dropped_out, f.dropped_acks,
             )
         if self.clock.slipped_s > 0 and self.lockstep is None:
             log.warning("simulated clock fell behind real time by %.2f s", self.clock.slipped_s)

@@ -9,6 +9,7 @@ import math
 import statistics
 import time
 from collections import deque
+from collections.abc import Callable
 from types import TracebackType
 from typing import Any, Self
 
@@ -25,6 +26,7 @@ from companion.mavlink.url import LinkUrl
 log = logging.getLogger(__name__)
 
 TYPE_MASK_VEL_ACC = 3079  # 0x0C07: ignore position, yaw, yaw rate (DESIGN.md §4)
+CLIMBING_M_S = 0.3  # armed and rising this fast: a take-off is under way
 _NAN = float("nan")
 SIGNING_LINK_ID = 1  # this companion's link id in its signed frames (0 is the autopilot's)
 
@@ -56,7 +58,7 @@ class MavlinkLink:
         *,
         telemetry_hz: float = 50.0,
         command_timeout_s: float = 1.0,
-        command_retries: int = 3,
+        command_retries: int = 5,
         name: str = "vehicle",
         component_id: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
         signing_key: bytes | None = None,
@@ -96,6 +98,7 @@ class MavlinkLink:
         self._kin_event = asyncio.Event()
         self._hb_event = asyncio.Event()
         self._origin_event = asyncio.Event()
+        self._changed = asyncio.Event()  # set on every HEARTBEAT, EXTENDED_SYS_STATE, position
         self._statustexts: list[tuple[int, str]] = []
         self._second_event = asyncio.Event()
         self._global: GlobalFix | None = None
@@ -262,19 +265,35 @@ class MavlinkLink:
         return self._kin
 
     async def arm(self) -> None:
-        await self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        """Arm; done once HEARTBEAT says armed, whether or not its COMMAND_ACK came back."""
+        await self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, done=lambda: self._armed)
         await self._wait_heartbeat(lambda: self._armed, "armed in HEARTBEAT")
+
+    def taking_off(self) -> bool:
+        """Armed and off the ground or climbing (EXTENDED_SYS_STATE, LOCAL_POSITION_NED): a
+        take-off under way, whatever became of its COMMAND_ACK."""
+        if not self._armed:
+            return False
+        if self._landed_state in (
+            mavlink.MAV_LANDED_STATE_TAKEOFF,
+            mavlink.MAV_LANDED_STATE_IN_AIR,
+        ):
+            return True
+        return self._kin is not None and self._kin.vel_ned_m_s[2] < -CLIMBING_M_S
 
     async def takeoff(self, alt_rel_m: float) -> None:
         fl = self.flavour
         if fl.name == "px4":
             await self.set_param("MIS_TAKEOFF_ALT", alt_rel_m)
             await self.arm()
-            await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([_NAN] * 7))
+            await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([_NAN] * 7), done=self.taking_off)
         else:
             await self.set_mode(fl.offboard)
             await self.arm()
-            await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, _NAN, _NAN, _NAN, alt_rel_m)
+            await self.command(
+                mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, _NAN, _NAN, _NAN, alt_rel_m,
+                done=self.taking_off,
+            )  # fmt: skip
 
     async def enter_offboard(self) -> None:
         await self.set_mode(self.flavour.offboard)
@@ -315,8 +334,16 @@ class MavlinkLink:
 
     # -- commands ---------------------------------------------------------------------------
 
-    async def command(self, command: int, *params: float) -> None:
-        """COMMAND_LONG with retries; returns on ACCEPTED, raises CommandRejected otherwise."""
+    async def command(
+        self, command: int, *params: float, done: Callable[[], bool] | None = None
+    ) -> None:
+        """COMMAND_LONG with retries; returns on ACCEPTED, raises CommandRejected otherwise.
+
+        With ``done`` the command is judged by the vehicle's state too, as a retry must be
+        (the command ran but its COMMAND_ACK was lost, and the retry is refused because it
+        already ran): it has succeeded as soon as ``done()`` holds, before it is sent, while
+        its ACK is awaited, after a refusal, and for one more timeout after the last attempt.
+        """
         if self._target is None:
             raise UsageError("link not connected yet: call wait_connected() first")
         name = _command_name(command)
@@ -325,14 +352,31 @@ class MavlinkLink:
             raise UsageError(f"{name} already in flight to {self.peer}")
         fut: asyncio.Future[int] = asyncio.get_running_loop().create_future()
         self._acks[command] = fut
+
+        def judged_done(why: str) -> bool:
+            if done is None or not done():
+                return False
+            log.info("%s: %s done (%s): the vehicle's state says so", self._name, name, why)
+            self._count["judged_by_state"] = self._count.get("judged_by_state", 0) + 1
+            return True
+
         try:
             for attempt in range(self._cmd_retries + 1):
+                if judged_done("before sending" if attempt == 0 else "its ACK was lost"):
+                    return
                 self._send(self._command_long(command, *p, confirmation=attempt))
+                result: int | None
                 try:
                     async with asyncio.timeout(self._cmd_timeout_s):
-                        result = await asyncio.shield(fut)
+                        if done is None:
+                            result = await asyncio.shield(fut)
+                        else:
+                            result = await self._ack_or_state(fut, done)
                 except TimeoutError:
                     continue
+                if result is None:
+                    judged_done("no ACK yet")
+                    return
                 while result == mavlink.MAV_RESULT_IN_PROGRESS:
                     fut = asyncio.get_running_loop().create_future()
                     self._acks[command] = fut
@@ -344,15 +388,42 @@ class MavlinkLink:
                             f"final COMMAND_ACK for {name} from {self.peer}"
                         ) from None
                 if result != mavlink.MAV_RESULT_ACCEPTED:
+                    if judged_done(f"answered {_result_name(result)}"):
+                        return
                     raise CommandRejected(name, result, _result_name(result), self.peer)
                 log.info("%s: %s accepted", self._name, name)
                 return
+            if done is not None:
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(self._cmd_timeout_s):
+                        await self._wait_state(done)
+                if judged_done("every ACK was lost"):
+                    return
             raise WaitTimeout(
                 f"COMMAND_ACK for {name} from {self.peer} "
                 f"({self._cmd_retries + 1} attempts, {self._cmd_timeout_s:g} s each)"
             )
         finally:
             self._acks.pop(command, None)
+
+    async def _ack_or_state(
+        self, fut: asyncio.Future[int], done: Callable[[], bool]
+    ) -> int | None:
+        """The COMMAND_ACK's result, or None as soon as ``done()`` holds (unbounded: the
+        caller's deadline bounds it); the ACK future is left for a later attempt."""
+        while not fut.done():
+            if done():
+                return None
+            self._changed.clear()
+            await self._changed.wait()  # an ACK sets it too
+        return fut.result()
+
+    async def _wait_state(self, pred: Callable[[], bool]) -> None:
+        """Until ``pred()`` holds, checked on every HEARTBEAT, EXTENDED_SYS_STATE and position
+        (unbounded: the caller's deadline bounds it)."""
+        while not pred():
+            self._changed.clear()
+            await self._changed.wait()
 
     def _command_long(self, command: int, *params: float, confirmation: int = 0) -> MAVLinkMessage:
         assert self._target is not None
@@ -362,61 +433,70 @@ class MavlinkLink:
         )
 
     async def set_mode(self, mode: ModeRequest) -> None:
-        await self.command(mavlink.MAV_CMD_DO_SET_MODE, mode.param1, mode.param2, mode.param3)
+        """DO_SET_MODE; done once HEARTBEAT's custom_mode says so, ACK or not."""
+        await self.command(
+            mavlink.MAV_CMD_DO_SET_MODE, mode.param1, mode.param2, mode.param3,
+            done=lambda: self._mode == mode.name,
+        )  # fmt: skip
         await self._wait_heartbeat(
             lambda: self._mode == mode.name, f"mode {mode.name} in HEARTBEAT"
         )
 
     async def set_param(self, name: str, value: float) -> None:
-        """PARAM_SET (REAL32) until a PARAM_VALUE with the same name and value comes back."""
+        """PARAM_SET (REAL32), verified by read-back: done once a PARAM_VALUE with that name
+        carries ``value``. A PARAM_VALUE lost on the way back is asked for again with
+        PARAM_REQUEST_READ (the set is not sent twice when it took); a read that shows the old
+        value means the set was lost, and it is sent again. Raises CommandRejected when the
+        autopilot answers the set itself with another value (it kept its own)."""
         assert self._target is not None
+        tgt = self._target
+        set_msg = self._codec.mav.param_set_encode(
+            tgt[0], tgt[1], name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32
+        )
+        read_msg = self._codec.mav.param_request_read_encode(tgt[0], tgt[1], name.encode(), -1)
+
+        def same(got: float) -> bool:
+            return math.isclose(got, value, rel_tol=1e-5, abs_tol=1e-6)
+
+        for _ in range(self._cmd_retries + 1):
+            got = await self._param_exchange(name, set_msg)
+            if got is None:  # the set or its answer was lost: read back
+                got = await self._param_exchange(name, read_msg)
+                if got is None or not same(got):
+                    continue  # nothing came back, or the set never arrived: set again
+            elif not same(got):
+                raise CommandRejected(f"PARAM_SET {name}={value:g}", -1, f"kept {got:g}", self.peer)
+            return
+        raise WaitTimeout(
+            f"PARAM_VALUE {name} from {self.peer} ({self._cmd_retries + 1} sets and read-backs)"
+        )
+
+    async def _param_exchange(self, name: str, msg: MAVLinkMessage) -> float | None:
+        """Send ``msg`` and wait one command timeout for a PARAM_VALUE named ``name``."""
         fut: asyncio.Future[float] = asyncio.get_running_loop().create_future()
+        if name in self._params:
+            raise UsageError(f"parameter {name} already being set or read on {self.peer}")
         self._params[name] = fut
         try:
-            for _ in range(self._cmd_retries + 1):
-                self._send(
-                    self._codec.mav.param_set_encode(
-                        self._target[0],
-                        self._target[1],
-                        name.encode(),
-                        value,
-                        mavlink.MAV_PARAM_TYPE_REAL32,
-                    )
-                )
-                try:
-                    async with asyncio.timeout(self._cmd_timeout_s):
-                        got = await asyncio.shield(fut)
-                except TimeoutError:
-                    continue
-                if not math.isclose(got, value, rel_tol=1e-5, abs_tol=1e-6):
-                    raise CommandRejected(
-                        f"PARAM_SET {name}={value:g}", -1, f"kept {got:g}", self.peer
-                    )
-                return
-            raise WaitTimeout(f"PARAM_VALUE {name} from {self.peer}")
+            self._send(msg)
+            async with asyncio.timeout(self._cmd_timeout_s):
+                return await fut
+        except TimeoutError:
+            return None
         finally:
             self._params.pop(name, None)
 
     async def get_param(self, name: str) -> float:
         """PARAM_REQUEST_READ until the PARAM_VALUE with that name comes back."""
         assert self._target is not None
-        fut: asyncio.Future[float] = asyncio.get_running_loop().create_future()
-        self._params[name] = fut
-        try:
-            for _ in range(self._cmd_retries + 1):
-                self._send(
-                    self._codec.mav.param_request_read_encode(
-                        self._target[0], self._target[1], name.encode(), -1
-                    )
-                )
-                try:
-                    async with asyncio.timeout(self._cmd_timeout_s):
-                        return await asyncio.shield(fut)
-                except TimeoutError:
-                    continue
-            raise WaitTimeout(f"PARAM_VALUE {name} from {self.peer}")
-        finally:
-            self._params.pop(name, None)
+        msg = self._codec.mav.param_request_read_encode(
+            self._target[0], self._target[1], name.encode(), -1
+        )
+        for _ in range(self._cmd_retries + 1):
+            got = await self._param_exchange(name, msg)
+            if got is not None:
+                return got
+        raise WaitTimeout(f"PARAM_VALUE {name} from {self.peer}")
 
     async def _wait_heartbeat(self, pred: Any, what: str, timeout_s: float = 5.0) -> None:
         try:
@@ -589,12 +669,14 @@ class MavlinkLink:
         self._mode = self.flavour.mode_name(msg.custom_mode)
         self._update_status()
         self._hb_event.set()
+        self._changed.set()
 
     def _on_local_position(self, msg: Any, rx: float) -> None:
         t = msg.time_boot_ms / 1000.0
         prev = self._kin
         self._kin = Kinematics(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), rx)
         self._kin_event.set()
+        self._changed.set()
         if prev is None or int(t) != int(prev.time_boot_s):
             self._second_event.set()
 
@@ -639,6 +721,7 @@ class MavlinkLink:
     def _on_ext_state(self, msg: Any, rx: float) -> None:
         self._landed_state = msg.landed_state
         self._update_status()
+        self._changed.set()
 
     def _on_system_time(self, msg: Any, rx: float) -> None:
         if msg.time_unix_usec > 0:
@@ -652,6 +735,7 @@ class MavlinkLink:
         fut = self._acks.get(msg.command)
         if fut is not None and not fut.done():
             fut.set_result(msg.result)
+            self._changed.set()
 
     def _on_param(self, msg: Any, rx: float) -> None:
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
