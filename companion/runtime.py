@@ -445,10 +445,11 @@ class Companion:
                     self.link.answer_step(kin.time_boot_s)
                 continue
             obs, q, v = self._observe(kin)
-            prev = m.phase
+            prev, seen = m.phase, len(m.history)
             action = m.update(obs)
-            if m.phase is not prev:
-                self._on_phase(prev, m.phase, obs.t_s, q)
+            for _, phase, why in m.history[seen:]:  # one update may pass several (the gate)
+                self._on_phase(prev, phase, obs.t_s, q, why)
+                prev = phase
             if action is not None:
                 self._start_action(tg, action)
             if self.cfg.lockstep and obs.connected:
@@ -766,12 +767,12 @@ class Companion:
         q_l, _ = extrapolate(lead, now - self.clocks.correction(lead_id))
         return float(np.linalg.norm(q - (q_l + self.params.offsets_m[self.index])))
 
-    def _on_phase(self, prev: Phase, new: Phase, t: float, q: np.ndarray) -> None:
-        why = self.machine.history[-1][2] if self.machine.history else ""
+    def _on_phase(self, prev: Phase, new: Phase, t: float, q: np.ndarray, why: str) -> None:
         log.info("%s: phase %s -> %s %s", self.id, prev.value, new.value, why)
         self.vlog.event(
-            t, "phase", phase=new.value, previous=prev.value, why=why, swarm_t_s=self._swarm_t(t)
-        )
+            t, "phase", phase=new.value, previous=prev.value, why=why, swarm_t_s=self._swarm_t(t),
+            q_m=[round(float(x), 3) for x in q],
+        )  # fmt: skip
         if new in (Phase.ASSEMBLE, Phase.GO):
             self.controller.reset_reference()
         if new in (Phase.ARRIVED, Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL):

@@ -40,6 +40,7 @@ class Config:
     physics_hz: float = 250.0
     control_hz: float = 50.0
     lag_s: float = 0.25
+    takeoff_short_m: float = 0.0  # the take-off levels off this far below its height [m]
     boot_s: float = 3.0
     offboard_warmup_s: float = 0.0
     origin_offset_m: float = 4.0
@@ -292,6 +293,14 @@ def parser() -> argparse.ArgumentParser:
         "--lag-s", type=float, default=0.25, help="velocity-loop time constant (default 0.25 s)"
     )
     m.add_argument(
+        "--takeoff-short-m",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="the take-off levels off M below the commanded height, as real autopilots stop "
+        "0.1-0.3 m short (default 0)",
+    )
+    m.add_argument(
         "--physics-hz", type=float, default=250.0, help="physics rate in simulated Hz (>= 250)"
     )
     m.add_argument(
@@ -402,6 +411,10 @@ def from_args(ns: argparse.Namespace) -> Config:
         f"--lag-s: expected 0.02..5 s (got {ns.lag_s})",
     )
     _check(
+        math.isfinite(ns.takeoff_short_m) and 0.0 <= ns.takeoff_short_m <= 10.0,
+        f"--takeoff-short-m: expected 0..10 m (got {ns.takeoff_short_m})",
+    )
+    _check(
         math.isfinite(ns.physics_hz) and 250 <= ns.physics_hz <= 2000,
         f"--physics-hz: expected 250..2000 (got {ns.physics_hz})",
     )
@@ -472,6 +485,7 @@ def from_args(ns: argparse.Namespace) -> Config:
         faults=faults,
         physics_hz=ns.physics_hz,
         lag_s=ns.lag_s,
+        takeoff_short_m=ns.takeoff_short_m,
         boot_s=boot_s,
         offboard_warmup_s=ns.offboard_warmup_s,
         origin_offset_m=ns.origin_offset_m,

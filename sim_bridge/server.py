@@ -157,7 +157,10 @@ class Emulator:
             for sysid_param in ("MAV_SYS_ID", "SYSID_THISMAV"):
                 if params.index_of(sysid_param) is not None:
                     params.values[sysid_param] = float(i + 1)
-            veh = Vehicle(i, personality.flavour, params, self.phys, timing, firmware=fw)
+            veh = Vehicle(
+                i, personality.flavour, params, self.phys, timing, firmware=fw,
+                takeoff_short_m=cfg.takeoff_short_m,
+            )  # fmt: skip
             if fw:
                 veh.events.append("boot")
             offset = cfg.clock_offsets_s[i] if i < len(cfg.clock_offsets_s) else 0.0

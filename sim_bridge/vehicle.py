@@ -133,6 +133,9 @@ class Vehicle:
     _rtl_phase: int = 0
     _takeoff_active: bool = False
     _landing: bool = False
+    #: the take-off levels off this far below the commanded height (real autopilots stop
+    #: 0.1-0.3 m short; a model option, 0 by default) [m]
+    takeoff_short_m: float = 0.0
 
     def __post_init__(self) -> None:
         self.home_ned = self.phys.pos[self.i].copy()
@@ -239,7 +242,8 @@ class Vehicle:
             self.guided_stopped = False
             self.setpoint = None
         xy = self.pos[:2].copy()
-        self._target = np.array([xy[0], xy[1], self.home_ned[2] - height_m])
+        climb = max(height_m - self.takeoff_short_m, min(height_m, 0.5))
+        self._target = np.array([xy[0], xy[1], self.home_ned[2] - climb])
         self._takeoff_active = True
         self._landing = False
         return Result.ACCEPTED

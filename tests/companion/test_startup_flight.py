@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.fly.merge import read_events
 from companion.mavlink.codec import MavCodec
 from tests.companion.conftest import Mosquitto
-from tests.support import free_tcp_port, free_udp_port_range
+from tests.support import free_tcp_port, free_udp_port_range, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "missions" / "demo.yaml"
@@ -38,10 +38,12 @@ class Heartbeats(asyncio.DatagramProtocol):
                     self.armed.add(m.get_srcSystem())
 
 
-async def emulator(mission: Path, base: int, gcs: int) -> asyncio.subprocess.Process:
+async def emulator(
+    mission: Path, base: int, gcs: int, *extra: str
+) -> asyncio.subprocess.Process:
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sim_bridge", "--mission", str(mission), "--base-port", str(base),
-        "--gcs-port", str(gcs), "--speedup", "5", "--lockstep",
+        "--gcs-port", str(gcs), "--speedup", "5", "--lockstep", *extra,
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
     )  # fmt: skip
     assert proc.stdout is not None
@@ -159,6 +161,52 @@ async def test_with_the_broker_unreachable_nothing_arms(
         assert said in err.decode(errors="replace")
         assert commanded(logs) == []
         assert hb.seen == {1} and hb.armed == set()
+    finally:
+        for p in (comp, emu):
+            if p.returncode is None:
+                p.kill()
+                await p.wait()
+
+
+LOW = """
+schema_version: 1
+name: solo_low
+origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}
+vehicles:
+  - {id: L, start_m: [0.0, 0.0, 10.0]}
+leader: L
+target_m: [25.0, 0.0, 10.0]
+tolerances: {takeoff_m: 0.5, assemble_m: 0.05}
+limits: {geofence: {min_m: [-20.0, -20.0, 2.0], max_m: [60.0, 20.0, 30.0]}}
+"""
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+async def test_a_take_off_that_levels_off_0_2_m_low_completes(
+    tmp_path: Path, mosquitto: Mosquitto, gcs: tuple[int, Heartbeats], autopilot: str
+) -> None:
+    """The autopilot stops 0.2 m short of the take-off height: within tolerances.takeoff_m
+    (0.5 m), far outside the assembly's 5 cm, and the take-off is done on the former."""
+    gcs_port, _ = gcs
+    mission = tmp_path / "low.yaml"
+    mission.write_text(LOW)
+    base = free_udp_port_range(1)
+    emu = await emulator(
+        mission, base, gcs_port, "--takeoff-short-m", "0.2", "--autopilot", autopilot
+    )
+    logs = tmp_path / "L"
+    comp = await companion(mission, "L", base, mosquitto.url, logs)
+    try:
+
+        def phases() -> list[str]:
+            return [str(e["phase"]) for e in read_events(logs) if e["event"] == "phase"]
+
+        await wait_until(lambda: "offboard" in phases() or "land" in phases(), 90.0, "takeoff")
+        assert phases()[:4] == ["healthy", "gate", "takeoff", "offboard"], phases()
+        # done within the take-off's 0.5 m of the start's 10 m, where the assembly's 5 cm
+        # would not be (the autopilot levels off at 9.8 m: it would never be)
+        done = [e for e in read_events(logs) if e.get("phase") == "offboard"][0]
+        assert 9.5 <= done["q_m"][2] < 9.95, done
     finally:
         for p in (comp, emu):
             if p.returncode is None:
