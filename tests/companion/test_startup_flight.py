@@ -19,7 +19,7 @@ from tests.support import free_tcp_port, free_udp_port_range, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "missions" / "demo.yaml"
-pytestmark = pytest.mark.timeout(180)
+pytestmark = pytest.mark.timeout(200)
 
 
 class Heartbeats(asyncio.DatagramProtocol):
@@ -212,3 +212,38 @@ async def test_a_take_off_that_levels_off_0_2_m_low_completes(
             if p.returncode is None:
                 p.kill()
                 await p.wait()
+
+
+async def test_20_percent_loss_on_iapf_run_starts_and_succeeds_or_lands_everyone(
+    tmp_path: Path,
+) -> None:
+    """`iapf run` with every datagram lost with probability 0.2, both ways: either the mission
+    starts and succeeds, or every vehicle is landed or never armed; never one hovering in the
+    autopilot's hold. (Without lockstep: a lost lockstep question or answer costs the
+    emulator its 2 wall s wait, so simulated time would crawl; see the report.)"""
+    out = tmp_path / "run"
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "companion", "run", str(DEMO), "--loss", "0.2", "--no-lockstep",
+        "--speedup", "4", "--out", str(out), "--no-plots",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        async with asyncio.timeout(170):
+            text, _ = await proc.communicate()
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    said = text.decode(errors="replace")
+    ends = {vid: outcome(out / "vehicles" / vid) for vid in ("L", "F1", "F2")}
+    phases = {
+        vid: [str(e["phase"]) for e in read_events(out / "vehicles" / vid) if e["event"] == "phase"]
+        for vid in ends
+    }
+    if proc.returncode == 0:
+        assert set(ends.values()) == {"success"}, said
+        return
+    for vid, seen in phases.items():
+        flew = "takeoff" in seen
+        assert not flew or seen[-2:] == ["land", "done"], (vid, seen, ends[vid])
+        assert "hold" not in seen, (vid, seen)
