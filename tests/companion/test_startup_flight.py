@@ -5,6 +5,8 @@ arms; every companion says why and exits 1."""
 from __future__ import annotations
 
 import asyncio
+import os
+import signal
 import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -247,3 +249,44 @@ async def test_20_percent_loss_on_iapf_run_starts_and_succeeds_or_lands_everyone
         flew = "takeoff" in seen
         assert not flew or seen[-2:] == ["land", "done"], (vid, seen, ends[vid])
         assert "hold" not in seen, (vid, seen)
+
+
+async def test_a_companion_killed_in_its_take_off_lands_the_others(tmp_path: Path) -> None:
+    """All or nothing: F2's companion dies while F2 takes off; L and F1, already in the air or
+    on their way up, land (they neither hover nor go on without it)."""
+    out = tmp_path / "run"
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "companion", "run", str(DEMO), "--speedup", "5",
+        "--out", str(out), "--no-plots",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
+    )  # fmt: skip
+
+    def phases(vid: str) -> list[str]:
+        folder = out / "vehicles" / vid
+        if not (folder / "events.jsonl").exists():
+            return []
+        return [str(e["phase"]) for e in read_events(folder) if e["event"] == "phase"]
+
+    try:
+        await wait_until(lambda: "takeoff" in phases("F2"), 120.0, "F2 taking off")
+        os.kill(companion_pid(proc.pid, "F2"), signal.SIGKILL)
+        async with asyncio.timeout(150):
+            text, _ = await proc.communicate()
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    assert proc.returncode == 1, text.decode(errors="replace")
+    for vid in ("L", "F1"):
+        seen = phases(vid)
+        assert "takeoff" in seen and seen[-2:] == ["land", "done"], (vid, seen)
+        assert "assemble" not in seen and "hold" not in seen, (vid, seen)
+        assert outcome(out / "vehicles" / vid) == "refused to start: F2 ended its start-up (lost)"
+
+
+def companion_pid(run_pid: int, vehicle: str) -> int:
+    for pid in Path(f"/proc/{run_pid}/task/{run_pid}/children").read_text().split():
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        if b"companion" in argv and b"--vehicle" in argv and vehicle.encode() in argv:
+            return int(pid)
+    raise AssertionError(f"no companion process for {vehicle} under {run_pid}")
