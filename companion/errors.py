@@ -6,7 +6,11 @@ IapfError                       base of everything this package raises on purpos
 ├── PeerError                   a peer (autopilot, broker, neighbour) sent something wrong
 │   └── MalformedMessage        bytes that do not decode: dropped and counted, never fatal
 ├── CommandRejected             the autopilot refused a command (carries the MAVLink result)
-└── WaitTimeout                 a deadline passed; the message names what was awaited
+├── WaitTimeout                 a deadline passed; the message names what was awaited
+└── ResourceFailed              a resource's own background loop failed; the resource is dead
+    ├── LinkLost                the vehicle link (its transport or heartbeat loop) is gone
+    └── BusFailed               the swarm bus's loop failed (not a broker outage: that is
+                                retried); raised to its owner instead of cancelling it
 """
 
 from __future__ import annotations
@@ -57,3 +61,16 @@ class CommandRejected(IapfError):
 
 class WaitTimeout(IapfError):
     """A deadline passed before the awaited condition held."""
+
+
+class ResourceFailed(IapfError):
+    """A background loop of a resource (link, bus) failed; its owner gets this error from
+    the resource's next call, never a cancellation of its own task."""
+
+
+class LinkLost(ResourceFailed):
+    """The vehicle link is unusable: its transport closed or failed, or its loop did."""
+
+
+class BusFailed(ResourceFailed):
+    """The swarm bus's loop failed with something other than a broker outage."""

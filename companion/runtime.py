@@ -17,7 +17,13 @@ import numpy as np
 
 from companion.core import leader_arrived, slot_status
 from companion.core.params import control_params
-from companion.errors import CommandRejected, PeerError, UsageError, WaitTimeout
+from companion.errors import (
+    CommandRejected,
+    PeerError,
+    ResourceFailed,
+    UsageError,
+    WaitTimeout,
+)
 from companion.fly.clocks import ClockOffsets
 from companion.fly.control import Balls, Controller, Mode, Setpoint, Shaping, World
 from companion.fly.drag import DragEstimator
@@ -349,13 +355,19 @@ class Companion:
                         await self._drain_status()
                         return 130
                     except BaseExceptionGroup as eg:
-                        await self._safe_stop(f"error: {eg.exceptions[0]}")
-                        raise eg.exceptions[0] from None
+                        exc = eg.exceptions[0]
+                        # a dead link or bus is named as such (LinkLost, BusFailed), and the
+                        # vehicle left in the autopilot's hold / landing where it can be
+                        await self._safe_stop(f"error: {exc}")
+                        if isinstance(exc, ResourceFailed):
+                            self._final_status(bus, f"error: {exc}")
+                            await self._drain_status()
+                        raise exc from None
                     if not self.machine.success and self.machine.outcome:
                         log.error("%s: %s", self.id, self.machine.outcome)
                     self._final_status(bus, self.machine.outcome or "")
                     await self._drain_status()
-            except (WaitTimeout, PeerError, CommandRejected) as exc:
+            except (WaitTimeout, PeerError, CommandRejected, ResourceFailed) as exc:
                 vlog.event(None, "error", error=str(exc))
                 log.error("%s: %s", self.id, exc)
                 return 1
@@ -413,7 +425,7 @@ class Companion:
         try:
             async with asyncio.timeout(5.0):
                 await (self.link.land() if action == "land" else self.link.hold())
-        except (TimeoutError, WaitTimeout, CommandRejected) as exc:
+        except (TimeoutError, WaitTimeout, CommandRejected, ResourceFailed) as exc:
             log.error("%s: could not %s on stop: %s", self.id, action, exc)
 
     # -- the loop --------------------------------------------------------------------------
@@ -421,6 +433,7 @@ class Companion:
     async def _loop(self, tg: asyncio.TaskGroup) -> None:
         m = self.machine
         while not m.finished:
+            self.bus.check()  # a failed bus loop ends the flight here, named (BusFailed)
             kin = await self.link.next_kinematics(timeout_s=5.0)
             if not finite_kinematics(kin):
                 # one NaN sample must not become a NaN setpoint: drop it, count it, fly on

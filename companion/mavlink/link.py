@@ -15,7 +15,7 @@ from typing import Any, Self
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.errors import CommandRejected, UsageError, WaitTimeout
+from companion.errors import CommandRejected, LinkLost, UsageError, WaitTimeout
 from companion.mavlink.codec import MavCodec, MAVLinkMessage
 from companion.mavlink.flavour import Flavour, ModeRequest, flavour_from_heartbeat
 from companion.mavlink.gate import ClockJump, TelemetryGate
@@ -99,6 +99,9 @@ class MavlinkLink:
         self._hb_event = asyncio.Event()
         self._origin_event = asyncio.Event()
         self._changed = asyncio.Event()  # set on every HEARTBEAT, EXTENDED_SYS_STATE, position
+        # why the link is gone (its transport or a loop failed): raised by every wait from
+        # then on, instead of the loop's failure cancelling the owner's task
+        self._lost: LinkLost | None = None
         self._statustexts: list[tuple[int, str]] = []
         self._second_event = asyncio.Event()
         self._global: GlobalFix | None = None
@@ -113,6 +116,28 @@ class MavlinkLink:
 
     # -- lifetime -----------------------------------------------------------------------
 
+    def _on_lost(self, why: str) -> None:
+        """The link is gone: every wait raises LinkLost from now on (they are woken)."""
+        if self._lost is None:
+            log.error("%s: link lost: %s", self._name, why)
+            self._lost = LinkLost(f"link to {self.peer} lost: {why}")
+        for event in (self._kin_event, self._hb_event, self._changed, self._origin_event):
+            event.set()
+        self._locked.set()
+
+    def check(self) -> None:
+        """Raise LinkLost if the link is gone."""
+        if self._lost is not None:
+            raise self._lost
+
+    async def _guarded(self, loop: Callable[[], Any], what: str) -> None:
+        """Run a background loop; its failure makes the link lost (raised to the owner by
+        its next wait), it does not cancel the owner's task."""
+        try:
+            await loop()
+        except Exception as exc:  # any failure of the loop: the link cannot go on
+            self._on_lost(f"{what} loop failed: {exc!r}")
+
     async def __aenter__(self) -> Self:
         if self._entered:
             raise RuntimeError("MavlinkLink is not re-entrant")
@@ -121,11 +146,11 @@ class MavlinkLink:
         await self._stack.__aenter__()
         try:
             self._transport = await self._stack.enter_async_context(
-                open_transport(self._url, self._on_data)
+                open_transport(self._url, self._on_data, self._on_lost)
             )
             self._gate.expect_address(self._transport.fixed_remote)
             self._tg = await self._stack.enter_async_context(asyncio.TaskGroup())
-            self._hb_task = self._tg.create_task(self._heartbeat_loop())
+            self._hb_task = self._tg.create_task(self._guarded(self._heartbeat_loop, "heartbeat"))
         except BaseException:
             await self._stack.__aexit__(None, None, None)
             raise
@@ -200,6 +225,7 @@ class MavlinkLink:
         try:
             async with asyncio.timeout_at(deadline):
                 await self._locked.wait()
+            self.check()
         except TimeoutError:
             raise WaitTimeout(
                 f"no autopilot HEARTBEAT on {self._url} within {timeout_s:g} s"
@@ -211,6 +237,7 @@ class MavlinkLink:
         try:
             async with asyncio.timeout_at(deadline):
                 while self._origin is None or self._kin is None:
+                    self.check()
                     self._request_missing()
                     event = self._origin_event if self._origin is None else self._kin_event
                     event.clear()
@@ -255,6 +282,7 @@ class MavlinkLink:
         try:
             async with asyncio.timeout(timeout_s):
                 while self._kin is None or self._kin.time_boot_s <= self._kin_returned_t:
+                    self.check()
                     self._kin_event.clear()
                     await self._kin_event.wait()
         except TimeoutError:
@@ -346,6 +374,7 @@ class MavlinkLink:
         """
         if self._target is None:
             raise UsageError("link not connected yet: call wait_connected() first")
+        self.check()
         name = _command_name(command)
         p = list(params) + [0.0] * (7 - len(params))
         if command in self._acks:
@@ -362,6 +391,7 @@ class MavlinkLink:
 
         try:
             for attempt in range(self._cmd_retries + 1):
+                self.check()
                 if judged_done("before sending" if attempt == 0 else "its ACK was lost"):
                     return
                 self._send(self._command_long(command, *p, confirmation=attempt))
@@ -412,6 +442,7 @@ class MavlinkLink:
         """The COMMAND_ACK's result, or None as soon as ``done()`` holds (unbounded: the
         caller's deadline bounds it); the ACK future is left for a later attempt."""
         while not fut.done():
+            self.check()
             if done():
                 return None
             self._changed.clear()
@@ -422,6 +453,7 @@ class MavlinkLink:
         """Until ``pred()`` holds, checked on every HEARTBEAT, EXTENDED_SYS_STATE and position
         (unbounded: the caller's deadline bounds it)."""
         while not pred():
+            self.check()
             self._changed.clear()
             await self._changed.wait()
 
@@ -473,6 +505,7 @@ class MavlinkLink:
 
     async def _param_exchange(self, name: str, msg: MAVLinkMessage) -> float | None:
         """Send ``msg`` and wait one command timeout for a PARAM_VALUE named ``name``."""
+        self.check()
         fut: asyncio.Future[float] = asyncio.get_running_loop().create_future()
         if name in self._params:
             raise UsageError(f"parameter {name} already being set or read on {self.peer}")
@@ -502,6 +535,7 @@ class MavlinkLink:
         try:
             async with asyncio.timeout(timeout_s):
                 while not pred():
+                    self.check()
                     self._hb_event.clear()
                     await self._hb_event.wait()
         except TimeoutError:
@@ -653,7 +687,9 @@ class MavlinkLink:
                 if self._resync_task is not None:
                     self._resync_task.cancel()
                 # ArduPilot forgets the stream rates across a reboot
-                self._resync_task = self._tg.create_task(self._request_streams())
+                self._resync_task = self._tg.create_task(
+                    self._guarded(self._request_streams, "stream request")
+                )
         else:
             log.warning(
                 "%s: autopilot clock jumped ahead (%.3f s -> %.3f s): re-syncing",

@@ -19,6 +19,7 @@ from companion.mavlink.url import LinkUrl
 log = logging.getLogger(__name__)
 
 OnData = Callable[[bytes, object], None]  # (bytes, source address or None)
+OnLost = Callable[[str], None]  # why the transport is gone (TCP closed, serial device failed)
 
 
 class Transport(Protocol):
@@ -155,16 +156,22 @@ _BAUDS = {
 
 
 @contextlib.asynccontextmanager
-async def open_transport(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transport]:
+async def open_transport(
+    url: LinkUrl, on_data: OnData, on_lost: OnLost | None = None
+) -> AsyncIterator[Transport]:
     """Open the transport ``url`` names; bytes received go to ``on_data``. Within a
-    ``tlog.recording`` both directions are also recorded (companion.mavlink.tlog)."""
+    ``tlog.recording`` both directions are also recorded (companion.mavlink.tlog).
+
+    With ``on_lost`` a transport that goes away (the TCP server closes, the serial device
+    fails) says so there, and the owner decides; without it a closed TCP connection raises
+    PeerError out of this context."""
     tap = tlog.current()
-    async with _open(url, tap.rx(on_data) if tap else on_data) as transport:
+    async with _open(url, tap.rx(on_data) if tap else on_data, on_lost) as transport:
         yield tap.tx(transport) if tap else transport
 
 
 @contextlib.asynccontextmanager
-async def _open(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transport]:
+async def _open(url: LinkUrl, on_data: OnData, on_lost: OnLost | None) -> AsyncIterator[Transport]:
     loop = asyncio.get_running_loop()
     if url.scheme in ("udpin", "udpout"):
         proto = _Datagram(on_data)
@@ -198,9 +205,15 @@ async def _open(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transport]:
             raise PeerError(f"{url}: cannot connect ({exc})") from exc
 
         async def pump() -> None:
-            while chunk := await reader.read(65536):
-                on_data(chunk, None)
-            raise PeerError(f"{url}: the server closed the connection")
+            try:
+                while chunk := await reader.read(65536):
+                    on_data(chunk, None)
+                why = f"{url}: the server closed the connection"
+            except OSError as exc:
+                why = f"{url}: {exc}"
+            if on_lost is None:
+                raise PeerError(why)
+            on_lost(why)
 
         try:
             async with asyncio.TaskGroup() as tg:
@@ -233,6 +246,12 @@ async def _open(url: LinkUrl, on_data: OnData) -> AsyncIterator[Transport]:
                 try:
                     chunk = os.read(fd, 4096)
                 except BlockingIOError:
+                    return
+                except OSError as exc:  # unplugged: EIO
+                    loop.remove_reader(fd)
+                    if on_lost is None:
+                        raise
+                    on_lost(f"{url}: {exc.strerror}")
                     return
                 if chunk:
                     on_data(chunk, None)

@@ -11,7 +11,7 @@ from typing import Any, Self
 
 import aiomqtt
 
-from companion.errors import MalformedMessage
+from companion.errors import BusFailed, MalformedMessage
 from companion.security.envelope import BusAuth
 from companion.security.keys import OPERATOR
 from companion.swarm import codec
@@ -86,6 +86,9 @@ class SwarmBus:
         self._status_sent = asyncio.Event()
         self._connected = asyncio.Event()
         self._state_in = asyncio.Event()  # set on every neighbour state taken in
+        # why the bus's loop ended (anything but a broker outage, which is retried): raised
+        # by ``check`` and the waits, instead of the failure cancelling the owner's task
+        self.failure: BusFailed | None = None
         self.neighbours: dict[str, StateMsg] = {}  # the newest state of each source, kept
         self._stale: set[str] = set()
         self.statuses: dict[str, StatusMsg] = {}
@@ -112,7 +115,7 @@ class SwarmBus:
         self._entered = True
         self._tg = asyncio.TaskGroup()
         await self._tg.__aenter__()
-        self._task = self._tg.create_task(self._run())
+        self._task = self._tg.create_task(self._guarded())
         return self
 
     async def __aexit__(
@@ -122,6 +125,22 @@ class SwarmBus:
         self._task.cancel()
         # the body's own exception propagates as it is (not wrapped in an ExceptionGroup)
         await self._tg.__aexit__(None, None, None)
+
+    def check(self) -> None:
+        """Raise BusFailed if the bus's loop has failed."""
+        if self.failure is not None:
+            raise self.failure
+
+    async def _guarded(self) -> None:
+        try:
+            await self._run()
+        except Exception as exc:  # any failure but a broker outage (retried in _run)
+            log.error("%s: swarm bus failed: %r", self._id, exc)
+            self.failure = BusFailed(f"swarm bus to {self._broker} failed: {exc!r}")
+            self._connected.clear()
+            self._client = None
+            for event in (self._state_in, self._status_sent):
+                event.set()
 
     async def wait_connected(self, timeout_s: float) -> bool:
         with contextlib.suppress(TimeoutError):
@@ -149,6 +168,8 @@ class SwarmBus:
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(timeout_s):
                 while self._status_dirty.is_set() or not self._status_sent.is_set():
+                    if self.failure is not None:
+                        return False
                     self._status_sent.clear()
                     await self._status_sent.wait()
                 return True
@@ -160,6 +181,7 @@ class SwarmBus:
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(timeout_s):
                 while not ready():
+                    self.check()
                     self._state_in.clear()
                     await self._state_in.wait()
         return ready()

@@ -290,3 +290,54 @@ def companion_pid(run_pid: int, vehicle: str) -> int:
         if b"companion" in argv and b"--vehicle" in argv and vehicle.encode() in argv:
             return int(pid)
     raise AssertionError(f"no companion process for {vehicle} under {run_pid}")
+
+
+async def test_an_autopilot_link_that_dies_is_named_and_exits_1_not_interrupted(
+    tmp_path: Path, mosquitto: Mosquitto
+) -> None:
+    """The autopilot on TCP (ArduCopter SITL's way) goes away while its companion waits in
+    the gate: the companion says the link is lost, publishes it, exits 1 (not 130)."""
+    mission = tmp_path / "solo.yaml"
+    mission.write_text(SOLO)
+    tcp = free_tcp_port()
+    emu = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "sim_bridge", "--mission", str(mission), "--autopilot", "ardupilot",
+        "--base-port", str(free_udp_port_range(1)), "--tcp", str(tcp),
+        "--boot-s", "600", "--ekf-origin-s", "2",  # positions at once, armable only after 600 s
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
+    )  # fmt: skip
+    assert emu.stdout is not None
+    logs = tmp_path / "L"
+    comp = None
+    try:
+        async with asyncio.timeout(30):
+            while (line := await emu.stdout.readline()) and line.strip() != b"READY":
+                pass
+        assert line.strip() == b"READY", "the emulator did not start"
+        comp = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "companion", "companion", "--mission", str(mission),
+            "--vehicle", "L", "--connect", f"tcpout://127.0.0.1:{tcp}", "--broker",
+            mosquitto.url, "--log", str(logs), "--insecure",
+            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE, cwd=ROOT,
+        )  # fmt: skip
+
+        def connected() -> bool:
+            return (logs / "events.jsonl").exists() and any(
+                e["event"] == "connected" for e in read_events(logs)
+            )
+
+        await wait_until(connected, 60.0, "companion connected over TCP")
+        emu.kill()
+        await emu.wait()
+        async with asyncio.timeout(60):
+            _, err = await comp.communicate()
+        said = err.decode(errors="replace")
+        assert comp.returncode == 1, said
+        errors = [e["error"] for e in read_events(logs) if e["event"] == "error"]
+        assert errors and "lost" in errors[-1] and "closed the connection" in errors[-1], errors
+        assert "interrupted" not in said
+    finally:
+        for p in (comp, emu):
+            if p is not None and p.returncode is None:
+                p.kill()
+                await p.wait()
