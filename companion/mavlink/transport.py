@@ -223,6 +223,9 @@ async def _open(url: LinkUrl, on_data: OnData, on_lost: OnLost | None) -> AsyncI
                 finally:
                     task.cancel()
                     writer.close()
+                    with contextlib.suppress(OSError, TimeoutError):
+                        async with asyncio.timeout(1.0):  # closed now, not left to the GC
+                            await writer.wait_closed()
         except BaseExceptionGroup as eg:
             if len(eg.exceptions) == 1 and isinstance(eg.exceptions[0], PeerError):
                 raise eg.exceptions[0] from None  # the server went away

@@ -37,6 +37,7 @@ async def test_a_tcp_autopilot_that_hangs_up_is_link_lost_not_a_cancel() -> None
         await writer.drain()
         await close.wait()
         writer.close()
+        await writer.wait_closed()
 
     server = await asyncio.start_server(autopilot, "127.0.0.1", port)
     try:
