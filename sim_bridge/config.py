@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from .errors import ConfigError
 from .faults import FaultConfig
@@ -41,6 +42,7 @@ class Config:
     physics_hz: float = 250.0
     control_hz: float = 50.0
     lag_s: float = 0.25
+    takeoff_short_m: float = 0.0  # the take-off levels off this far below its height [m]
     boot_s: float = 3.0
     offboard_warmup_s: float = 0.0
     origin_offset_m: float = 4.0
@@ -223,6 +225,19 @@ def load_mission(path: Path) -> tuple[Geodetic, tuple[str, ...], F64]:
     return Geodetic(lat, lon, alt), tuple(ids), np.array(starts, dtype=np.float64)
 
 
+def _commands(text: str) -> tuple[int, ...]:
+    """``--drop-ack``'s MAV_CMD names (with or without MAV_CMD_) or numbers."""
+    known = mav.enums["MAV_CMD"]
+    by_name = {e.name: k for k, e in known.items()}
+    out = []
+    for item in (t.strip().upper() for t in text.split(",")):
+        cmd = int(item) if item.isdigit() else by_name.get(item, by_name.get(f"MAV_CMD_{item}"))
+        if cmd is None or cmd not in known:
+            raise ConfigError(f"--drop-ack: {item!r} is not a MAV_CMD name or number")
+        out.append(cmd)
+    return tuple(out)
+
+
 def _wind(text: str) -> tuple[float, float]:
     parts = text.split(",")
     try:
@@ -338,9 +353,24 @@ def parser() -> argparse.ArgumentParser:
         help="mean wind in m/s, blowing from FROM_DEG (default 270)",
     )
     f.add_argument("--gust-m-s", type=float, default=0.0, help="gust intensity (1 sigma, m/s)")
+    f.add_argument(
+        "--drop-ack",
+        default=None,
+        metavar="CMD[,CMD...]",
+        help="never send the COMMAND_ACK of these commands (MAV_CMD names or numbers, e.g. "
+        "MAV_CMD_NAV_TAKEOFF or 22); the commands are still carried out",
+    )
     m = p.add_argument_group("model")
     m.add_argument(
         "--lag-s", type=float, default=0.25, help="velocity-loop time constant (default 0.25 s)"
+    )
+    m.add_argument(
+        "--takeoff-short-m",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="the take-off levels off M below the commanded height, as real autopilots stop "
+        "0.1-0.3 m short (default 0)",
     )
     m.add_argument(
         "--physics-hz", type=float, default=250.0, help="physics rate in simulated Hz (>= 250)"
@@ -453,6 +483,10 @@ def from_args(ns: argparse.Namespace) -> Config:
         f"--lag-s: expected 0.02..5 s (got {ns.lag_s})",
     )
     _check(
+        math.isfinite(ns.takeoff_short_m) and 0.0 <= ns.takeoff_short_m <= 10.0,
+        f"--takeoff-short-m: expected 0..10 m (got {ns.takeoff_short_m})",
+    )
+    _check(
         math.isfinite(ns.physics_hz) and 250 <= ns.physics_hz <= 2000,
         f"--physics-hz: expected 250..2000 (got {ns.physics_hz})",
     )
@@ -509,6 +543,7 @@ def from_args(ns: argparse.Namespace) -> Config:
         wind_m_s=wind,
         wind_dir_deg=wind_dir,
         gust_m_s=ns.gust_m_s,
+        drop_ack=_commands(ns.drop_ack) if ns.drop_ack else (),
     )
     return Config(
         autopilot=ns.autopilot,
@@ -524,6 +559,7 @@ def from_args(ns: argparse.Namespace) -> Config:
         faults=faults,
         physics_hz=ns.physics_hz,
         lag_s=ns.lag_s,
+        takeoff_short_m=ns.takeoff_short_m,
         boot_s=boot_s,
         offboard_warmup_s=ns.offboard_warmup_s,
         origin_offset_m=ns.origin_offset_m,

@@ -161,7 +161,10 @@ class Emulator:
             for sysid_param in ("MAV_SYS_ID", "SYSID_THISMAV"):
                 if params.index_of(sysid_param) is not None:
                     params.values[sysid_param] = float(i + 1)
-            veh = Vehicle(i, personality.flavour, params, self.phys, timing, firmware=fw)
+            veh = Vehicle(
+                i, personality.flavour, params, self.phys, timing, firmware=fw,
+                takeoff_short_m=cfg.takeoff_short_m,
+            )  # fmt: skip
             if fw:
                 veh.events.append("boot")
             offset = cfg.clock_offsets_s[i] if i < len(cfg.clock_offsets_s) else 0.0
@@ -437,6 +440,8 @@ class Emulator:
                 )
                 continue
             for reply in replies:
+                if reply.get_type() == "COMMAND_ACK" and self.faults.drops_ack(reply.command):
+                    continue
                 enc.send(reply)
                 self.messages_sent += 1
 
@@ -693,7 +698,8 @@ class Emulator:
         f = self.faults
         if f.cfg.loss > 0:
             log.info(
-                "faults: dropped %d inbound, %d outbound datagrams", f.dropped_in, f.dropped_out
+                "faults: dropped %d inbound, %d outbound datagrams, withheld %d COMMAND_ACKs",
+                f.dropped_in, f.dropped_out, f.dropped_acks,
             )
         if self.clock.slipped_s > 0 and self.lockstep is None:
             log.warning("simulated clock fell behind real time by %.2f s", self.clock.slipped_s)
