@@ -149,6 +149,7 @@ class Emulator:
                 for i in range(n):
                     self.schedule.set_rate(i, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0.0, 0.0)
         self.links: list[VehicleLink] = []
+        self._dropped_out = False  # emulated loss dropped part of the last send
         self.encoders: list[mav.MAVLink] = []
         own = cfg.vehicle_signing_keys
         self.signing = [
@@ -452,6 +453,7 @@ class Emulator:
                 w.write(buf)  # TCP: reliable, no emulated loss or latency
         for dest in self._destinations(i):
             if self.faults.drop_out():
+                self._dropped_out = True
                 continue
             if self.faults.delays:
                 self._delay(False, i, buf, dest)
@@ -586,9 +588,13 @@ class Emulator:
         for i, j in zip(rows.tolist(), cols.tolist(), strict=True):
             msg = tm.BUILDERS[tm.STREAM_IDS[j]](links[i], snap)
             if msg is not None:
+                self._dropped_out = False
                 encs[i].send(msg)
                 self.messages_sent += 1
-                if ls is not None and j == _LOCAL_POSITION_COLUMN:
+                # a question lost to emulated loss is no question: the controller misses that
+                # step, as it would a lost packet, and time goes on instead of waiting the
+                # wall-clock bound for an answer that cannot come
+                if ls is not None and j == _LOCAL_POSITION_COLUMN and not self._dropped_out:
                     ls.asked(i, snap.time_boot_ms)
 
     async def _run(self) -> None:
