@@ -5,7 +5,8 @@ Public API:
     control_step(params, q, v, t_s, escape_state, present=None) -> ControlOutput
     advance(params, q, v, u, dt_s) -> (q, v)          semi-implicit Euler with velocity limits
     goals(params, q, present=None) -> (N, 3)         target (leader) / slots (followers)
-    arrived(params, q, v, present=None) -> bool      the one success test
+    arrival(params, q, v, present=None) -> Arrival   the one arrival rule (companion.core.arrival)
+    arrived(params, q, v, present=None) -> bool      its verdict
     leader_arrived(params, q, v, present=None) -> bool   its leader half
     slot_status(params, q, v, present=None) -> (in_slot (N,), obstructed (N,))   its follower half
     tracking_errors(params, q) -> (N,)
@@ -19,6 +20,7 @@ NaN) and injects the leader's latched axis heard on the bus with
 ``escape.with_leader_axis(leader, axis, active)`` before each call.
 """
 
+from companion.core.arrival import Arrival, arrival
 from companion.core.control import (
     advance,
     arrived,
@@ -35,11 +37,13 @@ from companion.core.params import control_params
 from companion.core.types import ControlOutput, ControlParams, EscapeParams, EscapeState
 
 __all__ = [
+    "Arrival",
     "ControlOutput",
     "ControlParams",
     "EscapeParams",
     "EscapeState",
     "advance",
+    "arrival",
     "arrived",
     "control_params",
     "control_step",

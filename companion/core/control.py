@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from companion.core.arrival import arrival
 from companion.core.escape import update_escape
 from companion.core.forces import (
     attraction,
@@ -25,7 +26,6 @@ from companion.core.types import (
     ControlParams,
     EscapeState,
     FloatArray,
-    IntArray,
 )
 
 
@@ -68,7 +68,7 @@ def _avoid(
     with_potential: bool = False,
     v: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """``avoidance`` between non-neighbours with the mission's gains (zeros and inf when no
+    """``avoidance`` between every pair with the mission's gains (zeros and inf when no
     pair has a range: complete graph, or k_v = 0)."""
     if p.avoid_scan_m <= 0.0 or p.k_v <= 0.0:
         n = q.shape[0]
@@ -132,6 +132,14 @@ def control_step(
     )
     edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
     f_f, _, neighbour = formation(q, edges, p.d_des_m, p.k_a, with_potential=False)
+    # the formation forces fade out as the leader comes within d* of the target: every vehicle
+    # then holds its own goal (a follower held off an obstructed slot would otherwise drag the
+    # leader and its neighbours off theirs); the avoidance (every pair) keeps them apart
+    if pres[p.leader]:
+        to_t = q[p.leader] - p.target_m
+        fade = min(1.0, float(np.sqrt(to_t @ to_t)) / p.d_star_m)
+        if fade < 1.0:
+            f_f = f_f * fade
     f_v, _, close = _avoid(p, q, None if all_in else pres, v=v)
     f_f = f_f + f_v
     neighbour = np.minimum(neighbour, close)
@@ -214,86 +222,14 @@ def energy(
     return float(np.sum(u_a + u_r + 0.5 * u_f + kin) + 0.5 * np.sum(u_v[pres]))
 
 
-def _settled(
-    p: ControlParams,
-    q: FloatArray,
-    pres: BoolArray,
-    rows: IntArray,
-    goal: FloatArray,
-    near_ball: bool = True,
-) -> BoolArray:
-    """(K,) for the vehicles ``rows`` pulled to ``goal`` (K, 3): settled at an equilibrium
-    held by an obstacle: within P_o of a ball (unless not ``near_ball``), net force |F_a + F_r + F_f| (no escape, no
-    damping) <= settled_force_m_s2, no contact (clearance > 0, every present vehicle at
-    least min_separation away). Speed is the caller's test."""
-    qr = q[rows]
-    f_r, _, clear = _repulse(
-        p,
-        qr,
-        goal=goal,
-        with_potential=False,
-        gnron_rows=p.leader_mask[rows],
-    )
-    pq = np.where(pres[:, None], q, 0.0)
-    diff = qr[:, None, :] - pq[None, :, :]
-    r = np.sqrt(np.einsum("kjx,kjx->kj", diff, diff))
-    e_r = (p.adjacency & pres[None, :])[rows]
-    rs = np.where(e_r, np.maximum(r, 1e-3), 1.0)
-    d2 = p.d_des_m[rows] ** 2
-    coef = np.where(e_r, p.k_a * (d2 / (rs * rs) - 1.0) / rs, 0.0)
-    f_v, _, _ = _avoid(p, q, pres)
-    net = (
-        attraction(qr, goal, p.k_t, p.d_star_m)
-        + f_r
-        + np.einsum("kj,kjx->kx", coef, diff)
-        + f_v[rows]
-    )
-    others = pres[None, :] & (np.arange(p.n)[None, :] != rows[:, None])
-    sep = np.where(others, r, np.inf).min(axis=1, initial=np.inf)
-    out: BoolArray = (
-        (np.einsum("kx,kx->k", net, net) <= p.settled_force_m_s2**2)
-        & ((clear <= p.p_o_m) | (not near_ball))
-        & (clear > 0.0)
-        & (sep >= p.min_separation_m)
-    )
-    return out
-
-
 def slot_status(
     p: ControlParams, q: FloatArray, v: FloatArray, present: BoolArray | None = None
 ) -> tuple[BoolArray, BoolArray]:
-    """(in_slot, obstructed), both (N,) bool, for the present followers (leader row False).
-
-    A follower is in its slot when its error ||q_i - s_i|| <= slot tolerance, or when its slot
-    is obstructed and it has settled at the equilibrium the obstacle allows (``obstructed``
-    True for those): the slot's clearance to the nearest ball surface (minus the vehicle
-    radius) is within the influence range P_o, so an exact slot is not an equilibrium; the
-    follower is slow (|v_i| <= goal speed) and settled (``_settled``: within P_o of a ball,
-    net force |F_a + F_r + F_f| <= ``tolerances.settled_force_m_s2``, no contact).
-    The expensive part runs only for the slow followers outside the slot tolerance.
-    """
-    pres = _present(p, present)
-    err = tracking_errors(p, q)
-    follower = pres & ~p.leader_mask
-    ok = follower & (err <= p.slot_tolerance_m)
-    obstructed = np.zeros(p.n, dtype=bool)
-    rest = np.flatnonzero(follower & ~ok)
-    if rest.size == 0 or p.m == 0 or not pres[p.leader]:
-        return ok, obstructed
-    rest = rest[np.einsum("ik,ik->i", v[rest], v[rest]) <= p.goal_speed_m_s**2]
-    if rest.size == 0:
-        return ok, obstructed
-    slots = q[p.leader][None, :] + p.offsets_m[rest]
-    _, _, slot_clear = _repulse(
-        p,
-        slots,
-        with_potential=False,
-    )
-    keep = slot_clear <= p.p_o_m
-    rest, slots = rest[keep], slots[keep]
-    if rest.size:
-        obstructed[rest[_settled(p, q, pres, rest, slots)]] = True
-    return ok | obstructed, obstructed
+    """(in_slot, obstructed), both (N,) bool, for the present followers (leader row False):
+    the follower half of ``companion.core.arrival.arrival`` (the one rule; see there)."""
+    a = arrival(p, q, v, present)
+    follower = ~p.leader_mask
+    return a.in_place & follower, a.obstructed & follower
 
 
 def leader_arrived(
@@ -304,44 +240,19 @@ def leader_arrived(
     *,
     displaced: bool = False,
 ) -> bool:
-    """The leader is present, slower than goal speed and within the goal radius of the
-    target; with ``displaced`` (some follower ended at an obstructed slot, which pulls the
-    whole formation off through the formation forces) also when it is within d* of the target
-    and settled there (``_settled``: small net force, no contact; the formation holds it)."""
-    pres = _present(p, present)
-    lead = p.leader
-    if not pres[lead]:
-        return False
-    if float(v[lead] @ v[lead]) > p.goal_speed_m_s**2:
-        return False
-    d = q[lead] - p.target_m
-    d2 = float(d @ d)
-    if d2 <= p.goal_radius_m**2:
-        return True
-    if not displaced or d2 > p.d_star_m**2 or p.m == 0:
-        return False
-    rows = np.array([lead])
-    return bool(_settled(p, q, pres, rows, p.target_m[None, :], near_ball=False)[0])
+    """The leader half of ``arrival``: present, slow, within the goal radius of the target (or,
+    when the target itself is obstructed, at its nearest reachable point). ``displaced`` is
+    accepted for old callers and ignored: the leader no longer gives way to its followers near
+    the target (its formation force fades out within d*), so it must be at the target."""
+    del displaced
+    return bool(arrival(p, q, v, present).in_place[p.leader])
 
 
 def arrived(
     p: ControlParams, q: FloatArray, v: FloatArray, present: BoolArray | None = None
 ) -> bool:
-    """The one success test: every present follower is in its slot (``slot_status``: within
-    the slot tolerance, or settled at the equilibrium an obstructed slot allows) and the
-    leader has arrived (``leader_arrived``: at the target and slow, or, when a follower's slot
-    is obstructed, settled within d* of the target)."""
-    pres = _present(p, present)
-    lead = p.leader
-    if not pres[lead] or float(v[lead] @ v[lead]) > p.goal_speed_m_s**2:
-        return False
-    d = q[lead] - p.target_m
-    if float(d @ d) > max(p.d_star_m, p.goal_radius_m) ** 2:
-        return False
-    in_slot, obstructed = slot_status(p, q, v, pres)
-    if not bool(np.all(in_slot[pres & ~p.leader_mask])):
-        return False
-    return leader_arrived(p, q, v, pres, displaced=bool(obstructed.any()))
+    """The one success test: ``arrival(p, q, v, present).arrived``."""
+    return arrival(p, q, v, present).arrived
 
 
 def tracking_errors(p: ControlParams, q: FloatArray) -> FloatArray:

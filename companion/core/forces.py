@@ -223,7 +223,7 @@ def formation(
     return force, pot, nearest
 
 
-# --- short-range repulsion between any two vehicles that are not graph neighbours --------
+# --- short-range repulsion between any two vehicles, whatever the graph -------------------
 
 
 _ALL_PAIRS_MAX = 96  # up to this many vehicles every pair is tested; beyond, a cell index
@@ -265,9 +265,8 @@ def avoidance(
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Khatib repulsion between vehicles: for a pair with range P = ``range_m[i, j]`` > 0,
     rho = r_ij - 2 r_vehicle - b (clamped >= rho_min), F_i = k_v (1/rho - 1/P)/rho^2 (q_i - q_j)/r
-    for rho <= P (and -F_i on j). ``range_m`` (N, N) symmetric: 0 for graph neighbours (the
-    formation force keeps those apart) and on the diagonal; ``scan_m`` >= every
-    2 r_vehicle + P. Absent vehicles (``present`` False) take no part.
+    for rho <= P (and -F_i on j). ``range_m`` (N, N) symmetric, 0 on the diagonal (and for a
+    pair that should feel nothing); ``scan_m`` >= every 2 r_vehicle + P. Absent vehicles (``present`` False) take no part.
 
     b = c^2 / (4 a) is the distance two vehicles closing at c = -(v_i - v_j).n_ij need to stop
     when each brakes at a = ``brake_m_s2`` (given with ``v`` (N, 3)): a saturated command
@@ -297,7 +296,9 @@ def avoidance(
         i, j = i[both], j[both]
     diff = np.take(q, i, axis=0) - np.take(q, j, axis=0)
     r = np.sqrt(np.einsum("kx,kx->k", diff, diff))
-    near = r < reach
+    near = np.flatnonzero(r < reach)
+    if near.size == 0:
+        return force, pot, nearest
     i, j, r, diff = i[near], j[near], r[near], diff[near]
     close = r < scan_m
     np.minimum.at(nearest, i[close], r[close])

@@ -47,7 +47,6 @@ def control_params(
     n = len(mission.vehicles)
     d_des = pair_distances(off)
     avoid = np.minimum(g.p_v_m, np.maximum(d_des - 2.0 * lim.vehicle_radius_m, 0.0))
-    avoid[adj] = 0.0
     np.fill_diagonal(avoid, 0.0)
     tol = np.full(n, max(tol_.slot_tolerance_m, esc.follower_min_error_m))
     tol[mission.leader_index] = tol_.goal_radius_m

@@ -163,8 +163,9 @@ def simulate(
     period = 1.0 / sim.sample_hz
     next_sample = 0.0
     arrived_since: float | None = None
-    # arrived() accepts a leader up to d* off when an obstructed slot displaces the formation
+    # arrival is only looked at with the leader within d* of the target (cheap gate)
     goal_r2 = max(p.goal_radius_m, p.d_star_m) ** 2
+    slow2 = p.goal_speed_m_s**2  # arrival needs every vehicle at rest: test that first (cheap)
     best = float(np.linalg.norm(q[lead] - target))
     best_t = 0.0
     progress_min = mission.escape.progress_min_m
@@ -186,7 +187,11 @@ def simulate(
         min_sep = min(min_sep, sep)
         d = q[lead] - target
         dist2 = float(d @ d)
-        if dist2 <= goal_r2 and arrived(p, q, v):
+        if (
+            dist2 <= goal_r2
+            and float(np.einsum("ik,ik->i", v, v).max()) <= slow2
+            and arrived(p, q, v)
+        ):
             if arrived_since is None:
                 arrived_since = t
             if t - arrived_since >= mission.tolerances.settle_s - eps:

@@ -54,9 +54,9 @@ class ControlParams:
     offsets_m:     (N, 3) slot offsets from the leader rotated into ENU [m] (leader row = 0)
     adjacency:     (N, N) bool, symmetric, False diagonal: graph edges (eq. 2)
     d_des_m:       (N, N) desired pair distances ||o_i - o_j|| [m]
-    avoid_range_m: (N, N) range P_v of the repulsion between two vehicles that are not graph
-                   neighbours: min(gains.p_v_m, d_ij - 2 r_vehicle) (so a formation on its
-                   slots feels none), 0 for neighbours (the formation force separates them)
+    avoid_range_m: (N, N) range P_v of the short-range repulsion between any two vehicles
+                   (graph neighbours or not): min(gains.p_v_m, d_ij - 2 r_vehicle), so a
+                   formation on its slots feels none
     centers_m:     (M, 3) obstacle centres [m]; radii_m (M,) obstacle radii [m], in the cell
                    order of ``obstacle_grid`` (not in mission order)
     preferred_m:   (3,) unit ENU direction used to break exact symmetry (formation left)
@@ -71,7 +71,7 @@ class ControlParams:
     d_des_m: FloatArray
     d_des_max_m: float  # largest desired pair distance [m]
     k_v: float  # vehicle-vehicle repulsion gain [m^4/s^2]
-    avoid_range_m: FloatArray  # (N, N) its range per pair (0: graph neighbours, diagonal) [m]
+    avoid_range_m: FloatArray  # (N, N) its range per pair (0 on the diagonal) [m]
     avoid_scan_m: float  # pairs closer than this are looked at (2 r_vehicle + max range) [m]
     centers_m: FloatArray
     radii_m: FloatArray
@@ -171,8 +171,9 @@ class ControlOutput:
     u:            saturated command (|u| <= a_max, direction kept)
     f_attract:    attraction to goal (target for the leader, slot for followers)
     f_repulse:    sum of obstacle repulsions (with the GNRON factor when on)
-    f_formation:  sum of pairwise formation forces over graph edges, plus the short-range
-                  repulsion between vehicles that are not neighbours (``avoidance``)
+    f_formation:  sum of pairwise formation forces over graph edges (fading out as the leader
+                  comes within d* of the target), plus the short-range repulsion between any
+                  two vehicles (``avoidance``)
     f_escape:     rotating field (zero when inactive)
     f_damping:    -k_d v (leader) or -k_d (v - v_L) (followers)
     goal_m:       (N, 3) where each vehicle is pulled to [m]

@@ -194,7 +194,7 @@ class Gains(_Model):
     eta: NonNegNum = 0.3  # stall threshold on the resultant force (eq. 14) [m/s^2]
     d_star_m: PosNum = 5.0  # attraction turns conic beyond this distance [m]
     rho_min_m: PosNum = 0.05  # clearance clamp in the repulsion [m]
-    # vehicle-vehicle repulsion between any two vehicles that are not graph neighbours
+    # short-range repulsion between any two vehicles, whatever the graph
     k_v: NonNegNum = 200.0  # U = 1/2 k_v (1/rho - 1/P_v)^2, rho = r - 2 r_vehicle [m^4/s^2]
     p_v_m: PosNum = 4.0  # its range P_v (surface distance, capped per pair by the slots) [m]
     gnron: Gnron | None = Gnron()

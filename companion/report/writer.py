@@ -6,7 +6,7 @@ import json
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -15,6 +15,9 @@ from companion.report.datafile import save_csv, save_trajectory
 from companion.report.metrics import Scene, compute_summary
 from companion.report.plots import write_plots
 from companion.report.trajectory import BoolArray, Trajectory
+
+if TYPE_CHECKING:
+    from companion.core.arrival import Arrival
 
 SUMMARY_VERSION = 1
 SIGNIFICANT_DIGITS = 6  # of every float in summary.json (mm on km, 1e-6 of a ratio)
@@ -60,24 +63,58 @@ def arrived_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
     )
 
 
-def obstructed_slots(trajectory: Trajectory, mission: Mission) -> list[str]:
-    """Followers that ended (last sample) at an obstructed slot: outside the slot tolerance
-    but settled at the equilibrium the obstacle allows (companion.core.control.slot_status).
-
-    Vehicles without finite data in the last sample are left out (not present).
-    """
-    from companion.core.control import slot_status
+def _final_arrival(trajectory: Trajectory, mission: Mission) -> Arrival | None:
+    """The core's arrival verdict on the last sample (vehicles without finite data absent)."""
+    from companion.core.arrival import arrival
     from companion.core.params import control_params
 
     if trajectory.n_samples == 0:
-        return []
+        return None
     q = trajectory.q_m[-1]
     v = trajectory.v_m_s[-1]
     present = np.isfinite(q).all(axis=1) & np.isfinite(v).all(axis=1)
     qz = np.where(present[:, None], q, 0.0)
     vz = np.where(present[:, None], v, 0.0)
-    _, obstructed = slot_status(control_params(mission), qz, vz, present)
-    return [trajectory.vehicle_ids[i] for i in np.flatnonzero(obstructed)]
+    return arrival(control_params(mission), qz, vz, present)
+
+
+def obstructed_slots(trajectory: Trajectory, mission: Mission) -> list[str]:
+    """Followers that ended (last sample) at an obstructed slot: outside the slot tolerance
+    but at the nearest point the obstacle lets them reach (companion.core.arrival)."""
+    a = _final_arrival(trajectory, mission)
+    if a is None:
+        return []
+    lead = mission.leader_index
+    return [trajectory.vehicle_ids[i] for i in np.flatnonzero(a.obstructed) if i != lead]
+
+
+def obstructed_details(
+    a: Arrival | None, trajectory: Trajectory, mission: Mission
+) -> list[dict[str, Any]]:
+    """Each goal that ended obstructed: who, the residual, the allowance and why."""
+    if a is None:
+        return []
+    lead = mission.leader_index
+    out = []
+    for i in np.flatnonzero(a.obstructed):
+        what = "target" if i == lead else "slot"
+        out.append(
+            {
+                "vehicle": trajectory.vehicle_ids[i],
+                "goal": what,
+                "residual_m": float(a.residual_m[i]),
+                "allowed_m": float(a.allowed_m[i]),
+                "goal_clearance_m": float(a.goal_clearance_m[i]),
+                "reachable_point_m": [float(x) for x in a.reachable_m[i]],
+                "why": (
+                    f"the {what} is {a.goal_clearance_m[i]:.2f} m from an obstacle surface, where "
+                    "its repulsion outweighs the attraction within the tolerance; the vehicle "
+                    f"sits between the {what} and the nearest reachable point "
+                    f"{a.allowed_m[i]:.2f} m away"
+                ),
+            }
+        )
+    return out
 
 
 def build_summary(
@@ -104,7 +141,12 @@ def build_summary(
         "escape_method": mission.escape.method,
     }
     summary.update(metrics)
-    summary["obstructed_slots"] = obstructed_slots(trajectory, mission)
+    final = _final_arrival(trajectory, mission)
+    summary["strict_reached"] = bool(final is not None and final.strict)
+    summary["obstructed_slots"] = [
+        d["vehicle"] for d in obstructed_details(final, trajectory, mission) if d["goal"] == "slot"
+    ]
+    summary["obstructed"] = obstructed_details(final, trajectory, mission)
     summary["wall_time_s"] = float(wall_time_s)
     sim = summary["sim_time_s"]
     summary["realtime_factor"] = sim / wall_time_s if wall_time_s > 0 else None

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from companion.core import EscapeState, control_params, control_step, slot_status
+from companion.core import EscapeState, arrival, control_params, control_step, slot_status
 from companion.core.simulator import SimResult, simulate
 from companion.core.types import ControlParams
 from companion.report.writer import build_summary
@@ -165,3 +165,67 @@ def test_a_follower_with_a_ball_beside_it_is_not_let_off_its_slot() -> None:
     # the ball 4 m to F1's side does not hold the formation back: no escape (letting every
     # follower near a ball escape tangles them among the balls)
     assert not _follower_escapes_behind_a_ball(ball_near_leader=False, ball_m=(19.02, -19.0, 30.0))
+
+
+# ---------------------------------------------------------------- the honest rule (issue 11)
+
+
+def test_obstructed_slot_summary_gives_strict_result_residual_and_why(
+    obstructed_run: tuple[Any, SimResult],
+) -> None:
+    m, r = obstructed_run
+    summary = build_summary(m, r.trajectory, wall_time_s=1.0, reached=r.reached)
+    assert summary["reached"] and not summary["strict_reached"]
+    (entry,) = summary["obstructed"]
+    assert entry["vehicle"] == "F1" and entry["goal"] == "slot"
+    assert entry["residual_m"] <= entry["allowed_m"] + m.tolerances.slot_tolerance_m
+    assert entry["residual_m"] > m.tolerances.slot_tolerance_m
+    assert entry["goal_clearance_m"] < m.gains.p_o_m and "obstacle" in entry["why"]
+    # the leader is AT the target: a follower held off its slot no longer drags it away
+    assert summary["final_distance_to_target_m"] <= m.tolerances.goal_radius_m
+
+
+def test_verdict_does_not_depend_on_how_long_it_waits() -> None:
+    verdicts = []
+    for settle_s in (2.0, 12.0):
+        m = make_mission(obstacles=NEAR_SLOT, tolerances={"settle_s": settle_s})
+        r = simulate(m.with_escape("rotating"))
+        s = build_summary(m, r.trajectory, wall_time_s=1.0, reached=r.reached)
+        verdicts.append((r.reached, r.stop_reason, s["obstructed_slots"], s["strict_reached"]))
+    assert verdicts[0] == verdicts[1] == (True, "arrived", ["F1"], False)
+
+
+def test_a_follower_stuck_behind_a_ball_far_from_its_slot_has_not_arrived() -> None:
+    """Issue 11: plain APF exited 0 with a follower 12.8 m behind a ball from its slot. The
+    ball may even reach the slot: the allowance is the segment slot -> nearest reachable point,
+    not 'wherever the follower stopped'."""
+    ball = {"center_m": [91.34, -9.0, 30.0], "radius_m": 3.0}  # surface 1 m from F1's slot
+    p = control_params(make_mission(obstacles={"balls": [ball]}))
+    goal = p.target_m + p.offsets_m
+    q = goal.copy()
+    q[1] = [91.34, -16.0, 30.0]  # behind the ball, 11 m from its slot
+    a = arrival(p, q, np.zeros_like(q))
+    assert a.blocked[1] and not a.in_place[1] and not a.arrived
+    assert a.allowed_m[1] < 6.0  # about 4 m: far short of the 11 m it is off
+    # at its nearest reachable point it counts, and says so
+    q[1] = a.reachable_m[1]
+    a2 = arrival(p, q, np.zeros_like(q))
+    assert a2.arrived and a2.obstructed[1] and not a2.strict
+
+
+def test_leader_must_be_at_the_target() -> None:
+    """Followers in place, leader 1.39 m past the target: not arrived (it is not obstructed:
+    with GNRON the target stays an equilibrium even next to a ball)."""
+    p = control_params(make_mission(obstacles=NEAR_SLOT))
+    q = p.target_m + p.offsets_m
+    q[0] = p.target_m + [1.39, 0.0, 0.0]
+    q[1:] = q[0] + p.offsets_m[1:]
+    a = arrival(p, q, np.zeros_like(q))
+    assert not a.in_place[0] and not a.blocked[0] and not a.arrived
+    q[0] = p.target_m + [0.6, 0.0, 0.0]
+    q[1:] = q[0] + p.offsets_m[1:]
+    q[1] += [0.0, 1.0, 0.0]  # pushed 1 m off its slot by the ball: between slot and p*
+    a = arrival(p, q, np.zeros_like(q))
+    assert a.arrived and a.obstructed[1] and not a.strict
+    q[1] = a.reachable_m[1] + [0.0, 1.0, 0.0]  # 1 m beyond its nearest reachable point
+    assert not arrival(p, q, np.zeros_like(q)).arrived

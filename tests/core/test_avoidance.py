@@ -39,7 +39,7 @@ def test_avoidance_is_minus_gradient_and_pushes_apart() -> None:
     np.testing.assert_array_equal(f[3], 0.0)  # far away: nothing
     assert nearest[0] == pytest.approx(float(np.linalg.norm(q[0] - q[1])))
     assert np.isinf(nearest[3])
-    rng[0, 1] = rng[1, 0] = 0.0  # graph neighbours: the formation force separates them
+    rng[0, 1] = rng[1, 0] = 0.0  # a pair with no range feels nothing of each other
     f2, _, _ = avoidance(q, rng, **kw)
     assert float(np.linalg.norm(f2[0] - f[0])) > 1.0
 
@@ -54,15 +54,34 @@ def test_close_pairs_from_the_cell_index_list_every_close_pair() -> None:
     assert len(got) < 400 * 399 // 4  # pruned
 
 
-def test_non_neighbours_repel_only_inside_their_range() -> None:
-    """leader_star: two followers are not neighbours; their range stops short of their slot
-    distance, so a formation on its slots feels no avoidance at all."""
+def test_every_pair_repels_only_inside_its_range() -> None:
+    """Every pair, neighbours or not (near the target the formation forces fade out), has a
+    range that stops short of its slot distance: a formation on its slots feels none."""
     p = control_params(make_mission(graph={"kind": "leader_star"}))
-    f1, f2 = 1, 2
-    assert p.avoid_range_m[f1, f2] == pytest.approx(min(4.0, 10.0 - 1.0))
-    assert p.avoid_range_m[0, f1] == 0.0  # a graph edge
-    full = control_params(make_mission())
-    assert not full.avoid_range_m.any() and full.avoid_scan_m == 0.0
+    assert p.avoid_range_m[1, 2] == pytest.approx(min(4.0, 10.0 - 1.0))
+    assert p.avoid_range_m[0, 1] == pytest.approx(4.0)
+    assert not p.avoid_range_m.diagonal().any()
+    tight = control_params(
+        make_mission(
+            formation={
+                "slots": [
+                    {"vehicle": "F1", "offset_m": [-3.0, 0.0, 0.0]},
+                    {"vehicle": "F2", "offset_m": [-6.0, 0.0, 0.0]},
+                ]
+            }
+        )
+    )
+    assert tight.avoid_range_m[0, 1] == pytest.approx(3.0 - 1.0)
+    q = tight.target_m + tight.offsets_m
+    f, _, _ = avoidance(
+        q,
+        tight.avoid_range_m,
+        k_v=tight.k_v,
+        scan_m=tight.avoid_scan_m,
+        vehicle_radius=0.5,
+        rho_min=0.05,
+    )
+    np.testing.assert_allclose(f, 0.0, atol=1e-12)
 
 
 def _crossing(k_v: float) -> dict[str, Any]:

@@ -1,0 +1,166 @@
+"""The one arrival rule: every vehicle at rest at its goal, or at the nearest point an obstacle
+lets it reach (pure; the simulator, the report and the companions all call ``arrival``).
+
+A vehicle's goal g is the target (leader) or its slot s_i = q_L + R(psi) o_i (follower); its
+tolerance is ``goal_radius_m`` or ``slot_tolerance_m``. Strictly in place: ||q - g|| <= tolerance.
+The goal is *obstructed* only when an obstacle really prevents it: the repulsion at g is larger
+than the attraction can oppose within the tolerance (||F_r(g)|| > k_t * tolerance), so no
+equilibrium lies within the tolerance. Its nearest reachable point p* is then where the
+attraction to g balances the repulsion on the ray from g along F_r(g) (found by bisection), and
+the vehicle counts as in place when it sits on the segment from g to p* (the formation forces of
+neighbours on their slots hold a follower a little nearer its slot than p*), within the
+tolerance. So the allowance is bounded by the geometry (||p* - g||), never by a force
+threshold, and does not depend on how long the vehicle has waited. Every vehicle must also be
+slower than ``goal_speed_m_s``. With the leader's GNRON factor the target is never obstructed
+for the leader (sigma(0) = 0): the leader must be at the target.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.forces import attraction, repulsion
+from companion.core.types import BoolArray, ControlParams, FloatArray
+
+_BISECT = 24  # 2 P_o / 2^24: micrometres
+
+
+@dataclass(frozen=True, slots=True)
+class Arrival:
+    """The verdict for one state (rows of absent vehicles are False / NaN).
+
+    arrived:      the leader and every present follower in place (requires the leader present)
+    strict:       the same with no obstructed allowance (every vehicle within its tolerance)
+    in_place:     (N,) in place, strictly or at its obstructed goal's reachable point; slow
+    obstructed:   (N,) in place only thanks to an obstructed goal (outside its tolerance)
+    blocked:      (N,) its goal is obstructed (looked at for the slow vehicles outside their
+                  tolerance only)
+    residual_m:   (N,) distance to its goal ||q - g|| [m]
+    allowed_m:    (N,) ||p* - g|| for blocked goals, else 0 [m]
+    reachable_m:  (N, 3) p* for blocked goals (NaN otherwise) [m]
+    goal_clearance_m: (N,) obstacle clearance of the goal (minus vehicle radius; inf if no
+                  ball within P_o) [m]
+    """
+
+    arrived: bool
+    strict: bool
+    in_place: BoolArray
+    obstructed: BoolArray
+    blocked: BoolArray
+    residual_m: FloatArray
+    allowed_m: FloatArray
+    reachable_m: FloatArray
+    goal_clearance_m: FloatArray
+
+
+def _rep(
+    p: ControlParams, x: FloatArray, goal: FloatArray, lead_rows: BoolArray
+) -> tuple[FloatArray, FloatArray]:
+    f, _, clear = repulsion(
+        x,
+        p.centers_m,
+        p.radii_m,
+        k_r=p.k_r,
+        p_o=p.p_o_m,
+        rho_min=p.rho_min_m,
+        vehicle_radius=p.vehicle_radius_m,
+        goal=goal,
+        gnron_n=p.gnron_n,
+        gnron_s0=p.gnron_s0_m,
+        with_potential=False,
+        grid=p.obstacle_grid,
+        gnron_rows=lead_rows,
+    )
+    return f, clear
+
+
+def reachable_points(
+    p: ControlParams, goal: FloatArray, tol_m: FloatArray, lead_rows: BoolArray
+) -> tuple[BoolArray, FloatArray, FloatArray]:
+    """For K goals (K, 3) with tolerances (K,): (blocked (K,), p* (K, 3), goal clearance (K,)).
+
+    ``lead_rows`` (K,) marks the leader's target (its repulsion carries the GNRON factor).
+    """
+    k = goal.shape[0]
+    reach = np.full((k, 3), np.nan)
+    if p.m == 0 or k == 0:
+        return np.zeros(k, dtype=bool), reach, np.full(k, np.inf)
+    f0, clear = _rep(p, goal, goal, lead_rows)
+    push = np.sqrt(np.einsum("kx,kx->k", f0, f0))
+    blocked = push > p.k_t * tol_m
+    if not blocked.any():
+        return blocked, reach, clear
+    rows = np.flatnonzero(blocked)
+    g = goal[rows]
+    d = f0[rows] / push[rows, None]
+    lo = np.zeros(rows.size)
+    hi = np.full(rows.size, 2.0 * p.p_o_m)
+    for _ in range(_BISECT):
+        mid = 0.5 * (lo + hi)
+        x = g + mid[:, None] * d
+        f_r, _ = _rep(p, x, g, lead_rows[rows])
+        net = np.einsum("kx,kx->k", attraction(x, g, p.k_t, p.d_star_m) + f_r, d)
+        out = net > 0.0  # still pushed outward: the balance lies farther out
+        lo = np.where(out, mid, lo)
+        hi = np.where(out, hi, mid)
+    reach[rows] = g + (0.5 * (lo + hi))[:, None] * d
+    return blocked, reach, clear
+
+
+def _segment_distance(q: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+    """(K,) distance from each q to the segment a-b."""
+    ab = b - a
+    t = np.einsum("kx,kx->k", q - a, ab) / np.maximum(np.einsum("kx,kx->k", ab, ab), 1e-18)
+    foot = a + np.clip(t, 0.0, 1.0)[:, None] * ab
+    out: FloatArray = np.linalg.norm(q - foot, axis=1)
+    return out
+
+
+def arrival(
+    p: ControlParams, q: FloatArray, v: FloatArray, present: BoolArray | None = None
+) -> Arrival:
+    """The arrival verdict at one state (q, v (N, 3); ``present`` (N,), default all)."""
+    pres = p.all_present if present is None else np.asarray(present, dtype=bool)
+    n, lead = p.n, p.leader
+    nan = np.full(n, np.nan)
+    if not pres[lead]:
+        no = np.zeros(n, dtype=bool)
+        return Arrival(False, False, no, no, no, nan, np.zeros(n), np.full((n, 3), np.nan), nan)
+    qz = np.where(pres[:, None], q, 0.0)
+    vz = np.where(pres[:, None], v, 0.0)
+    goal = qz[lead][None, :] + p.offsets_m
+    goal[lead] = p.target_m
+    tol = np.full(n, p.slot_tolerance_m)
+    tol[lead] = p.goal_radius_m
+    resid = np.where(pres, np.linalg.norm(qz - goal, axis=1), np.nan)
+    slow = np.einsum("ik,ik->i", vz, vz) <= p.goal_speed_m_s**2
+    strict = pres & slow & (resid <= tol)
+    blocked = np.zeros(n, dtype=bool)
+    obstructed = np.zeros(n, dtype=bool)
+    allowed = np.zeros(n)
+    reach = np.full((n, 3), np.nan)
+    clear = np.full(n, np.inf)
+    rest = np.flatnonzero(pres & slow & ~strict)
+    if rest.size and p.m:
+        b, r, c = reachable_points(p, goal[rest], tol[rest], p.leader_mask[rest])
+        blocked[rest], reach[rest], clear[rest] = b, r, c
+        hit = rest[b]
+        if hit.size:
+            allowed[hit] = np.linalg.norm(reach[hit] - goal[hit], axis=1)
+            on = _segment_distance(qz[hit], goal[hit], reach[hit]) <= tol[hit]
+            obstructed[hit[on]] = True
+    in_place = strict | obstructed
+    everyone = bool(np.all(in_place[pres]))
+    return Arrival(
+        arrived=everyone,
+        strict=bool(np.all(strict[pres])),
+        in_place=in_place,
+        obstructed=obstructed,
+        blocked=blocked,
+        residual_m=resid,
+        allowed_m=allowed,
+        reachable_m=reach,
+        goal_clearance_m=clear,
+    )
