@@ -3,9 +3,9 @@ lets it reach (pure; the simulator, the report and the companions all call ``arr
 
 A vehicle's goal g is the target (leader) or its slot s_i = q_L + R(psi) o_i (follower); its
 tolerance is ``goal_radius_m`` or ``slot_tolerance_m``. Strictly in place: ||q - g|| <= tolerance.
-The goal is *obstructed* only when an obstacle really prevents it: the repulsion at g is larger
-than the attraction can oppose within the tolerance (||F_r(g)|| > k_t * tolerance), so no
-equilibrium lies within the tolerance. Its nearest reachable point p* is then where the
+The goal is *obstructed* only when an obstacle really prevents it: g lies inside a ball, or the
+repulsion at g is larger than the attraction can oppose within the tolerance
+(||F_r(g)|| > k_t * tolerance), so no equilibrium lies within the tolerance. Its nearest reachable point p* is then where the
 attraction to g balances the repulsion on the ray from g along F_r(g) (found by bisection), and
 the vehicle counts as in place when it sits on the segment from g to p* (the formation forces of
 neighbours on their slots hold a follower a little nearer its slot than p*), within the
@@ -77,11 +77,17 @@ def _rep(
 
 
 def reachable_points(
-    p: ControlParams, goal: FloatArray, tol_m: FloatArray, lead_rows: BoolArray
+    p: ControlParams,
+    goal: FloatArray,
+    tol_m: FloatArray,
+    lead_rows: BoolArray,
+    toward: FloatArray,
 ) -> tuple[BoolArray, FloatArray, FloatArray]:
     """For K goals (K, 3) with tolerances (K,): (blocked (K,), p* (K, 3), goal clearance (K,)).
 
-    ``lead_rows`` (K,) marks the leader's target (its repulsion carries the GNRON factor).
+    ``lead_rows`` (K,) marks the leader's target (its repulsion carries the GNRON factor);
+    ``toward`` (K, 3): the vehicles' positions, whose side is taken when the goal lies inside a
+    ball (every way out is then as good) or the repulsion there has no direction.
     """
     k = goal.shape[0]
     reach = np.full((k, 3), np.nan)
@@ -89,12 +95,17 @@ def reachable_points(
         return np.zeros(k, dtype=bool), reach, np.full(k, np.inf)
     f0, clear = _rep(p, goal, goal, lead_rows)
     push = np.sqrt(np.einsum("kx,kx->k", f0, f0))
-    blocked = push > p.k_t * tol_m
+    inside = clear <= 0.0  # a goal inside an obstacle is always obstructed
+    blocked = (push > p.k_t * tol_m) | inside
     if not blocked.any():
         return blocked, reach, clear
     rows = np.flatnonzero(blocked)
     g = goal[rows]
-    d = f0[rows] / push[rows, None]
+    side = toward[rows] - g
+    # inside a ball every way out is as near: the vehicle's side is the one it took
+    free = (push[rows] <= 1e-9) | inside[rows]
+    dirn = np.where(free[:, None], side, f0[rows])
+    d = dirn / np.maximum(np.linalg.norm(dirn, axis=1), 1e-12)[:, None]
     lo = np.zeros(rows.size)
     hi = np.full(rows.size, 2.0 * p.p_o_m)
     for _ in range(_BISECT):
@@ -144,7 +155,7 @@ def arrival(
     clear = np.full(n, np.inf)
     rest = np.flatnonzero(pres & slow & ~strict)
     if rest.size and p.m:
-        b, r, c = reachable_points(p, goal[rest], tol[rest], p.leader_mask[rest])
+        b, r, c = reachable_points(p, goal[rest], tol[rest], p.leader_mask[rest], qz[rest])
         blocked[rest], reach[rest], clear[rest] = b, r, c
         hit = rest[b]
         if hit.size:

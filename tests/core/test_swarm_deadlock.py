@@ -110,3 +110,35 @@ def test_a_swarm_that_cannot_progress_ends_stalled_before_t_max() -> None:
     assert res.stop_reason == "stalled"
     assert res.sim_time_s < 400.0
     assert res.min_clearance_m > 0.0
+
+
+@pytest.mark.parametrize(
+    "ball",
+    [
+        {"center_m": [182.679492, 0.0, 30.0], "radius_m": 4.0},  # F4's final slot at its centre
+        {"center_m": [191.339746, -5.0, 30.0], "radius_m": 3.0},  # F1's final slot at its centre
+        {"center_m": [190.0, 0.0, 30.0], "radius_m": 5.0},  # between the front slots
+    ],
+    ids=["slot_F4_in_ball", "slot_F1_in_ball", "ball_behind_target"],
+)
+def test_final_formation_overlapping_a_ball_settles_without_orbiting(ball: dict[str, Any]) -> None:
+    """Issue 11: with the final formation overlapping a ball the rotating fields fired 58-68
+    times and the followers orbited for 200 s. Now the leader holds the target, the held-off
+    followers settle at their nearest free points and the run says so."""
+    from companion.report.simrun import run_simulation
+    from companion.report.writer import build_summary
+
+    d: dict[str, Any] = copy.deepcopy(yaml.safe_load(BASE.read_text(encoding="utf-8")))
+    d["target_m"] = [200.0, 0.0, 30.0]
+    d["obstacles"] = {"balls": [ball]}
+    d["limits"].pop("geofence")
+    d["sim"] = {"dt_s": 0.05, "t_max_s": 300.0}
+    run = run_simulation(parse_mission(d), "rotating")
+    s = build_summary(run.mission, run.trajectory, wall_time_s=1.0, **run.report_fields())
+    assert s["reached"] and s["collisions"] == 0
+    assert s["escape_activations"] <= 6
+    assert s["sim_time_s"] < 120.0
+    assert s["final_distance_to_target_m"] <= 1.0
+    assert s["obstructed_slots"] and not s["strict_reached"]
+    for entry in s["obstructed"]:
+        assert entry["residual_m"] <= entry["allowed_m"] + 0.5 + 1e-9
