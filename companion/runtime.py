@@ -15,7 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-from companion.core import leader_arrived, slot_status
+from companion.core import arrival
 from companion.core.params import control_params
 from companion.errors import CommandRejected, PeerError, UsageError, WaitTimeout
 from companion.fly.clocks import ClockOffsets
@@ -56,8 +56,7 @@ ARRIVAL_MARGIN = 0.8  # a companion's own arrival test uses 80 % of the mission'
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
 # a silent neighbour last seen in one of these may still be in the air: an obstacle
 _AIRBORNE_PHASES = frozenset(
-    p.value
-    for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
+    p.value for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
 ) | {Phase.PAUSED.value, Phase.RTL.value}
 
 
@@ -360,6 +359,7 @@ class Companion:
                 return 0.0
             k = int(np.searchsorted(np.cumsum(self.latency_hist), q / 100.0 * total))
             return (k + 0.5) * LATENCY_BIN_MS
+
         out: dict[str, object] = {
             "ticks": self.ticks,
             "overruns": self.overruns,
@@ -558,27 +558,23 @@ class Companion:
         p = self.params
         speed = float(np.linalg.norm(v))
         if m.phase is Phase.GO or m.phase is Phase.ARRIVED:
-            # the core's arrival rules, on this vehicle's view of the swarm: a follower at an
-            # obstructed slot counts once settled there, and then the leader may be displaced;
-            # on the measured states (the report's), not on the references, and with the
-            # tolerances shrunk by ARRIVAL_MARGIN: this view (neighbours a message old and
-            # extrapolated) differs from the report's time-aligned logs by a few centimetres,
-            # which on PX4 (errors near the 0.5 m tolerance) made the verdicts disagree
+            # the core's one arrival rule (companion.core.arrival, as in `iapf simulate`), on
+            # this vehicle's view of the swarm: a goal counts as obstructed only when an
+            # obstacle really holds the vehicle off it, at its nearest reachable point; on the
+            # measured states (the report's), not on the references, and with the tolerances
+            # shrunk by ARRIVAL_MARGIN: this view (neighbours a message old and extrapolated)
+            # differs from the report's time-aligned logs by a few centimetres, which on PX4
+            # (errors near the 0.5 m tolerance) made the verdicts disagree
             world, _ = self._world(now, q, v, reference=False)
             pa = dataclasses.replace(
                 p,
                 goal_radius_m=ARRIVAL_MARGIN * p.goal_radius_m,
                 slot_tolerance_m=ARRIVAL_MARGIN * p.slot_tolerance_m,
             )
-            if self.is_leader:
-                displaced = any(f is not None and f.online and f.obstructed for f in fstat)
-                self._in_slot = leader_arrived(
-                    pa, world.q_m, world.v_m_s, world.present, displaced=displaced
-                )
-            elif world.present[self.leader]:
-                in_slot, obstructed = slot_status(pa, world.q_m, world.v_m_s, world.present)
-                self._in_slot = bool(in_slot[self.index])
-                self._obstructed = bool(obstructed[self.index]) and self._in_slot
+            if world.present[self.leader]:
+                verdict = arrival(pa, world.q_m, world.v_m_s, world.present)
+                self._in_slot = bool(verdict.in_place[self.index])
+                self._obstructed = bool(verdict.obstructed[self.index])
             else:
                 self._in_slot = self._obstructed = False
         else:

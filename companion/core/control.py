@@ -102,6 +102,19 @@ def goals(p: ControlParams, q: FloatArray, present: BoolArray | None = None) -> 
     return out
 
 
+def formation_fade(p: ControlParams, q: FloatArray, present: BoolArray) -> float:
+    """How much of the formation force acts in full: 1 far out, fading linearly to 0 as the
+    leader comes within d* of the target, so that every vehicle then holds its own goal (a
+    follower held off an obstructed slot would otherwise pull the leader off the target, or
+    push a neighbour off a free slot). What fades is the pull and the spacing push of pairs
+    farther apart than ``keep_push_m``; the push inside it (``formation``'s F_k) and the
+    avoidance between every pair are never weakened."""
+    if not present[p.leader]:
+        return 1.0
+    to_t = q[p.leader] - p.target_m
+    return min(1.0, float(np.sqrt(to_t @ to_t)) / p.d_star_m)
+
+
 def control_step(
     p: ControlParams,
     q: FloatArray,
@@ -131,15 +144,15 @@ def control_step(
         gnron_rows=p.is_leader,
     )
     edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
-    f_f, _, neighbour = formation(q, edges, p.d_des_m, p.k_a, with_potential=False)
-    # the formation forces fade out as the leader comes within d* of the target: every vehicle
-    # then holds its own goal (a follower held off an obstructed slot would otherwise drag the
-    # leader and its neighbours off theirs); the avoidance (every pair) keeps them apart
-    if pres[p.leader]:
-        to_t = q[p.leader] - p.target_m
-        fade = min(1.0, float(np.sqrt(to_t @ to_t)) / p.d_star_m)
-        if fade < 1.0:
-            f_f = f_f * fade
+    f_f, _, neighbour = formation(
+        q,
+        edges,
+        p.d_des_m,
+        p.k_a,
+        with_potential=False,
+        fade=formation_fade(p, q, pres),
+        keep_m=p.keep_push_m,
+    )
     f_v, _, close = _avoid(p, q, None if all_in else pres, v=v)
     f_f = f_f + f_v
     neighbour = np.minimum(neighbour, close)

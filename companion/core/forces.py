@@ -200,8 +200,17 @@ def formation(
     k_a: float,
     r_floor: float = 1e-3,
     with_potential: bool = True,
+    fade: float = 1.0,
+    keep_m: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """F_i = sum_j -k_a (1 - d_ij^2/r^2) (q_i - q_j)/r over the edges (i, j), r = ||q_i - q_j||.
+
+    ``fade`` s in [0, 1) with ``keep_m`` (N, N) (a pair distance r_k <= d_ij; 0 for none)
+    blends each pair's force with its short-range part: F = s F_ij + (1 - s) F_k, where
+    F_k = k_a d_ij^2 (1/r^2 - 1/r_k^2) (q_i - q_j)/r for r < r_k, else 0 (the push shifted to
+    vanish at r_k: continuous, and growing without bound as r -> 0 like the push itself). So
+    at s = 0 the pull and the spacing push beyond r_k are gone and the push inside r_k stays.
+    The potential is always the unfaded one.
 
     ``edges`` (N, N) bool must be symmetric with a False diagonal (mask absent vehicles out
     before calling). Returns (force (N, 3), potential per vehicle (N,) = sum_j U_ij with
@@ -214,6 +223,11 @@ def formation(
     d2 = d_des * d_des
     inv = 1.0 / rs
     coef = np.where(edges, k_a * (d2 * inv * inv - 1.0) * inv, 0.0)
+    if fade < 1.0 and keep_m is not None:
+        close = edges & (r < keep_m)
+        rk = np.where(close, np.maximum(keep_m, r_floor), 1.0)
+        short = np.where(close, k_a * d2 * (inv * inv - 1.0 / (rk * rk)) * inv, 0.0)
+        coef = fade * coef + (1.0 - fade) * short
     force = np.einsum("ij,ijk->ik", coef, diff)
     if with_potential:
         pot = np.where(edges, k_a * (rs + d2 * inv - 2.0 * d_des), 0.0).sum(axis=1)

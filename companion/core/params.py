@@ -66,6 +66,7 @@ def control_params(
         d_des_max_m=float(d_des.max()),
         k_v=g.k_v,
         avoid_range_m=_frozen(avoid),
+        keep_push_m=_frozen(np.where(avoid > 0.0, avoid + 2.0 * lim.vehicle_radius_m, 0.0)),
         avoid_scan_m=(2.0 * lim.vehicle_radius_m + float(avoid.max())) if avoid.any() else 0.0,
         centers_m=_frozen(centers),
         radii_m=_frozen(radii),

@@ -73,6 +73,7 @@ class ControlParams:
     k_v: float  # vehicle-vehicle repulsion gain [m^4/s^2]
     avoid_range_m: FloatArray  # (N, N) its range per pair (0 on the diagonal) [m]
     avoid_scan_m: float  # pairs closer than this are looked at (2 r_vehicle + max range) [m]
+    keep_push_m: FloatArray  # (N, N) 2 r_vehicle + avoid range: the push inside never fades [m]
     centers_m: FloatArray
     radii_m: FloatArray
     obstacle_grid: ObstacleGrid | None

@@ -35,7 +35,7 @@ def test_a_follower_at_an_obstructed_slot_arrives_and_its_error_is_reported(
     assert "F1" in summary["obstructed_slots"]
     assert summary["collisions"] == 0
     err = r.trajectory.tracking_error_m[-1]
-    assert err[1] == pytest.approx(summary["final_tracking_error_m"])
+    assert err[1] == pytest.approx(summary["final_tracking_error_m"], rel=1e-5)  # 6 digits kept
 
 
 def _settled_state(p: ControlParams, r: SimResult) -> tuple[np.ndarray, np.ndarray]:

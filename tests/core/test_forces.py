@@ -110,6 +110,30 @@ def test_formation_attracts_far_repels_near_zero_at_desired() -> None:
             np.testing.assert_allclose(pot, 0.0, atol=1e-12)
 
 
+def test_faded_formation_keeps_the_short_range_push_in_full_strength_order() -> None:
+    """Near the target the pull and the spacing push fade; inside keep_m the push stays, is
+    continuous at keep_m, and grows without bound like the unfaded push as the pair closes."""
+    edges = np.array([[False, True], [True, False]])
+    d = np.array([[0.0, 10.0], [10.0, 0.0]])
+    keep = np.array([[0.0, 5.0], [5.0, 0.0]])
+
+    def push(gap: float, fade: float) -> float:
+        q = np.array([[0.0, 0.0, 0.0], [gap, 0.0, 0.0]])
+        return -float(formation(q, edges, d, 10.0, fade=fade, keep_m=keep)[0][0, 0])
+
+    assert push(20.0, 0.0) == 0.0  # no pull once faded out
+    assert push(7.0, 0.0) == 0.0  # no spacing push beyond keep_m
+    assert push(20.0, 0.5) == pytest.approx(0.5 * push(20.0, 1.0))
+    assert push(5.0 - 1e-6, 0.0) == pytest.approx(0.0, abs=1e-4)  # continuous at keep_m
+    gaps = [4.0, 3.0, 2.0, 1.0, 0.5]
+    faded = [push(g, 0.0) for g in gaps]
+    assert all(a < b for a, b in zip(faded, faded[1:], strict=False))  # grows as it closes
+    for g in gaps:  # the same unbounded 1/r^2 barrier, shifted by a constant
+        full = push(g, 1.0)
+        assert full - faded[gaps.index(g)] == pytest.approx(10.0 * (100.0 / 25.0 - 1.0))
+    assert push(0.5, 0.0) > 1000.0
+
+
 def test_saturation_keeps_direction_and_bounds_norm() -> None:
     x = np.array([[3.0, 4.0, 12.0], [0.1, -0.2, 0.0], [0.0, 0.0, 0.0]])
     s = saturate(x, 2.0)
