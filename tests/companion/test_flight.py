@@ -333,13 +333,14 @@ async def test_swarm_land_command_lands_every_vehicle(tmp_path: Path, mosquitto:
 
 
 async def test_obstructed_slot_arrives_on_the_stack_as_in_the_ideal_model(tmp_path: Path) -> None:
-    """A ball 3 m from F1's final slot holds it ~2 m off: the companions apply the core's
-    obstructed-slot rule (settled at the obstacle's equilibrium) and end the mission as arrived
-    instead of waiting for a slot they cannot reach; the report gives the true residual error.
+    """A ball 3 m from F1's final slot holds it ~2.5 m off: the companions apply the core's one
+    arrival rule (companion.core.arrival, as `iapf simulate` does: F1 sits between its slot and
+    the nearest point the ball lets it reach) and end the mission as arrived instead of waiting
+    for a slot they cannot reach; the leader holds the target (near it the formation's pull
+    fades, its short-range push does not); the report gives the true residual error and why.
     (The merged report re-checks arrival on the last samples; with followers creeping at the
     goal-speed threshold the two verdicts can still differ, so the exit status is not asserted.)
-    On the exact emulator: the settled test (net force under 0.3 m/s^2, slower than the goal
-    speed) is not met under PX4's estimator noise; the arrival rule is reworked in issue 11."""
+    """
     import yaml
 
     from tests.core.helpers import mission_dict
@@ -362,8 +363,10 @@ async def test_obstructed_slot_arrives_on_the_stack_as_in_the_ideal_model(tmp_pa
     assert rc in (0, 1), text
     s = summary(out)
     assert s["collisions"] == 0
-    assert s["final_distance_to_target_m"] < 2.0
-    assert "F1" in s["obstructed_slots"]
+    assert s["final_distance_to_target_m"] <= 1.0  # the leader at the target, not displaced
+    assert "F1" in s["obstructed_slots"] and not s["strict_reached"]
+    (held,) = s["obstructed"]
+    assert held["vehicle"] == "F1" and held["residual_m"] <= held["allowed_m"] + 0.5
     assert 1.0 < s["final_tracking_error_m"] < 3.0  # the true residual, not hidden
     for vid in ("L", "F1", "F2"):
         assert end_event(out, vid)["outcome"] == "success"

@@ -229,3 +229,17 @@ def test_leader_must_be_at_the_target() -> None:
     assert a.arrived and a.obstructed[1] and not a.strict
     q[1] = a.reachable_m[1] + [0.0, 1.0, 0.0]  # 1 m beyond its nearest reachable point
     assert not arrival(p, q, np.zeros_like(q)).arrived
+
+
+def test_a_static_formation_within_the_tolerances_has_arrived_strictly() -> None:
+    """Issue 11: every follower within 0.5 m of its slot and the leader past the target ran to
+    t_max. Within the tolerances (leader 0.95 m off, followers 0.45 m) it is a strict success,
+    whatever obstacle is near; 1.05 m off it is not."""
+    p = control_params(make_mission(obstacles=NEAR_SLOT))
+    for lead_off, ok in ((0.95, True), (1.05, False)):
+        q = p.target_m + p.offsets_m
+        q[0] = p.target_m + [lead_off, 0.0, 0.0]
+        q[1:] = q[0] + p.offsets_m[1:] + [[0.0, 0.45, 0.0], [-0.45, 0.0, 0.0]]
+        a = arrival(p, q, np.zeros_like(q))
+        assert a.arrived is ok and a.strict is ok
+        assert not a.obstructed.any()
