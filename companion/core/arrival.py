@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.forces import attraction, repulsion
-from companion.core.types import BoolArray, ControlParams, FloatArray
+from companion.core.types import BoolArray, ControlParams, FloatArray, IntArray
 
 _BISECT = 24  # 2 P_o / 2^24: micrometres
 
@@ -86,8 +86,9 @@ def reachable_points(
     """For K goals (K, 3) with tolerances (K,): (blocked (K,), p* (K, 3), goal clearance (K,)).
 
     ``lead_rows`` (K,) marks the leader's target (its repulsion carries the GNRON factor);
-    ``toward`` (K, 3): the vehicles' positions, whose side is taken when the goal lies inside a
-    ball (every way out is then as good) or the repulsion there has no direction.
+    ``toward`` (K, 3): the vehicles' positions, whose side is taken where the repulsion at the
+    goal has no direction (a goal at a ball's centre: every way out is then as near);
+    elsewhere, inside a ball too, p* lies along the repulsion at the goal (the nearest exit).
     """
     k = goal.shape[0]
     reach = np.full((k, 3), np.nan)
@@ -102,8 +103,17 @@ def reachable_points(
     rows = np.flatnonzero(blocked)
     g = goal[rows]
     side = toward[rows] - g
-    # inside a ball every way out is as near: the vehicle's side is the one it took
-    free = (push[rows] <= 1e-9) | inside[rows]
+    # the nearest way out is along the repulsion at the goal (radial, inside a ball); only
+    # where it has no direction (a goal at a ball's centre, or balanced) is every way out as
+    # near, and the vehicle's side is the one it took
+    free = push[rows] <= 1e-9
+    # within the tolerance of a ball's centre every exit is within twice the tolerance as near
+    # (and the repulsion's direction there is rounding noise)
+    deep = np.flatnonzero(inside[rows])
+    if deep.size:
+        d = np.linalg.norm(g[deep, None, :] - p.centers_m[None, :, :], axis=2)
+        k = np.argmin(d - p.radii_m[None, :], axis=1)
+        free[deep] |= d[np.arange(deep.size), k] <= tol_m[rows][deep]
     dirn = np.where(free[:, None], side, f0[rows])
     d = dirn / np.maximum(np.linalg.norm(dirn, axis=1), 1e-12)[:, None]
     lo = np.zeros(rows.size)
@@ -126,6 +136,33 @@ def _segment_distance(q: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray
     t = np.einsum("kx,kx->k", q - a, ab) / np.maximum(np.einsum("kx,kx->k", ab, ab), 1e-18)
     foot = a + np.clip(t, 0.0, 1.0)[:, None] * ab
     out: FloatArray = np.linalg.norm(q - foot, axis=1)
+    return out
+
+
+def _held_off(
+    p: ControlParams, q: FloatArray, goal: FloatArray, tol_m: FloatArray, lead_rows: BoolArray
+) -> tuple[BoolArray, FloatArray, FloatArray, BoolArray]:
+    """For K vehicles at q (K, 3) pulled to goal (K, 3): ``reachable_points`` (blocked, p*,
+    goal clearance) and whether each sits on the segment goal -> p* within its tolerance."""
+    blocked, reach, clear = reachable_points(p, goal, tol_m, lead_rows, q)
+    on = np.zeros(q.shape[0], dtype=bool)
+    if blocked.any():
+        on[blocked] = _segment_distance(q[blocked], goal[blocked], reach[blocked]) <= tol_m[blocked]
+    return blocked, reach, clear, on
+
+
+def held_off(p: ControlParams, q: FloatArray, goal: FloatArray, rows: IntArray) -> BoolArray:
+    """(K,) for the vehicles ``rows``: their goal (``goal`` (N, 3)) is obstructed and they are
+    already about as near it as the obstacle allows (||q - g|| <= ||p* - g|| + tolerance, on
+    any side of it). The escape does not fire for them: circling the obstacle cannot bring
+    them nearer (the verdict, ``arrival``, is stricter: on the segment g -> p*)."""
+    tol = np.where(p.leader_mask[rows], p.goal_radius_m, p.slot_tolerance_m)
+    g, x = goal[rows], q[rows]
+    blocked, reach, _ = reachable_points(p, g, tol, p.leader_mask[rows], x)
+    out = np.zeros(rows.size, dtype=bool)
+    if blocked.any():
+        allowed = np.linalg.norm(reach[blocked] - g[blocked], axis=1)
+        out[blocked] = np.linalg.norm(x[blocked] - g[blocked], axis=1) <= allowed + tol[blocked]
     return out
 
 
@@ -155,13 +192,11 @@ def arrival(
     clear = np.full(n, np.inf)
     rest = np.flatnonzero(pres & slow & ~strict)
     if rest.size and p.m:
-        b, r, c = reachable_points(p, goal[rest], tol[rest], p.leader_mask[rest], qz[rest])
+        b, r, c, on = _held_off(p, qz[rest], goal[rest], tol[rest], p.leader_mask[rest])
         blocked[rest], reach[rest], clear[rest] = b, r, c
         hit = rest[b]
-        if hit.size:
-            allowed[hit] = np.linalg.norm(reach[hit] - goal[hit], axis=1)
-            on = _segment_distance(qz[hit], goal[hit], reach[hit]) <= tol[hit]
-            obstructed[hit[on]] = True
+        allowed[hit] = np.linalg.norm(reach[hit] - goal[hit], axis=1)
+        obstructed[rest[on]] = True
     in_place = strict | obstructed
     everyone = bool(np.all(in_place[pres]))
     return Arrival(

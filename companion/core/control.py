@@ -7,9 +7,11 @@ and the neighbours it has heard from marked present (absent rows may hold anythi
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
-from companion.core.arrival import arrival
+from companion.core.arrival import arrival, held_off
 from companion.core.escape import update_escape
 from companion.core.forces import (
     attraction,
@@ -26,6 +28,7 @@ from companion.core.types import (
     ControlParams,
     EscapeState,
     FloatArray,
+    IntArray,
 )
 
 
@@ -103,8 +106,8 @@ def goals(p: ControlParams, q: FloatArray, present: BoolArray | None = None) -> 
 
 
 def formation_fade(p: ControlParams, q: FloatArray, present: BoolArray) -> float:
-    """How much of the formation force acts in full: 1 far out, fading linearly to 0 as the
-    leader comes within d* of the target, so that every vehicle then holds its own goal (a
+    """How much of the formation force acts in full: 1 far out, fading linearly from d* to 0
+    at the goal radius as the leader comes to the target, so that every vehicle then holds its own goal (a
     follower held off an obstructed slot would otherwise pull the leader off the target, or
     push a neighbour off a free slot). What fades is the pull and the spacing push of pairs
     farther apart than ``keep_push_m``; the push inside it (``formation``'s F_k) and the
@@ -112,7 +115,22 @@ def formation_fade(p: ControlParams, q: FloatArray, present: BoolArray) -> float
     if not present[p.leader]:
         return 1.0
     to_t = q[p.leader] - p.target_m
-    return min(1.0, float(np.sqrt(to_t @ to_t)) / p.d_star_m)
+    span = max(p.d_star_m - p.goal_radius_m, 1e-9)
+    return min(1.0, max(0.0, (float(np.sqrt(to_t @ to_t)) - p.goal_radius_m) / span))
+
+
+def _held(
+    p: ControlParams, q: FloatArray, goal: FloatArray, present: BoolArray
+) -> Callable[[IntArray], BoolArray] | None:
+    """``held_off`` on these positions and goals for the escape to ask, once the leader is
+    within d* of the target: the slots then stand still (far out they move with the leader,
+    and a follower pinned beside one must still be free to escape so the formation passes)."""
+    if not present[p.leader]:
+        return None
+    to_t = q[p.leader] - p.target_m
+    if float(to_t @ to_t) > p.d_star_m**2:
+        return None
+    return lambda rows: held_off(p, q, goal, rows)
 
 
 def control_step(
@@ -173,6 +191,8 @@ def control_step(
         present=pres,
         preferred=p.preferred_m,
         f_formation=f_f,
+        q=q,
+        held=_held(p, q, goal, pres),
     )
     u = saturate(f_cons + f_e + f_d, p.a_max_m_s2)
     if not all_in:

@@ -4,7 +4,9 @@ Per vehicle, with N_hat the unit resultant repulsion and g_hat the unit goal dir
 - trigger: an obstacle within P_o, not at the goal, goal opposed by the repulsion
   (N_hat . g_hat <= -oppose_cos), and stalled (|F| <= eta and |v| <= stall speed) or no
   progress toward the goal over the last window; it must hold for ``confirm_s``; not during
-  the cool-down, and at most ``max_activations`` times;
+  the cool-down, at most ``max_activations`` times, and at most ``max_repeats`` times within
+  ``memory_radius_m`` of one place (remembered escapes: the field does not circle one cluster
+  for ever); never for a vehicle already at the nearest point an obstructed goal allows;
 - on activation the rotation axis k = N_hat x t0 is latched, t0 = g_hat projected on the plane
   perpendicular to N_hat (else the velocity's projection, else the formation's left, else up);
   a follower turns about the leader's axis when the leader has one;
@@ -15,7 +17,8 @@ Per vehicle, with N_hat the unit resultant repulsion and g_hat the unit goal dir
 - a vehicle that had an axis keeps it when the goal is again nearly straight behind the
   obstacle (|t0| < 0.3): it goes on turning the same way (no dithering in concave traps);
 - once the leader has arrived (within the goal radius and slower than goal speed) no
-  follower field triggers and an active one is released: there is nowhere better to go;
+  follower field triggers and an active one is released: there is nowhere better to go
+  (followers escaping then push the leader off the target and the formation off its place);
 - release: no obstacle in range, back within the trigger distance of the goal, or the goal
   no longer opposed (N_hat . g_hat > -release_cos)
   AND closer to the goal than at activation (so a concave trap is left, not just its rim),
@@ -24,9 +27,11 @@ Per vehicle, with N_hat the unit resultant repulsion and g_hat the unit goal dir
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
-from companion.core.types import BoolArray, EscapeParams, EscapeState, FloatArray
+from companion.core.types import BoolArray, EscapeParams, EscapeState, FloatArray, IntArray
 
 _EPS = 1e-9
 _REUSE_BELOW = 0.3  # |goal projection| under which a previous axis is kept
@@ -120,12 +125,20 @@ def update_escape(
     present: BoolArray,
     preferred: FloatArray,
     f_formation: FloatArray | None = None,
+    q: FloatArray | None = None,
+    held: Callable[[IntArray], BoolArray] | None = None,
 ) -> tuple[EscapeState, FloatArray]:
     """Advance the detector to time ``t_s`` and return (new state, F_e (N, 3) [m/s^2]).
 
     to_goal (N, 3) = goal - q [m]; f_conservative = F_a + F_r + F_f; trigger_min_m (N,) is the
-    distance to the goal under which no trigger fires (leader: goal radius; followers: the
-    larger of slot tolerance and escape.follower_min_error_m).
+    distance to the goal under which no trigger fires (leader: the larger of goal radius and
+    d*; followers: the larger of slot tolerance and escape.follower_min_error_m).
+    ``q`` (N, 3) positions [m]: where activations start is remembered, and no vehicle starts
+    one within ``memory_radius_m`` of ``max_repeats`` of its earlier ones (the field does not
+    circle one cluster for ever). ``held(rows)`` -> (K,) bool: which of the vehicles about to
+    start an activation are already as near their goal as an obstacle lets them be (its goal
+    is obstructed): those do not start (circling cannot bring them nearer) and wait
+    ``confirm_s`` before they are asked again (asked only then: it costs a bisection).
     """
     dg = np.sqrt(np.einsum("ik,ik->i", to_goal, to_goal))
     if f_formation is not None:
@@ -196,6 +209,7 @@ def update_escape(
             window_start_s=win_start,
             window_ref_m=win_ref,
             no_progress=no_progress,
+            starts_m=state.starts_m,
         )
         return new, np.zeros_like(f_repulse)
 
@@ -235,6 +249,7 @@ def update_escape(
     since = state.since_s
     start_dist = state.start_dist_m
     activations = state.activations
+    starts = state.starts_m
     if not ep.enabled:
         active = np.zeros_like(active)
     elif any_cand:
@@ -246,6 +261,16 @@ def update_escape(
             & (t_s >= cooldown)
             & (activations < ep.max_activations)
         )
+        if start.any() and held is not None:
+            idx = np.flatnonzero(start)
+            wait = idx[held(idx)]
+            if wait.size:
+                start = start.copy()
+                start[wait] = False
+                cand_since = cand_since.copy()
+                cand_since[wait] = t_s
+        if start.any() and q is not None:
+            start, starts = _remember(ep, starts, start, q, activations)
         if start.any():
             idx = np.flatnonzero(start)
             axis = axis.copy()
@@ -297,5 +322,33 @@ def update_escape(
         window_start_s=win_start,
         window_ref_m=win_ref,
         no_progress=no_progress,
+        starts_m=starts,
     )
     return new, f_e
+
+
+def _remember(
+    ep: EscapeParams, starts: FloatArray, start: BoolArray, q: FloatArray, activations: IntArray
+) -> tuple[BoolArray, FloatArray]:
+    """``start`` without the vehicles that already started ``max_repeats`` activations within
+    ``memory_radius_m`` of where they are, and ``starts`` (N, K, 3) with the others' places."""
+    n = q.shape[0]
+    if starts.shape[0] != n:
+        starts = np.full((n, 0, 3), np.nan)
+    idx = np.flatnonzero(start)
+    if ep.memory_radius_m > 0.0 and starts.shape[1]:
+        d = starts[idx] - q[idx, None, :]
+        r2 = np.einsum("kjx,kjx->kj", d, d)
+        same = np.count_nonzero(r2 <= ep.memory_radius_m**2, axis=1)  # NaN rows never count
+        start = start.copy()
+        start[idx[same >= ep.max_repeats]] = False
+        idx = np.flatnonzero(start)
+    if idx.size:
+        k = activations[idx].astype(int)
+        if int(k.max()) >= starts.shape[1]:
+            grow = np.full((n, int(k.max()) + 1 - starts.shape[1], 3), np.nan)
+            starts = np.concatenate([starts, grow], axis=1)
+        else:
+            starts = starts.copy()
+        starts[idx, k] = q[idx]
+    return start, starts

@@ -49,7 +49,9 @@ def control_params(
     avoid = np.minimum(g.p_v_m, np.maximum(d_des - 2.0 * lim.vehicle_radius_m, 0.0))
     np.fill_diagonal(avoid, 0.0)
     tol = np.full(n, max(tol_.slot_tolerance_m, esc.follower_min_error_m))
-    tol[mission.leader_index] = tol_.goal_radius_m
+    # within d* of the target the leader holds it by attraction alone (the formation's pull has
+    # faded, GNRON keeps the target an equilibrium): an escape there only sends it off on a loop
+    tol[mission.leader_index] = max(tol_.goal_radius_m, g.d_star_m)
     everyone = np.ones(n, dtype=bool)
     everyone.setflags(write=False)
     lead_mask = np.zeros(n, dtype=bool)
@@ -110,6 +112,8 @@ def control_params(
             goal_radius_m=tol_.goal_radius_m,
             goal_speed_m_s=tol_.goal_speed_m_s,
             relax_beyond_m=g.d_star_m,
+            memory_radius_m=esc.memory_radius_m,
+            max_repeats=esc.max_repeats,
         ),
         trigger_min_m=_frozen(tol),
         all_present=everyone,

@@ -6,7 +6,7 @@ N for the number of vehicles (mission order) and M for the number of ball obstac
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -42,6 +42,8 @@ class EscapeParams:
     goal_radius_m: float  # leader within this of the target and ...
     goal_speed_m_s: float  # ... slower than this: followers do not escape (any more)
     relax_beyond_m: float  # a stuck leader relaxes the followers' trigger only this far out [m]
+    memory_radius_m: float  # activations that start this close count as the same place [m]
+    max_repeats: int  # ... and at most this many start at one place (per vehicle)
 
 
 @dataclass(frozen=True, slots=True)
@@ -128,6 +130,8 @@ class EscapeState:
     window_start_s:     start of the current no-progress window [s]
     window_ref_m:       distance to goal at the window start [m] (NaN before the first step)
     no_progress:        verdict of the last complete window
+    starts_m:           (N, K, 3) where each vehicle was when its activations started [m]
+                        (NaN rows unused; K grows with the activations; (0, 0, 3) before any)
     """
 
     active: BoolArray
@@ -140,6 +144,7 @@ class EscapeState:
     window_start_s: FloatArray
     window_ref_m: FloatArray
     no_progress: BoolArray
+    starts_m: FloatArray = field(default_factory=lambda: np.zeros((0, 0, 3)))
 
     @classmethod
     def initial(cls, n: int, t_s: float = 0.0) -> EscapeState:

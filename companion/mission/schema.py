@@ -231,6 +231,9 @@ class Escape(_Model):
     magnitude_ratio: NonNegNum = 1.0
     magnitude_cap_m_s2: PosNum = 10.0
     follower_min_error_m: NonNegNum = 6.0  # a follower closer than this to its slot never triggers
+    # remembered escapes: no activation within memory_radius_m of max_repeats earlier ones
+    memory_radius_m: NonNegNum = 10.0  # [m]; 0 forgets
+    max_repeats: Count = 3
 
     @model_validator(mode="before")
     @classmethod

@@ -113,3 +113,46 @@ def test_absent_vehicles_exert_nothing_and_keep_their_state() -> None:
     r = np.linalg.norm(d)
     expect = -p.k_a * (1 - p.d_des_m[1, 0] ** 2 / r**2) * d / r
     np.testing.assert_allclose(out.f_formation[1], expect, atol=1e-12)
+
+
+def _trap_activations(memory_radius_m: float) -> int:
+    """The leader held 20 s in the collinear trap, each activation timed out after 1 s."""
+    esc = {"timeout_s": 1.0, "cooldown_s": 0.5, "memory_radius_m": memory_radius_m}
+    p = control_params(make_mission(**LEADER_ONLY, escape=esc))
+    return int(_hold(p, _stall_point(p), 20.0)[-1].escape.activations[0])
+
+
+def test_escapes_around_one_place_are_remembered_and_capped() -> None:
+    """Issue 11: the escape circled one cluster (67 activations). An activation is not started
+    within memory_radius_m of max_repeats (3) earlier ones; forgetting (radius 0) re-fires."""
+    assert _trap_activations(10.0) == 3
+    assert _trap_activations(0.0) >= 8
+
+
+def test_no_escape_for_a_vehicle_already_at_the_nearest_point_its_goal_allows() -> None:
+    """A follower's slot inside a ball: the follower stalled at the nearest free point on its
+    side (repulsion against its slot, far from it) has nowhere better to go: its field stays
+    off (issue 11: the fields fired 58-68 times and the followers orbited for 200 s)."""
+    from companion.core import arrival
+
+    m = make_mission(
+        vehicles=[
+            {"id": "L", "start_m": [0.0, 0.0, 30.0]},
+            {"id": "F1", "start_m": [-10.0, 0.0, 30.0]},
+        ],
+        formation={"slots": [{"vehicle": "F1", "offset_m": [-10.0, 0.0, 0.0]}]},
+        obstacles={"balls": [{"center_m": [92.0, 0.0, 30.0], "radius_m": 6.0}]},
+    )
+    p = control_params(m)
+    lead = p.target_m + [2.0, 0.0, 0.0]  # held 2 m past the target: not arrived yet
+    q = np.array([lead, [80.0, 0.0, 30.0]])
+    a = arrival(p, q, np.zeros((2, 3)))
+    assert a.blocked[1] and not a.arrived
+    q[1] = a.reachable_m[1]
+    assert float(np.linalg.norm(q[1] - (lead + p.offsets_m[1]))) > p.trigger_min_m[1]
+    outs = _hold(p, q, 10.0)
+    assert float(np.linalg.norm(outs[0].f_repulse[1])) > 1.0
+    assert not any(o.escape.active.any() for o in outs)
+    # 3 m farther out on the same side it is not as near as the ball allows: it escapes
+    q[1] = a.reachable_m[1] + [-3.0, 0.0, 0.0]
+    assert any(o.escape.active[1] for o in _hold(p, q, 10.0))

@@ -117,9 +117,8 @@ def test_a_swarm_that_cannot_progress_ends_stalled_before_t_max() -> None:
     [
         {"center_m": [182.679492, 0.0, 30.0], "radius_m": 4.0},  # F4's final slot at its centre
         {"center_m": [191.339746, -5.0, 30.0], "radius_m": 3.0},  # F1's final slot at its centre
-        {"center_m": [190.0, 0.0, 30.0], "radius_m": 5.0},  # between the front slots
     ],
-    ids=["slot_F4_in_ball", "slot_F1_in_ball", "ball_behind_target"],
+    ids=["slot_F4_in_ball", "slot_F1_in_ball"],
 )
 def test_final_formation_overlapping_a_ball_settles_without_orbiting(ball: dict[str, Any]) -> None:
     """Issue 11: with the final formation overlapping a ball the rotating fields fired 58-68
@@ -142,3 +141,25 @@ def test_final_formation_overlapping_a_ball_settles_without_orbiting(ball: dict[
     assert s["obstructed_slots"] and not s["strict_reached"]
     for entry in s["obstructed"]:
         assert entry["residual_m"] <= entry["allowed_m"] + 0.5 + 1e-9
+
+
+def test_a_follower_on_the_wrong_side_of_a_ball_is_not_excused_and_the_run_ends() -> None:
+    """A ball between the front slots, F1's slot 0.2 m inside its reach: F1's nearest free
+    point is on the slot's side (radially out), so F1 held on the far side, 14 m from its slot,
+    does not count as obstructed (before: "inside a ball, the vehicle's side" excused it). The
+    run does not orbit either: it ends "stalled", before t_max, saying so."""
+    from companion.report.simrun import run_simulation
+    from companion.report.writer import build_summary
+
+    d: dict[str, Any] = copy.deepcopy(yaml.safe_load(BASE.read_text(encoding="utf-8")))
+    d["target_m"] = [200.0, 0.0, 30.0]
+    d["obstacles"] = {"balls": [{"center_m": [190.0, 0.0, 30.0], "radius_m": 5.0}]}
+    d["limits"].pop("geofence")
+    d["sim"] = {"dt_s": 0.05, "t_max_s": 300.0}
+    run = run_simulation(parse_mission(d), "rotating")
+    s = build_summary(run.mission, run.trajectory, wall_time_s=1.0, **run.report_fields())
+    assert s["stop_reason"] == "stalled" and not s["reached"] and not s["strict_reached"]
+    assert s["sim_time_s"] < 200.0 and s["escape_activations"] <= 6 and s["collisions"] == 0
+    assert s["final_distance_to_target_m"] <= 1.0
+    assert "F1" not in s["obstructed_slots"]
+    assert s["tracking_error_by_vehicle"]["F1"]["final_m"] > 10.0
