@@ -19,7 +19,7 @@ from companion.cli.common import Parser
 # Module names under companion.cli, in the order `iapf --help` lists them.
 SUBCOMMANDS = (
     "check", "simulate", "emulate", "companion", "run", "fly", "monitor", "swarm", "homes",
-    "report", "signing_key", "security",
+    "report", "signing_key", "security", "sweep",
 )  # fmt: skip
 
 
