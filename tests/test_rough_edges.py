@@ -139,7 +139,9 @@ def test_summary_json_has_stop_reason_and_rounded_numbers(tmp_path: Path) -> Non
     summary = json.loads(text)
     assert summary["stop_reason"] == "arrived"
     floats = [v for v in summary.values() if isinstance(v, float)]
-    assert floats and all(len(repr(v).replace("-", "").replace(".", "")) <= 8 for v in floats)
+    # significant digits (leading zeros of a value under 1 are not: the leader ends mm away)
+    digits = [repr(v).replace("-", "").replace(".", "").lstrip("0") for v in floats]
+    assert floats and all(len(d) <= 8 for d in digits)
 
 
 def _demo_with(tmp_path: Path, **replace: str) -> Path:

@@ -5,9 +5,11 @@ A vehicle's goal g is the target (leader) or its slot s_i = q_L + R(psi) o_i (fo
 tolerance is ``goal_radius_m`` or ``slot_tolerance_m``. Strictly in place: ||q - g|| <= tolerance.
 The goal is *obstructed* only when an obstacle really prevents it: g lies inside a ball, or the
 repulsion at g is larger than the attraction can oppose within the tolerance
-(||F_r(g)|| > k_t * tolerance), so no equilibrium lies within the tolerance. Its nearest reachable point p* is then where the
-attraction to g balances the repulsion on the ray from g along F_r(g) (found by bisection), and
-the vehicle counts as in place when it sits on the segment from g to p* (the formation forces of
+(||F_r(g)|| > k_t * tolerance), so no equilibrium lies within the tolerance. Its nearest
+reachable point p* is then the equilibrium of attraction to g and repulsion next to g:
+k_t (p* - g) is parallel to F_r(p*), so it is found by bisection on the ray from g along
+F_r(g), the ray re-aimed at the repulsion there until it stops turning (several balls; inside a
+ball the ray points radially out; at a ball's centre it points at the vehicle). The vehicle counts as in place when it sits on the segment from g to p* (the formation forces of
 neighbours on their slots hold a follower a little nearer its slot than p*), within the
 tolerance. So the allowance is bounded by the geometry (||p* - g||), never by a force
 threshold, and does not depend on how long the vehicle has waited. Every vehicle must also be
@@ -25,6 +27,7 @@ from companion.core.forces import attraction, repulsion
 from companion.core.types import BoolArray, ControlParams, FloatArray, IntArray
 
 _BISECT = 24  # 2 P_o / 2^24: micrometres
+_TURNS = 8  # re-aimings of the ray at the repulsion (several balls)
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,18 +119,45 @@ def reachable_points(
         free[deep] |= d[np.arange(deep.size), k] <= tol_m[rows][deep]
     dirn = np.where(free[:, None], side, f0[rows])
     d = dirn / np.maximum(np.linalg.norm(dirn, axis=1), 1e-12)[:, None]
-    lo = np.zeros(rows.size)
-    hi = np.full(rows.size, 2.0 * p.p_o_m)
+    lead = lead_rows[rows]
+    x = _balance(p, g, d, lead)
+    # with several balls (or a curved surface) the repulsion turns as the vehicle is pushed
+    # out: the equilibrium x satisfies k_t (x - g) || F_r(x), so turn the ray to the repulsion
+    # where the last balance lies and balance again, until it stops turning
+    turn = np.flatnonzero(~free)
+    for _ in range(_TURNS if turn.size else 0):
+        f_r, _ = _rep(p, x[turn], g[turn], lead[turn])
+        n = np.linalg.norm(f_r, axis=1)
+        ok = n > 1e-9
+        if not ok.any():
+            break
+        turn = turn[ok]
+        new = f_r[ok] / n[ok, None]
+        moved = np.linalg.norm(new - d[turn], axis=1) > 1e-6
+        if not moved.any():
+            break
+        turn, new = turn[moved], new[moved]
+        d[turn] = new
+        x[turn] = _balance(p, g[turn], new, lead[turn])
+    reach[rows] = x
+    return blocked, reach, clear
+
+
+def _balance(p: ControlParams, g: FloatArray, d: FloatArray, lead: BoolArray) -> FloatArray:
+    """(K, 3) where attraction to g and the repulsion balance along the unit rays d from g
+    (bisection on the net force along d, out to 2 P_o)."""
+    lo = np.zeros(g.shape[0])
+    hi = np.full(g.shape[0], 2.0 * p.p_o_m)
     for _ in range(_BISECT):
         mid = 0.5 * (lo + hi)
         x = g + mid[:, None] * d
-        f_r, _ = _rep(p, x, g, lead_rows[rows])
+        f_r, _ = _rep(p, x, g, lead)
         net = np.einsum("kx,kx->k", attraction(x, g, p.k_t, p.d_star_m) + f_r, d)
         out = net > 0.0  # still pushed outward: the balance lies farther out
         lo = np.where(out, mid, lo)
         hi = np.where(out, hi, mid)
-    reach[rows] = g + (0.5 * (lo + hi))[:, None] * d
-    return blocked, reach, clear
+    out_x: FloatArray = g + (0.5 * (lo + hi))[:, None] * d
+    return out_x
 
 
 def _segment_distance(q: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
