@@ -9,9 +9,11 @@ repulsion at g is larger than the attraction can oppose within the tolerance
 reachable point p* is then the equilibrium of attraction to g and repulsion next to g:
 k_t (p* - g) is parallel to F_r(p*), so it is found by bisection on the ray from g along
 F_r(g), the ray re-aimed at the repulsion there until it stops turning (several balls; inside a
-ball the ray points radially out; at a ball's centre it points at the vehicle). The vehicle counts as in place when it sits on the segment from g to p* (the formation forces of
-neighbours on their slots hold a follower a little nearer its slot than p*), within the
-tolerance. So the allowance is bounded by the geometry (||p* - g||), never by a force
+ball the ray points radially out; at a ball's centre it points at the vehicle). The vehicle
+counts as in place when it is no farther from g than p* is, within the tolerance
+(||q - g|| <= ||p* - g|| + tolerance): as near as the obstacle lets it be, at p* or beside it
+where a neighbour or a second ball holds it (on the far side of a ball it is farther). The same
+test keeps the escape from firing for it (``held_off``). So the allowance is bounded by the geometry (||p* - g||), never by a force
 threshold, and does not depend on how long the vehicle has waited. Every vehicle must also be
 slower than ``goal_speed_m_s``. With the leader's GNRON factor the target is never obstructed
 for the leader (sigma(0) = 0): the leader must be at the target.
@@ -160,40 +162,28 @@ def _balance(p: ControlParams, g: FloatArray, d: FloatArray, lead: BoolArray) ->
     return out_x
 
 
-def _segment_distance(q: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
-    """(K,) distance from each q to the segment a-b."""
-    ab = b - a
-    t = np.einsum("kx,kx->k", q - a, ab) / np.maximum(np.einsum("kx,kx->k", ab, ab), 1e-18)
-    foot = a + np.clip(t, 0.0, 1.0)[:, None] * ab
-    out: FloatArray = np.linalg.norm(q - foot, axis=1)
-    return out
-
-
 def _held_off(
     p: ControlParams, q: FloatArray, goal: FloatArray, tol_m: FloatArray, lead_rows: BoolArray
 ) -> tuple[BoolArray, FloatArray, FloatArray, BoolArray]:
     """For K vehicles at q (K, 3) pulled to goal (K, 3): ``reachable_points`` (blocked, p*,
-    goal clearance) and whether each sits on the segment goal -> p* within its tolerance."""
+    goal clearance) and whether each is no farther from its goal than p* is (within its
+    tolerance): as near as the obstacle lets it be (where it sits beside p* a neighbour or a
+    second ball holds it; on the far side of a ball it is farther than that)."""
     blocked, reach, clear = reachable_points(p, goal, tol_m, lead_rows, q)
     on = np.zeros(q.shape[0], dtype=bool)
     if blocked.any():
-        on[blocked] = _segment_distance(q[blocked], goal[blocked], reach[blocked]) <= tol_m[blocked]
+        g = goal[blocked]
+        allowed = np.linalg.norm(reach[blocked] - g, axis=1)
+        on[blocked] = np.linalg.norm(q[blocked] - g, axis=1) <= allowed + tol_m[blocked]
     return blocked, reach, clear, on
 
 
 def held_off(p: ControlParams, q: FloatArray, goal: FloatArray, rows: IntArray) -> BoolArray:
     """(K,) for the vehicles ``rows``: their goal (``goal`` (N, 3)) is obstructed and they are
-    already about as near it as the obstacle allows (||q - g|| <= ||p* - g|| + tolerance, on
-    any side of it). The escape does not fire for them: circling the obstacle cannot bring
-    them nearer (the verdict, ``arrival``, is stricter: on the segment g -> p*)."""
+    as near it as the obstacle allows (``arrival``'s test, speed not looked at). The escape
+    does not fire for them: circling the obstacle cannot bring them nearer."""
     tol = np.where(p.leader_mask[rows], p.goal_radius_m, p.slot_tolerance_m)
-    g, x = goal[rows], q[rows]
-    blocked, reach, _ = reachable_points(p, g, tol, p.leader_mask[rows], x)
-    out = np.zeros(rows.size, dtype=bool)
-    if blocked.any():
-        allowed = np.linalg.norm(reach[blocked] - g[blocked], axis=1)
-        out[blocked] = np.linalg.norm(x[blocked] - g[blocked], axis=1) <= allowed + tol[blocked]
-    return out
+    return _held_off(p, q[rows], goal[rows], tol, p.leader_mask[rows])[3]
 
 
 def arrival(

@@ -109,7 +109,7 @@ def obstructed_details(
                 "why": (
                     f"the {what} is {a.goal_clearance_m[i]:.2f} m from an obstacle surface, where "
                     "its repulsion outweighs the attraction within the tolerance; the vehicle "
-                    f"sits between the {what} and the nearest reachable point "
+                    f"is no farther from the {what} than its nearest reachable point, "
                     f"{a.allowed_m[i]:.2f} m away"
                 ),
             }
