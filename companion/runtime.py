@@ -34,7 +34,9 @@ from companion.fly.phases import (
 )
 from companion.mavlink import tlog
 from companion.mavlink.api import VehicleLink
+from companion.mavlink.fence import upload_fence
 from companion.mavlink.limits import AutopilotLimits, raise_limits, read_limits
+from companion.mavlink.param_journal import ParamJournal
 from companion.mavlink.types import GeoPoint, Kinematics
 from companion.mavlink.url import parse_link_url
 from companion.mission import Mission, load_mission
@@ -51,7 +53,10 @@ LinkKind = Literal["pymavlink", "mavsdk"]
 TLOG = "mavlink.tlog"  # in --log: both directions of the autopilot link (companion.mavlink.tlog)
 LATENCY_BIN_MS = 0.1
 LATENCY_BINS = 20_000  # the last bin holds everything above 2 s
-ARRIVAL_MARGIN = 0.8  # a companion's own arrival test uses 80 % of the mission's tolerances
+#: A companion's arrival test uses the mission's tolerances as they are: the report takes the
+#: companions' verdict (companion.fly.verdict), so no margin is needed for the two to agree,
+#: and 80 % of them made PX4 arrivals (estimate wander near the 0.5 m slot tolerance) 30 s late.
+ARRIVAL_MARGIN = 1.0
 # refusals that mean "not yet" (MAV_RESULT, and MAVSDK's names for it)
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
 # a silent neighbour last seen in one of these may still be in the air: an obstacle
@@ -99,7 +104,19 @@ class CompanionConfig:
     # lockstep with an emulator (docs/emulator.md): answer every telemetry step, and exchange
     # each step's states with the neighbours before computing it (waiting this many wall s)
     lockstep: bool = False
-    lockstep_wait_s: float = 1.0
+    lockstep_wait_s: float = 5.0
+
+
+@contextlib.asynccontextmanager
+async def _lockstep_member(link: VehicleLink, lockstep: bool) -> AsyncIterator[None]:
+    """In lockstep, say goodbye to the emulator on the way out (``leave_lockstep``): it stops
+    waiting for this vehicle at once instead of after its wall-clock bound, which would stall
+    every other vehicle of the run."""
+    try:
+        yield
+    finally:
+        if lockstep:
+            link.leave_lockstep()
 
 
 @contextlib.asynccontextmanager
@@ -259,7 +276,7 @@ class Companion:
         lim = self.mission.limits
         if self.cfg.raise_limits:
             want = AutopilotLimits(lim.v_max_m_s, lim.climb_m_s, lim.descent_m_s, lim.a_max_m_s2)
-            ap = await raise_limits(link, want)
+            ap = await raise_limits(link, want, self.journal)
         else:
             ap = await read_limits(link)
 
@@ -306,6 +323,21 @@ class Companion:
             self.params = eff
         self.controller = self._make_controller(shaping)
 
+    async def _upload_fence(self, link: VehicleLink) -> None:
+        """The mission's geofence as the autopilot's own (companion.mavlink.fence), around
+        this vehicle's start; a refusal is logged and flown without (the clamp stays)."""
+        fence = self.mission.limits.geofence
+        if fence is None:
+            return
+        home = (float(self.start_m[0]), float(self.start_m[1]), 0.0)
+        try:
+            params = await upload_fence(link, fence, home, self.tol.start_m, self.journal)
+        except (CommandRejected, WaitTimeout) as exc:
+            log.error("%s: geofence not uploaded: %s", self.id, exc)
+            self.vlog.event(None, "fence_failed", error=str(exc))
+            return
+        self.vlog.event(None, "fence", action=fence.breach_action, params=params)
+
     # -- the top ---------------------------------------------------------------------------
 
     async def run(self) -> int:
@@ -313,6 +345,7 @@ class Companion:
         folder = cfg.log_dir
         with VehicleLog(folder, self.id) as vlog:
             self.vlog = vlog
+            self.journal = ParamJournal(self.id, on_event=vlog.event)
             vlog.event(None, "start", mission=self.mission.name, connect=cfg.connect, link=cfg.link,
                        broker=str(self.broker), signed=self.auth is not None)  # fmt: skip
             topics = Topics(self.mission.name)
@@ -324,10 +357,15 @@ class Companion:
                     bus,
                     tlog.arecording(folder / TLOG if folder else None, tlog.gcs_address(cfg.gcs)),
                     open_link(cfg, self.id) as link,
+                    self.journal.restoring(link),  # every changed parameter, at any exit
+                    # exits first: restoring parameters must not be waited on by a lockstep
+                    # emulator that still counts this vehicle as a member
+                    _lockstep_member(link, cfg.lockstep),
                 ):
                     self.bus, self.link = bus, link
                     vlog.event(None, "connected", peer=link.peer, flavour=link.flavour.name)
                     await self._adopt_limits(link)
+                    await self._upload_fence(link)
                     try:
                         async with asyncio.TaskGroup() as tg:
                             await self._loop(tg)
@@ -408,7 +446,9 @@ class Companion:
     async def _loop(self, tg: asyncio.TaskGroup) -> None:
         m = self.machine
         while not m.finished:
-            kin = await self.link.next_kinematics(timeout_s=5.0)
+            # in lockstep simulated time stands while the emulator waits for a silent member
+            # (up to its --lockstep-wait-s, 10 s), so no telemetry comes meanwhile
+            kin = await self.link.next_kinematics(timeout_s=15.0 if self.cfg.lockstep else 5.0)
             if not finite_kinematics(kin):
                 # one NaN sample must not become a NaN setpoint: drop it, count it, fly on
                 self.nonfinite_telemetry += 1
@@ -560,11 +600,10 @@ class Companion:
         if m.phase is Phase.GO or m.phase is Phase.ARRIVED:
             # the core's one arrival rule (companion.core.arrival, as in `iapf simulate`), on
             # this vehicle's view of the swarm: a goal counts as obstructed only when an
-            # obstacle really holds the vehicle off it, at its nearest reachable point; on the
-            # measured states (the report's), not on the references, and with the tolerances
-            # shrunk by ARRIVAL_MARGIN: this view (neighbours a message old and extrapolated)
-            # differs from the report's time-aligned logs by a few centimetres, which on PX4
-            # (errors near the 0.5 m tolerance) made the verdicts disagree
+            # obstacle really holds the vehicle off it, as near as it lets it be; on the
+            # measured states (the report's), not on the references; this view (neighbours a
+            # message old and extrapolated) differs from the report's time-aligned logs by a
+            # few centimetres, and the report keeps both (``arrival_on_logs``)
             world, _ = self._world(now, q, v, reference=False)
             pa = dataclasses.replace(
                 p,
@@ -758,6 +797,8 @@ class Companion:
         link = self.link
         kin = link.kinematics()
         t0 = kin.time_boot_s if kin is not None else 0.0
+        if link.flavour.name == "px4":  # its takeoff writes MIS_TAKEOFF_ALT: restored at the end
+            await self.journal.remember(link, "MIS_TAKEOFF_ALT")
         while True:
             try:
                 await link.takeoff(self._alt_rel)

@@ -33,6 +33,8 @@ class Config:
     gcs_port: int | None = None
     #: MAVLink 2 signing key (32 bytes): start provisioned, as if SETUP_SIGNING had been sent
     signing_key: bytes | None = None
+    #: per vehicle (by index) a key of its own, instead of ``signing_key`` (missing: that one)
+    vehicle_signing_keys: tuple[bytes | None, ...] = ()
     speedup: float = 1.0
     seed: int = 0
     faults: FaultConfig = FaultConfig()
@@ -56,7 +58,7 @@ class Config:
     #: ``speedup`` is then a ceiling (inf: as fast as they answer)
     lockstep: bool = False
     #: a lockstep member that has not answered within this many wall seconds is dropped
-    lockstep_wait_s: float = 2.0
+    lockstep_wait_s: float = 10.0
     #: write the run's counters (clock, lockstep, traffic) as JSON here at exit (None: not)
     stats_out: Path | None = None
 
@@ -106,10 +108,78 @@ def _signing_key(path: Path) -> bytes:
     return key
 
 
+def _signing_keys(
+    given: list[str], ids: tuple[str, ...]
+) -> tuple[bytes | None, tuple[bytes | None, ...]]:
+    """``--signing-key [ID=]FILE`` options: the key of every vehicle without its own, and each
+    vehicle's own key by index (None: the common one)."""
+    common: bytes | None = None
+    own: dict[str, bytes] = {}
+    for text in given:
+        vid, sep, rest = text.partition("=")
+        if sep and _ID.match(vid) and not Path(text).exists():
+            if vid not in ids:
+                raise ConfigError(
+                    f"--signing-key {text}: no vehicle {vid!r} (vehicles: {', '.join(ids)})"
+                )
+            if vid in own:
+                raise ConfigError(f"--signing-key {text}: vehicle {vid} has a key already")
+            own[vid] = _signing_key(Path(rest))
+        elif common is not None:
+            raise ConfigError(f"--signing-key {text}: one key for every vehicle was given already")
+        else:
+            common = _signing_key(Path(text))
+    return common, tuple(own.get(vid) for vid in ids) if own else ()
+
+
+# A mission file is hostile input (the companion's reader, companion/mission/yamlread.py, has
+# the same limits; the two packages meet only on the wire, so this is its own reader).
+MAX_FILE_BYTES = 1 << 20
+MAX_DEPTH = 64
+MAX_NODES = 100_000
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when it is built in
+
+
+def _read_yaml(path: Path) -> Any:
+    """The mission file's YAML, refusing what could cost time or memory before it is built:
+    files over MAX_FILE_BYTES (not read whole), aliases (an alias bomb grows 9x per level),
+    nesting deeper than MAX_DEPTH, more than MAX_NODES values. ConfigError in one line."""
+    with path.open("rb") as f:
+        data = f.read(MAX_FILE_BYTES + 1)
+    if len(data) > MAX_FILE_BYTES:
+        raise ConfigError(
+            f"{path}: larger than {MAX_FILE_BYTES // 1024} KiB (expected a mission file)"
+        )
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text (expected a mission file)") from None
+    depth = nodes = 0
+    for event in yaml.parse(text, Loader=_YAML_LOADER):  # events only: nothing is built yet
+        mark = event.start_mark
+        where = f"{path}: line {mark.line + 1}, column {mark.column + 1}"
+        if isinstance(event, yaml.AliasEvent):
+            raise ConfigError(f"{where}: YAML aliases (*{event.anchor}) are not allowed")
+        if isinstance(event, yaml.ScalarEvent | yaml.CollectionStartEvent):
+            nodes += 1
+            if nodes > MAX_NODES:
+                raise ConfigError(f"{where}: expected at most {MAX_NODES} YAML values")
+        if isinstance(event, yaml.CollectionStartEvent):
+            depth += 1
+            if depth > MAX_DEPTH:
+                raise ConfigError(f"{where}: expected at most {MAX_DEPTH} levels of nesting")
+        elif isinstance(event, yaml.CollectionEndEvent):
+            depth -= 1
+    try:
+        return yaml.load(text, Loader=_YAML_LOADER)  # noqa: S506 - a safe loader
+    except ValueError as exc:  # e.g. an integer of 5000 digits (CPython refuses to convert it)
+        raise ConfigError(f"{path}: a value cannot be read ({str(exc)[:80]})") from None
+
+
 def load_mission(path: Path) -> tuple[Geodetic, tuple[str, ...], F64]:
     """Read only ``origin`` and ``vehicles[*].id/start_m`` of a mission file."""
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+        doc = _read_yaml(path)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the mission file ({exc.strerror})") from None
     except yaml.YAMLError as exc:
@@ -207,17 +277,19 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lockstep-wait-s",
         type=float,
-        default=2.0,
+        default=10.0,
         help="wall seconds a lockstep step waits for a silent member before dropping it "
-        "(counted; default 2)",
+        "(counted; default 10: a loaded machine can stall a process for seconds, and a "
+        "dropped member is outrun)",
     )
     p.add_argument(
         "--signing-key",
-        type=Path,
+        action="append",
         default=None,
-        metavar="FILE",
+        metavar="[ID=]FILE",
         help="start with MAVLink 2 signing set up with this key (64 hex digits or 32 bytes): "
-        "unsigned messages are refused, as by a provisioned PX4 / ArduPilot",
+        "unsigned messages are refused, as by a provisioned PX4 / ArduPilot; ID=FILE gives "
+        "vehicle ID a key of its own (repeat the option), a plain FILE every other vehicle",
     )
     p.add_argument(
         "--origin",
@@ -426,6 +498,7 @@ def from_args(ns: argparse.Namespace) -> Config:
         ns.base_port + len(ids) - 1 <= 65535,
         f"--base-port: {ns.base_port}+{len(ids)} vehicles exceeds 65535",
     )
+    common_key, vehicle_keys = _signing_keys(ns.signing_key or [], ids)
     wind, wind_dir = _wind(ns.wind) if ns.wind is not None else (0.0, 270.0)
     faults = FaultConfig(
         loss=ns.loss,
@@ -444,7 +517,8 @@ def from_args(ns: argparse.Namespace) -> Config:
         world=world,
         base_port=ns.base_port,
         gcs_port=ns.gcs_port,
-        signing_key=_signing_key(ns.signing_key) if ns.signing_key is not None else None,
+        signing_key=common_key,
+        vehicle_signing_keys=vehicle_keys,
         speedup=ns.speedup,
         seed=ns.seed,
         faults=faults,

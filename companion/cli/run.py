@@ -54,6 +54,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help=f"PX4 SITL: the build folder with bin/px4 and etc/ (default: env {ENV_VARS['px4']})",
     )
     p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="emulator: seed of its random draws (estimator error, EKF origins, faults); "
+        "another seed flies another sample of the same noise",
+    )
+    p.add_argument(
         "--fidelity",
         choices=("firmware", "ideal"),
         default="firmware",
@@ -96,10 +104,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=None,
         metavar="DIR",
         help="sign the bus with these keys (`iapf security keys`); default: fresh keys in the "
-        "run folder's keys/",
+        "run folder's keys/ (the emulator's MAVLink 2 signing keys are always fresh ones there)",
     )
     p.add_argument(
-        "--insecure", action="store_true", help="fly with an unsigned swarm bus (no keys)"
+        "--insecure",
+        action="store_true",
+        help="fly with an unsigned swarm bus and unsigned MAVLink (no keys)",
     )
     p.add_argument(
         "--autopilot",
@@ -311,6 +321,7 @@ def run(args: argparse.Namespace) -> int:
             sitl_instance_base=args.sitl_instance_base,
             emulator_faults=faults,
             fidelity=args.fidelity,
+            seed=args.seed,
             insecure=args.insecure,
             keys_dir=args.keys,
             broker_options=bopts,

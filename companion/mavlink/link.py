@@ -7,6 +7,7 @@ import contextlib
 import logging
 import math
 import statistics
+import struct
 import time
 from collections import deque
 from types import TracebackType
@@ -15,6 +16,7 @@ from typing import Any, Self
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.errors import CommandRejected, UsageError, WaitTimeout
+from companion.mavlink.api import LEAVE_TS1
 from companion.mavlink.codec import MavCodec, MAVLinkMessage
 from companion.mavlink.flavour import Flavour, ModeRequest, flavour_from_heartbeat
 from companion.mavlink.gate import ClockJump, TelemetryGate
@@ -26,6 +28,7 @@ log = logging.getLogger(__name__)
 
 TYPE_MASK_VEL_ACC = 3079  # 0x0C07: ignore position, yaw, yaw rate (DESIGN.md §4)
 _NAN = float("nan")
+_INT_PARAM_TYPES = frozenset(range(1, 7))  # MAV_PARAM_TYPE_UINT8 .. INT32
 SIGNING_LINK_ID = 1  # this companion's link id in its signed frames (0 is the autopilot's)
 
 
@@ -102,11 +105,17 @@ class MavlinkLink:
         self._unix_minus_boot: float | None = None
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._params: dict[str, asyncio.Future[float]] = {}
+        self._param_types: dict[str, int] = {}  # MAV_PARAM_TYPE of each PARAM_VALUE seen
         self._count: dict[str, int] = {"setpoints": 0, "statustext": 0, "step_answers": 0}
         self._gate = TelemetryGate()
         # TIMESYNC requests in flight: our ts1 -> the freshest telemetry's time_boot at sending
         self._timesync_sent: dict[int, float] = {}
         self._delays: deque[float] = deque(maxlen=9)
+        # link quality (preflight): TIMESYNC round trips on our clock, sequence gaps, signing
+        self._rtts: deque[float] = deque(maxlen=32)
+        self._seq: int | None = None
+        self._quality = {"seq_rx": 0, "seq_gaps": 0, "signed_rx": 0}
+        self._watched: dict[str, MAVLinkMessage | None] = {}
 
     # -- lifetime -----------------------------------------------------------------------
 
@@ -313,6 +322,9 @@ class MavlinkLink:
         self._count["step_answers"] += 1
         self._send(self._codec.mav.timesync_encode(0, ts1))
 
+    def leave_lockstep(self) -> None:
+        self._send(self._codec.mav.timesync_encode(0, LEAVE_TS1))
+
     # -- commands ---------------------------------------------------------------------------
 
     async def command(self, command: int, *params: float) -> None:
@@ -368,19 +380,23 @@ class MavlinkLink:
         )
 
     async def set_param(self, name: str, value: float) -> None:
-        """PARAM_SET (REAL32) until a PARAM_VALUE with the same name and value comes back."""
+        """PARAM_SET until a PARAM_VALUE with the same name and value comes back. In the
+        parameter's own type: PX4 refuses another and sends integers bytewise (the int's
+        bytes in the float field), so a parameter never read before is read first there."""
         assert self._target is not None
+        if self.flavour.name == "px4" and name not in self._param_types:
+            await self.get_param(name)
+        kind = self._param_types.get(name, mavlink.MAV_PARAM_TYPE_REAL32)
+        raw = value
+        if self.flavour.name == "px4" and kind in _INT_PARAM_TYPES:
+            raw = struct.unpack("<f", struct.pack("<i", int(round(value))))[0]
         fut: asyncio.Future[float] = asyncio.get_running_loop().create_future()
         self._params[name] = fut
         try:
             for _ in range(self._cmd_retries + 1):
                 self._send(
                     self._codec.mav.param_set_encode(
-                        self._target[0],
-                        self._target[1],
-                        name.encode(),
-                        value,
-                        mavlink.MAV_PARAM_TYPE_REAL32,
+                        self._target[0], self._target[1], name.encode(), raw, kind
                     )
                 )
                 try:
@@ -508,6 +524,7 @@ class MavlinkLink:
         t_asked = self._timesync_sent.pop(msg.ts1, None) if msg.tc1 != 0 else None
         if t_asked is None:  # the autopilot's own request, or not an answer to us
             return
+        self._rtts.append((time.monotonic_ns() - msg.ts1) / 1e9)
         delay = msg.tc1 / 1e9 - t_asked
         if 0.0 <= delay < 5.0:
             self._delays.append(delay)
@@ -515,6 +532,24 @@ class MavlinkLink:
     def command_delay_s(self) -> float | None:
         """Median of the last TIMESYNC delays (see ``_send_timesync``) [s], None before one."""
         return statistics.median(self._delays) if self._delays else None
+
+    def round_trip_s(self) -> float | None:
+        """Median TIMESYNC round trip on this machine's clock [s], None before one."""
+        return statistics.median(self._rtts) if self._rtts else None
+
+    def quality(self) -> dict[str, int]:
+        """Since connecting: messages from our autopilot (``seq_rx``), the sequence numbers
+        missing between them (``seq_gaps``: lost on the way) and how many were signed."""
+        return dict(self._quality)
+
+    def watch(self, *kinds: str) -> None:
+        """Keep the latest message of each of ``kinds`` from our autopilot (``latest``)."""
+        for kind in kinds:
+            self._watched.setdefault(kind, None)
+
+    def latest(self, kind: str) -> MAVLinkMessage | None:
+        """The newest ``kind`` message since ``watch(kind)``, None before one."""
+        return self._watched.get(kind)
 
     def _on_data(self, data: bytes, source: object) -> None:
         if not self._gate.admit_source(source):
@@ -548,10 +583,23 @@ class MavlinkLink:
             self._on_clock_jump(jump)
         if not ok:
             return False
+        self._count_sequence(msg)
+        if kind in self._watched:
+            self._watched[kind] = msg
         handler = _HANDLERS.get(kind)
         if handler is not None:
             handler(self, msg, rx)
         return True
+
+    def _count_sequence(self, msg: MAVLinkMessage) -> None:
+        q = self._quality
+        seq = msg.get_seq()
+        if self._seq is not None:
+            q["seq_gaps"] += (seq - self._seq - 1) % 256
+        self._seq = seq
+        q["seq_rx"] += 1
+        if msg.get_signed():
+            q["signed_rx"] += 1
 
     def _on_clock_jump(self, jump: ClockJump) -> None:
         """The vehicle clock moved to a confirmed new timeline: re-sync what depends on it."""
@@ -655,9 +703,17 @@ class MavlinkLink:
 
     def _on_param(self, msg: Any, rx: float) -> None:
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-        fut = self._params.get(name.rstrip("\x00"))
+        name = name.rstrip("\x00")
+        value = float(msg.param_value)
+        if msg.param_type in _INT_PARAM_TYPES and self._flavour is not None:
+            self._param_types[name] = msg.param_type
+            if self._flavour.name == "px4":  # bytewise: the int's bytes in the float
+                value = float(struct.unpack("<i", struct.pack("<f", value))[0])
+        elif 0 < msg.param_type <= 10:
+            self._param_types[name] = msg.param_type
+        fut = self._params.get(name)
         if fut is not None and not fut.done():
-            fut.set_result(float(msg.param_value))
+            fut.set_result(value)
 
     def _on_statustext(self, msg: Any, rx: float) -> None:
         self._count["statustext"] += 1

@@ -13,6 +13,7 @@ from types import TracebackType
 from typing import Any, Self
 
 from companion.errors import CommandRejected, UsageError, WaitTimeout
+from companion.mavlink.api import LEAVE_TS1
 from companion.mavlink.flavour import Flavour
 from companion.mavlink.gate import TelemetryGate
 from companion.mavlink.link import TYPE_MASK_VEL_ACC, _result_name
@@ -359,9 +360,15 @@ class MavsdkLink:
     async def get_param(self, name: str) -> float:
         from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
 
+        param = ParamAsync(self._system)
         try:
             async with asyncio.timeout(10.0):
-                return float(await ParamAsync(self._system).get_param_float(name))
+                try:
+                    return float(await param.get_param_float(name))
+                except ParamError as exc:
+                    if getattr(exc.result, "name", "") != "WRONG_TYPE":
+                        raise
+                    return float(await param.get_param_int(name))  # e.g. PX4's GF_ACTION
         except TimeoutError:
             raise WaitTimeout(f"parameter {name} from {self.peer}") from None
         except ParamError as exc:
@@ -370,9 +377,15 @@ class MavsdkLink:
     async def set_param(self, name: str, value: float) -> None:
         from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
 
+        param = ParamAsync(self._system)
         try:
             async with asyncio.timeout(10.0):
-                await ParamAsync(self._system).set_param_float(name, value)
+                try:
+                    await param.set_param_float(name, value)
+                except ParamError as exc:
+                    if getattr(exc.result, "name", "") != "WRONG_TYPE":
+                        raise
+                    await param.set_param_int(name, int(round(value)))
         except TimeoutError:
             raise WaitTimeout(f"parameter {name} set on {self.peer}") from None
         except ParamError as exc:
@@ -459,4 +472,14 @@ class MavsdkLink:
         msg = MavlinkMessage("TIMESYNC", 0, 0, self._sysid, 1, json.dumps(fields))
         self._direct._plugin.send_message(msg)
         self._count["step_answers"] += 1
+        self._count["tx"] += 1
+
+    def leave_lockstep(self) -> None:
+        if self._direct is None:
+            return
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkMessage
+
+        fields = {"tc1": 0, "ts1": LEAVE_TS1}
+        msg = MavlinkMessage("TIMESYNC", 0, 0, self._sysid, 1, json.dumps(fields))
+        self._direct._plugin.send_message(msg)
         self._count["tx"] += 1
