@@ -15,7 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-from companion.core import leader_arrived, slot_status
+from companion.core import arrival
 from companion.core.params import control_params
 from companion.errors import (
     CommandRejected,
@@ -69,8 +69,7 @@ ARRIVAL_MARGIN = 1.0
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
 # a silent neighbour last seen in one of these may still be in the air: an obstacle
 _AIRBORNE_PHASES = frozenset(
-    p.value
-    for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
+    p.value for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
 ) | {Phase.PAUSED.value, Phase.RTL.value}
 # a vehicle whose status shows one of these during the swarm's start-up has ended its mission
 _ENDED_PHASES = frozenset({"failed", "hold", "land", "rtl", "done"})
@@ -420,6 +419,7 @@ class Companion:
                 return 0.0
             k = int(np.searchsorted(np.cumsum(self.latency_hist), q / 100.0 * total))
             return (k + 0.5) * LATENCY_BIN_MS
+
         out: dict[str, object] = {
             "ticks": self.ticks,
             "overruns": self.overruns,
@@ -624,27 +624,22 @@ class Companion:
         p = self.params
         speed = float(np.linalg.norm(v))
         if m.phase is Phase.GO or m.phase is Phase.ARRIVED:
-            # the core's arrival rules, on this vehicle's view of the swarm: a follower at an
-            # obstructed slot counts once settled there, and then the leader may be displaced;
-            # on the measured states (the report's), not on the references; this view
-            # (neighbours a message old and extrapolated) differs from the report's
-            # time-aligned logs by a few centimetres, and the report keeps both
-            # (``arrival_on_logs``)
+            # the core's one arrival rule (companion.core.arrival, as in `iapf simulate`), on
+            # this vehicle's view of the swarm: a goal counts as obstructed only when an
+            # obstacle really holds the vehicle off it, as near as it lets it be; on the
+            # measured states (the report's), not on the references; this view (neighbours a
+            # message old and extrapolated) differs from the report's time-aligned logs by a
+            # few centimetres, and the report keeps both (``arrival_on_logs``)
             world, _ = self._world(now, q, v, reference=False)
             pa = dataclasses.replace(
                 p,
                 goal_radius_m=ARRIVAL_MARGIN * p.goal_radius_m,
                 slot_tolerance_m=ARRIVAL_MARGIN * p.slot_tolerance_m,
             )
-            if self.is_leader:
-                displaced = any(f is not None and f.online and f.obstructed for f in fstat)
-                self._in_slot = leader_arrived(
-                    pa, world.q_m, world.v_m_s, world.present, displaced=displaced
-                )
-            elif world.present[self.leader]:
-                in_slot, obstructed = slot_status(pa, world.q_m, world.v_m_s, world.present)
-                self._in_slot = bool(in_slot[self.index])
-                self._obstructed = bool(obstructed[self.index]) and self._in_slot
+            if world.present[self.leader]:
+                verdict = arrival(pa, world.q_m, world.v_m_s, world.present)
+                self._in_slot = bool(verdict.in_place[self.index])
+                self._obstructed = bool(verdict.obstructed[self.index])
             else:
                 self._in_slot = self._obstructed = False
         else:

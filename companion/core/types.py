@@ -6,7 +6,7 @@ N for the number of vehicles (mission order) and M for the number of ball obstac
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -42,6 +42,8 @@ class EscapeParams:
     goal_radius_m: float  # leader within this of the target and ...
     goal_speed_m_s: float  # ... slower than this: followers do not escape (any more)
     relax_beyond_m: float  # a stuck leader relaxes the followers' trigger only this far out [m]
+    memory_radius_m: float  # activations that start this close count as the same place [m]
+    max_repeats: int  # ... and at most this many start at one place (per vehicle)
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,9 +56,9 @@ class ControlParams:
     offsets_m:     (N, 3) slot offsets from the leader rotated into ENU [m] (leader row = 0)
     adjacency:     (N, N) bool, symmetric, False diagonal: graph edges (eq. 2)
     d_des_m:       (N, N) desired pair distances ||o_i - o_j|| [m]
-    avoid_range_m: (N, N) range P_v of the repulsion between two vehicles that are not graph
-                   neighbours: min(gains.p_v_m, d_ij - 2 r_vehicle) (so a formation on its
-                   slots feels none), 0 for neighbours (the formation force separates them)
+    avoid_range_m: (N, N) range P_v of the short-range repulsion between any two vehicles
+                   (graph neighbours or not): min(gains.p_v_m, d_ij - 2 r_vehicle), so a
+                   formation on its slots feels none
     centers_m:     (M, 3) obstacle centres [m]; radii_m (M,) obstacle radii [m], in the cell
                    order of ``obstacle_grid`` (not in mission order)
     preferred_m:   (3,) unit ENU direction used to break exact symmetry (formation left)
@@ -71,8 +73,9 @@ class ControlParams:
     d_des_m: FloatArray
     d_des_max_m: float  # largest desired pair distance [m]
     k_v: float  # vehicle-vehicle repulsion gain [m^4/s^2]
-    avoid_range_m: FloatArray  # (N, N) its range per pair (0: graph neighbours, diagonal) [m]
+    avoid_range_m: FloatArray  # (N, N) its range per pair (0 on the diagonal) [m]
     avoid_scan_m: float  # pairs closer than this are looked at (2 r_vehicle + max range) [m]
+    keep_push_m: FloatArray  # (N, N) 2 r_vehicle + avoid range: the push inside never fades [m]
     centers_m: FloatArray
     radii_m: FloatArray
     obstacle_grid: ObstacleGrid | None
@@ -127,6 +130,8 @@ class EscapeState:
     window_start_s:     start of the current no-progress window [s]
     window_ref_m:       distance to goal at the window start [m] (NaN before the first step)
     no_progress:        verdict of the last complete window
+    starts_m:           (N, K, 3) where each vehicle was when its activations started [m]
+                        (NaN rows unused; K grows with the activations; (0, 0, 3) before any)
     """
 
     active: BoolArray
@@ -139,6 +144,7 @@ class EscapeState:
     window_start_s: FloatArray
     window_ref_m: FloatArray
     no_progress: BoolArray
+    starts_m: FloatArray = field(default_factory=lambda: np.zeros((0, 0, 3)))
 
     @classmethod
     def initial(cls, n: int, t_s: float = 0.0) -> EscapeState:
@@ -171,8 +177,9 @@ class ControlOutput:
     u:            saturated command (|u| <= a_max, direction kept)
     f_attract:    attraction to goal (target for the leader, slot for followers)
     f_repulse:    sum of obstacle repulsions (with the GNRON factor when on)
-    f_formation:  sum of pairwise formation forces over graph edges, plus the short-range
-                  repulsion between vehicles that are not neighbours (``avoidance``)
+    f_formation:  sum of pairwise formation forces over graph edges (fading out as the leader
+                  comes within d* of the target), plus the short-range repulsion between any
+                  two vehicles (``avoidance``)
     f_escape:     rotating field (zero when inactive)
     f_damping:    -k_d v (leader) or -k_d (v - v_L) (followers)
     goal_m:       (N, 3) where each vehicle is pulled to [m]

@@ -1,0 +1,232 @@
+"""The one arrival rule: every vehicle at rest at its goal, or at the nearest point an obstacle
+lets it reach (pure; the simulator, the report and the companions all call ``arrival``).
+
+A vehicle's goal g is the target (leader) or its slot s_i = q_L + R(psi) o_i (follower); its
+tolerance is ``goal_radius_m`` or ``slot_tolerance_m``. Strictly in place: ||q - g|| <= tolerance.
+The goal is *obstructed* only when an obstacle really prevents it: g lies inside a ball, or the
+repulsion at g is larger than the attraction can oppose within the tolerance
+(||F_r(g)|| > k_t * tolerance), so no equilibrium lies within the tolerance. Its nearest
+reachable point p* is then the equilibrium of attraction to g and repulsion next to g:
+k_t (p* - g) is parallel to F_r(p*), so it is found by bisection on the ray from g along
+F_r(g), the ray re-aimed at the repulsion there until it stops turning (several balls; inside a
+ball the ray points radially out; at a ball's centre it points at the vehicle). The vehicle
+counts as in place when it is no farther from g than p* is, within the tolerance
+(||q - g|| <= ||p* - g|| + tolerance): as near as the obstacle lets it be, at p* or beside it
+where a neighbour or a second ball holds it (on the far side of a ball it is farther). The same
+test keeps the escape from firing for it (``held_off``). So the allowance is bounded by the geometry (||p* - g||), never by a force
+threshold, and does not depend on how long the vehicle has waited. Every vehicle must also be
+slower than ``goal_speed_m_s``. With the leader's GNRON factor the target is never obstructed
+for the leader (sigma(0) = 0): the leader must be at the target.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.forces import attraction, repulsion
+from companion.core.types import BoolArray, ControlParams, FloatArray, IntArray
+
+_BISECT = 24  # 2 P_o / 2^24: micrometres
+_TURNS = 8  # re-aimings of the ray at the repulsion (several balls)
+
+
+@dataclass(frozen=True, slots=True)
+class Arrival:
+    """The verdict for one state (rows of absent vehicles are False / NaN).
+
+    arrived:      the leader and every present follower in place (requires the leader present)
+    strict:       the same with no obstructed allowance (every vehicle within its tolerance)
+    in_place:     (N,) in place, strictly or at its obstructed goal's reachable point; slow
+    obstructed:   (N,) in place only thanks to an obstructed goal (outside its tolerance)
+    blocked:      (N,) its goal is obstructed (looked at for the slow vehicles outside their
+                  tolerance only)
+    residual_m:   (N,) distance to its goal ||q - g|| [m]
+    allowed_m:    (N,) ||p* - g|| for blocked goals, else 0 [m]
+    reachable_m:  (N, 3) p* for blocked goals (NaN otherwise) [m]
+    goal_clearance_m: (N,) obstacle clearance of the goal (minus vehicle radius; inf if no
+                  ball within P_o) [m]
+    """
+
+    arrived: bool
+    strict: bool
+    in_place: BoolArray
+    obstructed: BoolArray
+    blocked: BoolArray
+    residual_m: FloatArray
+    allowed_m: FloatArray
+    reachable_m: FloatArray
+    goal_clearance_m: FloatArray
+
+
+def _rep(
+    p: ControlParams, x: FloatArray, goal: FloatArray, lead_rows: BoolArray
+) -> tuple[FloatArray, FloatArray]:
+    f, _, clear = repulsion(
+        x,
+        p.centers_m,
+        p.radii_m,
+        k_r=p.k_r,
+        p_o=p.p_o_m,
+        rho_min=p.rho_min_m,
+        vehicle_radius=p.vehicle_radius_m,
+        goal=goal,
+        gnron_n=p.gnron_n,
+        gnron_s0=p.gnron_s0_m,
+        with_potential=False,
+        grid=p.obstacle_grid,
+        gnron_rows=lead_rows,
+    )
+    return f, clear
+
+
+def reachable_points(
+    p: ControlParams,
+    goal: FloatArray,
+    tol_m: FloatArray,
+    lead_rows: BoolArray,
+    toward: FloatArray,
+) -> tuple[BoolArray, FloatArray, FloatArray]:
+    """For K goals (K, 3) with tolerances (K,): (blocked (K,), p* (K, 3), goal clearance (K,)).
+
+    ``lead_rows`` (K,) marks the leader's target (its repulsion carries the GNRON factor);
+    ``toward`` (K, 3): the vehicles' positions, whose side is taken where the repulsion at the
+    goal has no direction (a goal at a ball's centre: every way out is then as near);
+    elsewhere, inside a ball too, p* lies along the repulsion at the goal (the nearest exit).
+    """
+    k = goal.shape[0]
+    reach = np.full((k, 3), np.nan)
+    if p.m == 0 or k == 0:
+        return np.zeros(k, dtype=bool), reach, np.full(k, np.inf)
+    f0, clear = _rep(p, goal, goal, lead_rows)
+    push = np.sqrt(np.einsum("kx,kx->k", f0, f0))
+    inside = clear <= 0.0  # a goal inside an obstacle is always obstructed
+    blocked = (push > p.k_t * tol_m) | inside
+    if not blocked.any():
+        return blocked, reach, clear
+    rows = np.flatnonzero(blocked)
+    g = goal[rows]
+    side = toward[rows] - g
+    # the nearest way out is along the repulsion at the goal (radial, inside a ball); only
+    # where it has no direction (a goal at a ball's centre, or balanced) is every way out as
+    # near, and the vehicle's side is the one it took
+    free = push[rows] <= 1e-9
+    # within the tolerance of a ball's centre every exit is within twice the tolerance as near
+    # (and the repulsion's direction there is rounding noise)
+    deep = np.flatnonzero(inside[rows])
+    if deep.size:
+        d = np.linalg.norm(g[deep, None, :] - p.centers_m[None, :, :], axis=2)
+        k = np.argmin(d - p.radii_m[None, :], axis=1)
+        free[deep] |= d[np.arange(deep.size), k] <= tol_m[rows][deep]
+    dirn = np.where(free[:, None], side, f0[rows])
+    d = dirn / np.maximum(np.linalg.norm(dirn, axis=1), 1e-12)[:, None]
+    lead = lead_rows[rows]
+    x = _balance(p, g, d, lead)
+    # with several balls (or a curved surface) the repulsion turns as the vehicle is pushed
+    # out: the equilibrium x satisfies k_t (x - g) || F_r(x), so turn the ray to the repulsion
+    # where the last balance lies and balance again, until it stops turning
+    turn = np.flatnonzero(~free)
+    for _ in range(_TURNS if turn.size else 0):
+        f_r, _ = _rep(p, x[turn], g[turn], lead[turn])
+        n = np.linalg.norm(f_r, axis=1)
+        ok = n > 1e-9
+        if not ok.any():
+            break
+        turn = turn[ok]
+        new = f_r[ok] / n[ok, None]
+        moved = np.linalg.norm(new - d[turn], axis=1) > 1e-6
+        if not moved.any():
+            break
+        turn, new = turn[moved], new[moved]
+        d[turn] = new
+        x[turn] = _balance(p, g[turn], new, lead[turn])
+    reach[rows] = x
+    return blocked, reach, clear
+
+
+def _balance(p: ControlParams, g: FloatArray, d: FloatArray, lead: BoolArray) -> FloatArray:
+    """(K, 3) where attraction to g and the repulsion balance along the unit rays d from g
+    (bisection on the net force along d, out to 2 P_o)."""
+    lo = np.zeros(g.shape[0])
+    hi = np.full(g.shape[0], 2.0 * p.p_o_m)
+    for _ in range(_BISECT):
+        mid = 0.5 * (lo + hi)
+        x = g + mid[:, None] * d
+        f_r, _ = _rep(p, x, g, lead)
+        net = np.einsum("kx,kx->k", attraction(x, g, p.k_t, p.d_star_m) + f_r, d)
+        out = net > 0.0  # still pushed outward: the balance lies farther out
+        lo = np.where(out, mid, lo)
+        hi = np.where(out, hi, mid)
+    out_x: FloatArray = g + (0.5 * (lo + hi))[:, None] * d
+    return out_x
+
+
+def _held_off(
+    p: ControlParams, q: FloatArray, goal: FloatArray, tol_m: FloatArray, lead_rows: BoolArray
+) -> tuple[BoolArray, FloatArray, FloatArray, BoolArray]:
+    """For K vehicles at q (K, 3) pulled to goal (K, 3): ``reachable_points`` (blocked, p*,
+    goal clearance) and whether each is no farther from its goal than p* is (within its
+    tolerance): as near as the obstacle lets it be (where it sits beside p* a neighbour or a
+    second ball holds it; on the far side of a ball it is farther than that)."""
+    blocked, reach, clear = reachable_points(p, goal, tol_m, lead_rows, q)
+    on = np.zeros(q.shape[0], dtype=bool)
+    if blocked.any():
+        g = goal[blocked]
+        allowed = np.linalg.norm(reach[blocked] - g, axis=1)
+        on[blocked] = np.linalg.norm(q[blocked] - g, axis=1) <= allowed + tol_m[blocked]
+    return blocked, reach, clear, on
+
+
+def held_off(p: ControlParams, q: FloatArray, goal: FloatArray, rows: IntArray) -> BoolArray:
+    """(K,) for the vehicles ``rows``: their goal (``goal`` (N, 3)) is obstructed and they are
+    as near it as the obstacle allows (``arrival``'s test, speed not looked at). The escape
+    does not fire for them: circling the obstacle cannot bring them nearer."""
+    tol = np.where(p.leader_mask[rows], p.goal_radius_m, p.slot_tolerance_m)
+    return _held_off(p, q[rows], goal[rows], tol, p.leader_mask[rows])[3]
+
+
+def arrival(
+    p: ControlParams, q: FloatArray, v: FloatArray, present: BoolArray | None = None
+) -> Arrival:
+    """The arrival verdict at one state (q, v (N, 3); ``present`` (N,), default all)."""
+    pres = p.all_present if present is None else np.asarray(present, dtype=bool)
+    n, lead = p.n, p.leader
+    nan = np.full(n, np.nan)
+    if not pres[lead]:
+        no = np.zeros(n, dtype=bool)
+        return Arrival(False, False, no, no, no, nan, np.zeros(n), np.full((n, 3), np.nan), nan)
+    qz = np.where(pres[:, None], q, 0.0)
+    vz = np.where(pres[:, None], v, 0.0)
+    goal = qz[lead][None, :] + p.offsets_m
+    goal[lead] = p.target_m
+    tol = np.full(n, p.slot_tolerance_m)
+    tol[lead] = p.goal_radius_m
+    resid = np.where(pres, np.linalg.norm(qz - goal, axis=1), np.nan)
+    slow = np.einsum("ik,ik->i", vz, vz) <= p.goal_speed_m_s**2
+    strict = pres & slow & (resid <= tol)
+    blocked = np.zeros(n, dtype=bool)
+    obstructed = np.zeros(n, dtype=bool)
+    allowed = np.zeros(n)
+    reach = np.full((n, 3), np.nan)
+    clear = np.full(n, np.inf)
+    rest = np.flatnonzero(pres & slow & ~strict)
+    if rest.size and p.m:
+        b, r, c, on = _held_off(p, qz[rest], goal[rest], tol[rest], p.leader_mask[rest])
+        blocked[rest], reach[rest], clear[rest] = b, r, c
+        hit = rest[b]
+        allowed[hit] = np.linalg.norm(reach[hit] - goal[hit], axis=1)
+        obstructed[rest[on]] = True
+    in_place = strict | obstructed
+    everyone = bool(np.all(in_place[pres]))
+    return Arrival(
+        arrived=everyone,
+        strict=bool(np.all(strict[pres])),
+        in_place=in_place,
+        obstructed=obstructed,
+        blocked=blocked,
+        residual_m=resid,
+        allowed_m=allowed,
+        reachable_m=reach,
+        goal_clearance_m=clear,
+    )
