@@ -114,7 +114,7 @@ class CompanionConfig:
     # lockstep with an emulator (docs/emulator.md): answer every telemetry step, and exchange
     # each step's states with the neighbours before computing it (waiting this many wall s)
     lockstep: bool = False
-    lockstep_wait_s: float = 5.0
+    lockstep_wait_s: float = 1.0
 
 
 @contextlib.asynccontextmanager
@@ -472,9 +472,7 @@ class Companion:
         m = self.machine
         while not m.finished:
             self.bus.check()  # a failed bus loop ends the flight here, named (BusFailed)
-            # in lockstep simulated time stands while the emulator waits for a silent member
-            # (up to its --lockstep-wait-s, 10 s), so no telemetry comes meanwhile
-            kin = await self.link.next_kinematics(timeout_s=15.0 if self.cfg.lockstep else 5.0)
+            kin = await self.link.next_kinematics(timeout_s=5.0)
             if not finite_kinematics(kin):
                 # one NaN sample must not become a NaN setpoint: drop it, count it, fly on
                 self.nonfinite_telemetry += 1

@@ -60,7 +60,7 @@ class Config:
     #: ``speedup`` is then a ceiling (inf: as fast as they answer)
     lockstep: bool = False
     #: a lockstep member that has not answered within this many wall seconds is dropped
-    lockstep_wait_s: float = 10.0
+    lockstep_wait_s: float = 2.0
     #: write the run's counters (clock, lockstep, traffic) as JSON here at exit (None: not)
     stats_out: Path | None = None
 
@@ -292,10 +292,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lockstep-wait-s",
         type=float,
-        default=10.0,
+        default=2.0,
         help="wall seconds a lockstep step waits for a silent member before dropping it "
-        "(counted; default 10: a loaded machine can stall a process for seconds, and a "
-        "dropped member is outrun)",
+        "(counted; default 2)",
     )
     p.add_argument(
         "--signing-key",
