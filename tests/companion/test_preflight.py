@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import subprocess
 import sys
@@ -16,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.fly.preflight import EKF_NEEDED, Probe, evaluate, firmware_version, passed
 from companion.mavlink.types import GeoPoint
 from companion.mission import load_mission
-from tests.support import free_udp_port_range
+from tests.support import TIMEOUT_SCALE, free_udp_port_range
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "missions" / "demo.yaml"
@@ -99,9 +100,10 @@ async def start_emulator(mission: Path, autopilot: str, base: int) -> asyncio.su
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
     )  # fmt: skip
     assert proc.stdout is not None
-    async with asyncio.timeout(30.0):
+    async with asyncio.timeout(30.0 * TIMEOUT_SCALE):  # a safety net on a busy machine
         while (line := await proc.stdout.readline()) and line.strip() != b"READY":
             pass
+    assert line.strip() == b"READY", f"the emulator exited before READY ({proc.returncode})"
     return proc
 
 
@@ -127,8 +129,15 @@ async def fleet_at(request: pytest.FixtureRequest, tmp_path: Path) -> AsyncItera
     try:
         yield request.param, fleet, booted
     finally:
-        proc.terminate()
-        await proc.wait()
+        if proc.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                proc.terminate()
+            try:
+                async with asyncio.timeout(10.0 * TIMEOUT_SCALE):
+                    await proc.wait()
+            except TimeoutError:
+                proc.kill()
+                await proc.wait()
 
 
 async def iapf(*args: str, timeout_s: float = 90.0) -> tuple[int, str, str]:
