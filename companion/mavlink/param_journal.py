@@ -9,7 +9,7 @@ import math
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 
-from companion.errors import CommandRejected, WaitTimeout
+from companion.errors import CommandRejected, LinkLost, WaitTimeout
 from companion.mavlink.api import VehicleLink
 
 log = logging.getLogger(__name__)
@@ -79,7 +79,9 @@ class ParamJournal:
         try:
             await link.set_param(param, value)
             got = await link.get_param(param)
-        except (CommandRejected, WaitTimeout) as exc:
+        except (CommandRejected, WaitTimeout, LinkLost) as exc:
+            # a lost link fails the restore, never the exit it runs in: the companion's own
+            # error (LinkLost, the one its log and status name) stays the one it ends with
             return Restored(param, value, None, str(exc))
         if not math.isclose(got, value, rel_tol=1e-5, abs_tol=1e-6):
             return Restored(param, value, got, f"read back {got:g}")
