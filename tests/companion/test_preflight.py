@@ -132,12 +132,14 @@ async def fleet_at(request: pytest.FixtureRequest, tmp_path: Path) -> AsyncItera
         if proc.returncode is None:
             with contextlib.suppress(ProcessLookupError):
                 proc.terminate()
-            try:
-                async with asyncio.timeout(10.0 * TIMEOUT_SCALE):
-                    await proc.wait()
-            except TimeoutError:
-                proc.kill()
-                await proc.wait()
+        try:
+            # communicate, not wait: it reads the rest of stdout and closes the pipe, which
+            # left to the garbage collector is an unclosed-transport warning (an error here)
+            async with asyncio.timeout(10.0 * TIMEOUT_SCALE):
+                await proc.communicate()
+        except TimeoutError:
+            proc.kill()
+            await proc.communicate()
 
 
 async def iapf(*args: str, timeout_s: float = 90.0) -> tuple[int, str, str]:
