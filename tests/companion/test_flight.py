@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -396,9 +397,12 @@ async def test_a_killed_follower_is_flown_round_by_the_one_behind(
     tmp_path: Path, mosquitto: Mosquitto
 ) -> None:
     """F1, between the leader and F2 on one line, is killed in flight: its vehicle stops
-    (offboard loss -> hold). F2's slot lies beyond it, so F2 must pass it: it does, never
-    closer than min_separation_m to where F1's vehicle really is (its autopilot's own
-    GLOBAL_POSITION_INT on the GCS port, not anything the companions say)."""
+    (PX4's offboard loss: Hold, then RTL home). F2's slot lies beyond it, so F2 must pass it:
+    it does, never closer than 2 m to where F1's vehicle really is at the same moment (both
+    autopilots' own GLOBAL_POSITION_INT on the GCS port: the emulator sends every vehicle's
+    position of one step together, F1's before F2's, so each F2 position is paired with the F1
+    position just before it; not anything the companions say). F1's home lies on F2's path: comparing F2's whole path with where
+    F1 finally rests failed whenever F1's return home ended before the run did."""
     import pymap3d
 
     mission = tmp_path / "line.yaml"
@@ -407,15 +411,20 @@ async def test_a_killed_follower_is_flown_round_by_the_one_behind(
     gcs = free_udp_port_range(1)
     codec = MavCodec(255, 190)
     f1_pos: list[tuple[float, float, float]] = []
+    gaps: list[float] = []  # |F2 - F1| at each F2 position
 
     class Gcs(asyncio.DatagramProtocol):
         def datagram_received(self, data: bytes, addr: Any) -> None:
             for m in codec.decode(data):
-                if m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == 2:
+                if m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() in (2, 3):
                     e, n, u = pymap3d.geodetic2enu(
                         m.lat / 1e7, m.lon / 1e7, m.alt / 1e3, 47.397742, 8.545594, 488.0
                     )
-                    f1_pos.append((float(e), float(n), float(u)))
+                    here = (float(e), float(n), float(u))
+                    if m.get_srcSystem() == 2:
+                        f1_pos.append(here)
+                    elif f1_pos:
+                        gaps.append(math.dist(here, f1_pos[-1]))
 
     loop = asyncio.get_running_loop()
     tr, _ = await loop.create_datagram_endpoint(Gcs, local_addr=("127.0.0.1", gcs))
@@ -438,12 +447,13 @@ async def test_a_killed_follower_is_flown_round_by_the_one_behind(
     finally:
         tr.close()
     assert rc == 1, "a killed companion makes the run fail"
-    f1_rest = np.asarray(f1_pos[-20:]).mean(axis=0)
+    stopped_x = max(p[0] for p in f1_pos)  # where F1 braked to a stop (home is back west)
     samples = np.load(out / "vehicles" / "F2" / "samples.npz")
     q = samples["q_m"]
-    assert q[-1, 0] > f1_rest[0] + 5.0, f"F2 got past F1 (F2 at {q[-1]}, F1 at {f1_rest})"
-    closest = float(np.linalg.norm(q - f1_rest, axis=1).min())
-    assert closest >= 2.0, f"F2 came within {closest:.2f} m of the stopped F1"
+    assert q[-1, 0] > stopped_x + 5.0, f"F2 got past F1 (F2 at {q[-1]}, F1 stopped at {stopped_x})"
+    assert len(gaps) > 50, "too few positions of F2 on the GCS port"
+    closest = min(gaps)
+    assert closest >= 2.0, f"F2 came within {closest:.2f} m of F1"
     ends = end_event(out, "F2")
     assert ends["outcome"] == "success", text
 
