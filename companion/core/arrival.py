@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.core.forces import attraction, repulsion
+from companion.core.forces import attraction, mission_repulsion
 from companion.core.types import BoolArray, ControlParams, FloatArray, IntArray
 
 _BISECT = 24  # 2 P_o / 2^24: micrometres
@@ -63,21 +63,7 @@ class Arrival:
 def _rep(
     p: ControlParams, x: FloatArray, goal: FloatArray, lead_rows: BoolArray
 ) -> tuple[FloatArray, FloatArray]:
-    f, _, clear = repulsion(
-        x,
-        p.centers_m,
-        p.radii_m,
-        k_r=p.k_r,
-        p_o=p.p_o_m,
-        rho_min=p.rho_min_m,
-        vehicle_radius=p.vehicle_radius_m,
-        goal=goal,
-        gnron_n=p.gnron_n,
-        gnron_s0=p.gnron_s0_m,
-        with_potential=False,
-        grid=p.obstacle_grid,
-        gnron_rows=lead_rows,
-    )
+    f, _, clear = mission_repulsion(p, x, goal=goal, with_potential=False, gnron_rows=lead_rows)
     return f, clear
 
 

@@ -19,7 +19,7 @@ from companion.core.forces import (
     avoidance,
     formation,
     limit_velocity,
-    repulsion,
+    mission_repulsion,
     saturate,
 )
 from companion.core.types import (
@@ -38,30 +38,7 @@ def _present(p: ControlParams, present: BoolArray | None) -> BoolArray:
     return np.asarray(present, dtype=bool)
 
 
-def _repulse(
-    p: ControlParams,
-    q: FloatArray,
-    *,
-    goal: FloatArray | None = None,
-    with_potential: bool = True,
-    gnron_rows: BoolArray | None = None,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """``repulsion`` from the mission's balls with its gains (GNRON only where ``goal`` is given)."""
-    return repulsion(
-        q,
-        p.centers_m,
-        p.radii_m,
-        k_r=p.k_r,
-        p_o=p.p_o_m,
-        rho_min=p.rho_min_m,
-        vehicle_radius=p.vehicle_radius_m,
-        goal=goal,
-        gnron_n=p.gnron_n,
-        gnron_s0=p.gnron_s0_m,
-        with_potential=with_potential,
-        grid=p.obstacle_grid,
-        gnron_rows=gnron_rows,
-    )
+_repulse = mission_repulsion  # the mission's balls with its gains
 
 
 def _avoid(

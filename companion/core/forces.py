@@ -12,7 +12,7 @@ import functools
 import numpy as np
 
 from companion.core.grid import IntpArray, ObstacleGrid, build_grid, candidate_pairs
-from companion.core.types import BoolArray, FloatArray
+from companion.core.types import BoolArray, ControlParams, FloatArray
 
 _TINY = 1e-12
 
@@ -366,3 +366,29 @@ def limit_velocity(v: FloatArray, v_max: float, climb: float, descent: float) ->
     s = np.minimum(s, np.where(-vz > descent, descent / np.maximum(-vz, _TINY), 1.0))
     out: FloatArray = v * s[:, None]
     return out
+
+
+def mission_repulsion(
+    p: ControlParams,
+    q: FloatArray,
+    *,
+    goal: FloatArray | None = None,
+    with_potential: bool = True,
+    gnron_rows: BoolArray | None = None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``repulsion`` from the mission's balls with its gains (GNRON only where ``goal`` is given)."""
+    return repulsion(
+        q,
+        p.centers_m,
+        p.radii_m,
+        k_r=p.k_r,
+        p_o=p.p_o_m,
+        rho_min=p.rho_min_m,
+        vehicle_radius=p.vehicle_radius_m,
+        goal=goal,
+        gnron_n=p.gnron_n,
+        gnron_s0=p.gnron_s0_m,
+        with_potential=with_potential,
+        grid=p.obstacle_grid,
+        gnron_rows=gnron_rows,
+    )
