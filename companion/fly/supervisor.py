@@ -63,6 +63,10 @@ UNSIGNED_REFUSED = (
     "the swarm is signed and no operator key was given (--keys DIR or --operator-key FILE)"
 )
 MAVLINK_KEY_SUFFIX = ".mavlink.key"  # RUN/keys/<id>.mavlink.key: an emulated vehicle's key
+#: why the keys send nothing unsigned before a vehicle is heard: until then nobody can tell
+#: whether the swarm is signed (an unsigned command to a signed swarm is dropped by every
+#: vehicle, and "sent" would be a lie)
+SWARM_UNHEARD = "no vehicle heard on the bus yet (is the swarm signed?); press again"
 #: why --link mavsdk flies unsigned MAVLink
 MAVSDK_UNSIGNED = "--link mavsdk cannot sign (MAVSDK's Python binding has no signing API)"
 
@@ -355,6 +359,10 @@ async def command_keys(
                     continue
                 if signer is None and (progress.signed_seen or progress.auth is not None):
                     progress.note = f"[{key}] {cmd} NOT sent: {UNSIGNED_REFUSED}"
+                    log.warning("live view: %s", progress.note)
+                    continue
+                if signer is None and not (progress.statuses or progress.states):
+                    progress.note = f"[{key}] {cmd} NOT sent: {SWARM_UNHEARD}"
                     log.warning("live view: %s", progress.note)
                     continue
                 progress.note = f"[{key}] sending {cmd}..."

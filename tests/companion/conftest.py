@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import asyncio
 import os
 import socket
 import subprocess
+import sys
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,10 +77,27 @@ def mosquitto(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Mosquitto]:
 
 
 @pytest.fixture
-async def amqtt_broker() -> AsyncIterator[str]:
-    from companion.swarm.broker import embedded_broker
-
+def amqtt_broker() -> Iterator[str]:
+    """The embedded broker as `iapf run` starts it: its own process, ready once it says READY
+    (in a process of its own, its connections end with it; amqtt in the test's own process
+    leaves a connection of a client that failed to the garbage collector)."""
     port = free_tcp_port()
-    async with embedded_broker(port):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "companion.swarm.broker", "--port", str(port)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if line.strip() == "READY":
+                break
+        else:
+            raise RuntimeError(f"embedded broker did not start: {proc.communicate()[1].strip()}")
         yield f"mqtt://127.0.0.1:{port}"
-    await asyncio.sleep(0)
+    finally:
+        proc.terminate()
+        try:
+            proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
