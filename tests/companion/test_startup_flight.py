@@ -252,11 +252,14 @@ async def test_20_percent_loss_on_iapf_run_starts_and_succeeds_or_lands_everyone
 
 
 async def test_a_companion_killed_in_its_take_off_lands_the_others(tmp_path: Path) -> None:
-    """All or nothing: F2's companion dies while F2 takes off; L and F1, already in the air or
-    on their way up, land (they neither hover nor go on without it)."""
+    """All or nothing: F2's companion dies while F2 takes off; L and F1, already on their way
+    up, land (they neither hover nor go on without it). The demo flown at 40 m, so that the
+    take-off (20 s simulated) outlasts the moment all three have left the gate."""
     out = tmp_path / "run"
+    mission = tmp_path / "demo40.yaml"
+    mission.write_text(DEMO.read_text().replace("15.0]", "40.0]"))
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "companion", "run", str(DEMO), "--speedup", "5",
+        sys.executable, "-m", "companion", "run", str(mission), "--speedup", "3",
         "--out", str(out), "--no-plots",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
@@ -268,7 +271,10 @@ async def test_a_companion_killed_in_its_take_off_lands_the_others(tmp_path: Pat
         return [str(e["phase"]) for e in read_events(folder) if e["event"] == "phase"]
 
     try:
-        await wait_until(lambda: "takeoff" in phases("F2"), 120.0, "F2 taking off")
+        await wait_until(
+            lambda: all("takeoff" in phases(v) for v in ("L", "F1", "F2")), 120.0, "all taking off"
+        )
+        assert phases("F2")[-1] == "takeoff", ("F2 already past its take-off", phases("F2"))
         os.kill(companion_pid(proc.pid, "F2"), signal.SIGKILL)
         async with asyncio.timeout(150):
             text, _ = await proc.communicate()
