@@ -31,14 +31,21 @@ def go_time(samples: dict[str, np.ndarray]) -> float | None:
     return phase_time(samples, "go")
 
 
+#: a vehicle's log that stops this long before the swarm's [s] ended with its companion
+LOG_GAP_S = 1.0
+
+
 def merge_logs(
     mission: Mission, vehicle_dirs: dict[str, Path], *, sample_hz: float = 20.0
 ) -> Trajectory | None:
     """The swarm trajectory from the leader's go phase to its arrival (the mission; what the
     vehicles do in their autopilots' hold afterwards is not part of it: PX4's estimate
     wanders about 0.5 m there), or to its last sample, on a ``sample_hz`` grid of the swarm
-    clock; each vehicle's log is interpolated onto that grid (held at its ends).
-    None when the leader never reached the go phase."""
+    clock; each vehicle's log is interpolated onto that grid (held at its start). A log that
+    ends more than LOG_GAP_S before the grid does (its companion died) is NaN from there on: a
+    vehicle nobody knows the position of is not counted as standing at its last sample (that
+    counted contacts with a place the vehicle had long left). None when the leader never
+    reached the go phase."""
     ids = mission.vehicle_ids
     lead = mission.leader_index
     logs = {vid: load_samples(vehicle_dirs[vid]) for vid in ids}
@@ -64,6 +71,7 @@ def merge_logs(
                 continue
             for k in range(3):
                 out[:, j, k] = np.interp(grid, s["t_s"], s[name][:, k])
+            out[grid > float(s["t_s"][-1]) + LOG_GAP_S, j] = np.nan
         return out
 
     q = field3("q_m")

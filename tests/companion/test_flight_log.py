@@ -95,3 +95,31 @@ def test_no_folder_keeps_nothing(tmp_path: Path) -> None:
         fly(vlog, 100)
         assert len(vlog._rows["t_s"]) < 13
     assert vlog.n_samples == 100
+
+
+def test_the_merged_swarm_forgets_a_vehicle_whose_log_ended(tmp_path: Path) -> None:
+    """F2's companion dies 2 s into go (its log stops there); L flies on for 2 s more. The
+    merged trajectory does not stand F2 at its last sample after that: unknown is NaN, so no
+    contact is counted with a place F2 had left."""
+    from companion.fly.merge import LOG_GAP_S, merge_logs
+    from companion.mission import load_mission
+
+    mission = load_mission(Path(__file__).resolve().parents[2] / "missions" / "demo.yaml")
+    dirs = {vid: tmp_path / vid for vid in mission.vehicle_ids}
+    for vid in mission.vehicle_ids:  # 8 s at 25 Hz, go from 4 s
+        with VehicleLog(dirs[vid], vid, wall=FakeWall()) as vlog:
+            fly(vlog, 200, t0=100.0)
+    s = load_samples(dirs["F2"])  # F2's companion killed at 6 s: its log cut there
+    assert s is not None
+    keep = s["t_s"] < 100.0 + 150 * 0.04
+    cut = {k: v[keep] if v.shape[:1] == keep.shape else v for k, v in s.items()}
+    np.savez(dirs["F2"] / SAMPLES, **cut)
+    traj = merge_logs(mission, dirs)
+    assert traj is not None
+    f2 = mission.vehicle_ids.index("F2")
+    t_abs = traj.t_s + 104.0  # go starts at sample 100 (4 s)
+    last = 100.0 + 149 * 0.04
+    known = np.isfinite(traj.q_m[:, f2, 0])
+    assert known[t_abs <= last].all()
+    assert not known[t_abs > last + LOG_GAP_S].any()
+    assert np.isfinite(traj.q_m[:, mission.leader_index]).all()

@@ -33,10 +33,13 @@ formation:
 """
 
 
-# How far the autopilot's home and position may lie from the computed home [m]. ArduCopter SITL
-# reports them 0.1 m off. PX4 SIH's GPS wanders (see the firmware notes: about +-0.5 m): over 9
-# boots its home at "pre-arm good" was 0.28-0.95 m off (up to 1.5 m a few seconds earlier).
-TOLERANCE_M = {"arducopter": 1.0, "px4": 1.5}
+# How far the autopilot's home and position may lie from the computed home [m], across and up.
+# ArduCopter SITL reports them 0.1 m off. PX4 SIH's GPS wanders (see the firmware notes: about
+# +-0.5 m): over 9 boots its home at "pre-arm good" was 0.28-0.95 m off (up to 1.5 m a few
+# seconds earlier), and one CI run saw 1.53 m (in 3-D); a GPS's altitude wanders more than its
+# horizontal position, so the two are bounded apart. A wrong home is off by far more
+# (PX4's default home, Zurich, lies about 16,500 km from this mission's origin).
+TOLERANCE_M = {"arducopter": (1.0, 1.0), "px4": (2.0, 3.0)}
 
 
 async def boot_and_check(fw: sitl.Firmware, tmp_path: Path, base: int) -> None:
@@ -58,8 +61,12 @@ async def boot_and_check(fw: sitl.Firmware, tmp_path: Path, base: int) -> None:
         # where the autopilot says it is, in the mission frame: at its start, on the ground
         for seen in (r.home, r.position):
             e, n, u = pymap3d.geodetic2enu(*seen, o.lat_deg, o.lon_deg, o.alt_m)
-            off = ((e - vehicle.start_m[0]) ** 2 + (n - vehicle.start_m[1]) ** 2 + u**2) ** 0.5
-            assert off < TOLERANCE_M[fw.kind], f"{spec.name}: {seen} is {off:.2f} m from its start"
+            across = ((e - vehicle.start_m[0]) ** 2 + (n - vehicle.start_m[1]) ** 2) ** 0.5
+            off = (across**2 + u**2) ** 0.5
+            h_tol, v_tol = TOLERANCE_M[fw.kind]
+            assert across < h_tol and abs(u) < v_tol, (
+                f"{spec.name}: {seen} is {across:.2f} m across and {u:+.2f} m up from its start"
+            )
             assert sitl.distance_m(spec.home, seen) == pytest.approx(off, abs=0.01)
     assert len({r.sysid for r in results.values()}) == len(specs)
 
