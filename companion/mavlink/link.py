@@ -321,9 +321,19 @@ class MavlinkLink:
     async def takeoff(self, alt_rel_m: float) -> None:
         fl = self.flavour
         if fl.name == "px4":
+            # The altitude goes in the command itself (param7, AMSL: where the vehicle is now
+            # plus the climb): PX4's navigator may still hold the old MIS_TAKEOFF_ALT when the
+            # command comes, although PARAM_VALUE already says the new one (its parameter
+            # notification lags behind a burst of sets; SITL took off to the 2.5 m default
+            # 0.7 s after the read-back). MIS_TAKEOFF_ALT is set too, for a command sent
+            # before any GLOBAL_POSITION_INT came (and for whoever reads it).
             await self.set_param("MIS_TAKEOFF_ALT", alt_rel_m)
             await self.arm()
-            await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([_NAN] * 7), done=self.taking_off)
+            here = self._global
+            alt_amsl = here.alt_m + alt_rel_m if here is not None else _NAN
+            await self.command(
+                mavlink.MAV_CMD_NAV_TAKEOFF, *([_NAN] * 6), alt_amsl, done=self.taking_off
+            )
         else:
             await self.set_mode(fl.offboard)
             await self.arm()
