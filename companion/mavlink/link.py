@@ -322,11 +322,11 @@ class MavlinkLink:
         fl = self.flavour
         if fl.name == "px4":
             # The altitude goes in the command itself (param7, AMSL: where the vehicle is now
-            # plus the climb): PX4's navigator may still hold the old MIS_TAKEOFF_ALT when the
-            # command comes, although PARAM_VALUE already says the new one (its parameter
-            # notification lags behind a burst of sets; SITL took off to the 2.5 m default
-            # 0.7 s after the read-back). MIS_TAKEOFF_ALT is set too, for a command sent
-            # before any GLOBAL_POSITION_INT came (and for whoever reads it).
+            # plus the climb): PX4's navigator may still use the old MIS_TAKEOFF_ALT when the
+            # command comes although PARAM_VALUE already says the new one (SITL, 2 flights of
+            # 3: "Using default takeoff altitude: 2.5 m" 0.7 s after the read-back; why PX4
+            # had not taken the new value yet was not established). MIS_TAKEOFF_ALT is set
+            # too, for a command sent before any GLOBAL_POSITION_INT came.
             await self.set_param("MIS_TAKEOFF_ALT", alt_rel_m)
             await self.arm()
             here = self._global
