@@ -259,6 +259,7 @@ class Progress:
 
     auth: BusAuth | None = None  # set: only messages signed by their vehicle are shown
     signed_seen = False  # a signed message was heard: the swarm is signed
+    broker_error: str | None = None  # why the view cannot reach the broker (None: it can)
 
     def _load(self, topic: str, vid: str, payload: bytes, kind: str) -> dict[str, Any]:
         if self.auth is None:
@@ -292,7 +293,10 @@ class Progress:
         lead = self.mission.leader_index
         target = np.asarray(self.mission.target_m)
         lead_state = self.states.get(ids[lead])
-        title = f"{self.mission.name}  broker {self.broker_url or '-'}  t = {wall_s:5.1f} s (wall)"
+        broker = self.broker_url or "-"
+        if self.broker_error is not None:
+            broker += f" (unreachable: {self.broker_error})"
+        title = f"{self.mission.name}  broker {broker}  t = {wall_s:5.1f} s (wall)"
         if lead_state is not None:
             d = float(np.linalg.norm(np.asarray(lead_state.q_m) - target))
             if self.d0 is None and lead_state.phase == "go":
@@ -380,6 +384,14 @@ async def command_keys(
     finally:
         loop.remove_reader(fd)
         termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+def companion_outcome(folder: Path) -> str | None:
+    """A companion's own last word on how it ended (its events.jsonl "end" event), which it
+    could not publish when the bus was down."""
+    ends = [e for e in read_events(folder) if e.get("event") == "end"]
+    outcome = ends[-1].get("outcome") if ends else None
+    return outcome if isinstance(outcome, str) and outcome else None
 
 
 class Supervisor:
@@ -730,6 +742,7 @@ class Supervisor:
                 ) as client:  # fmt: skip
                     await client.subscribe(topics.all_state, qos=0)
                     await client.subscribe(topics.all_status, qos=1)
+                    self._broker_state(None, live, t_start)
                     last = 0.0
                     async for msg in client.messages:
                         payload = msg.payload if isinstance(msg.payload, bytes) else b""
@@ -740,8 +753,23 @@ class Supervisor:
                         if live is not None and now - last > 0.25:
                             last = now
                             live.update(self.progress.table(now))
-            except aiomqtt.MqttError:
+            except aiomqtt.MqttError as exc:
+                self._broker_state(str(exc) or type(exc).__name__, live, t_start)
                 await asyncio.sleep(0.5)
+
+    def _broker_state(self, error: str | None, live: Live | None, t_start: float) -> None:
+        """Say on screen when the swarm broker cannot be reached (and when it can again): the
+        companions cannot arm without it, and their own words about it never reach the bus."""
+        before, self.progress.broker_error = self.progress.broker_error, error
+        if error is not None and error != before:
+            self.console.print(
+                f"[red]swarm broker {self.progress.broker_url} unreachable ({error})[/]: no "
+                "vehicle arms until every companion is on the bus; retrying", soft_wrap=True
+            )  # fmt: skip
+        elif error is None and before is not None:
+            self.console.print(f"swarm broker {self.progress.broker_url} connected")
+        if live is not None:
+            live.update(self.progress.table(time.perf_counter() - t_start))
 
     timed_out = False
 
@@ -786,9 +814,12 @@ class Supervisor:
         traj = merge_logs(mission, vdirs)
         for vid, rc in rcs.items():
             if rc not in (0, None):
+                why = companion_outcome(vdirs[vid])
                 self.console.print(
-                    f"[red]{vid}: companion exited with status {rc}[/] "
-                    f"(log: {vdirs[vid] / 'companion.log'})"
+                    f"[red]{vid}: companion exited with status {rc}[/]"
+                    + (f": {why}" if why else "")
+                    + f" (log: {vdirs[vid] / 'companion.log'})",
+                    soft_wrap=True,
                 )
         if traj is None:
             verdict = "[bold yellow]interrupted[/]" if self.interrupted else "[bold red]FAILED[/]"

@@ -170,6 +170,42 @@ async def test_with_the_broker_unreachable_nothing_arms(
                 await p.wait()
 
 
+async def test_iapf_run_says_on_screen_that_the_broker_is_unreachable(
+    tmp_path: Path, gcs: tuple[int, Heartbeats]
+) -> None:
+    """`iapf run --broker` at a port nobody listens on: the screen says the broker cannot be
+    reached and that nothing arms without it (the companions' own words about it cannot go
+    over the bus); nothing has armed when Ctrl-C ends it."""
+    gcs_port, hb = gcs
+    dead = f"mqtt://127.0.0.1:{free_tcp_port()}"
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "companion", "run", str(DEMO), "--broker", dead, "--no-plots",
+        "--gcs-port", str(gcs_port), "--out", str(tmp_path / "run"),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    seen: list[str] = []
+    try:
+        async with asyncio.timeout(60):
+            while line := (await proc.stdout.readline()).decode(errors="replace"):
+                seen.append(line)
+                if "unreachable" in line:
+                    break
+        await wait_until(lambda: hb.seen == {1, 2, 3}, 30.0, "every vehicle's HEARTBEAT")
+        proc.send_signal(signal.SIGINT)
+        async with asyncio.timeout(60):
+            rest, _ = await proc.communicate()
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    said = "".join(seen).replace("\n", " ")
+    assert f"swarm broker {dead} unreachable (" in said, said
+    assert "no vehicle arms until every companion is on the bus" in said, said
+    assert proc.returncode == 130, rest.decode(errors="replace")
+    assert hb.armed == set()
+
+
 LOW = """
 schema_version: 1
 name: solo_low
