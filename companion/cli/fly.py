@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 from companion.cli.common import add_companion_options, load_or_report, out_dir_problem
 from companion.errors import IapfError, MissionError, UsageError
+from companion.security.config import BrokerOptions, add_broker_options
 
 if TYPE_CHECKING:
     from companion.fly.fleet import Fleet
@@ -64,6 +65,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="forward every vehicle's MAVLink to a ground station, udpout://HOST:PORT, e.g. "
         "QGroundControl's udpout://127.0.0.1:14550 (default: none)",
     )
+    add_broker_options(p)
+    p.add_argument(
+        "--keys",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="sign the bus with these keys (`iapf security keys`; default: the fleet file's "
+        "security.keys, else fresh keys in the run folder's keys/)",
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="fly with an unsigned swarm bus (anyone on the broker can steer the swarm)",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (faster)")
     p.add_argument(
         "--skip-preflight",
@@ -85,7 +100,6 @@ def run(args: argparse.Namespace) -> int:
     from companion.fly.fleet import load_fleet
     from companion.fly.supervisor import MAVSDK_UNSIGNED, RunOptions, Supervisor
     from companion.mavlink.tlog import gcs_address
-    from companion.swarm.bus import parse_broker_url
 
     mission = load_or_report(args.file)
     if mission is None:
@@ -99,9 +113,23 @@ def run(args: argparse.Namespace) -> int:
     escape = args.escape or mission.escape.method
     out: Path = args.out or Path("runs") / f"{mission.name}-fly-{escape}"
     broker = args.broker or fleet.broker
+    sec, here = fleet.security, args.fleet.parent
+    keys_dir = args.keys if args.keys is not None else sec.path("keys", here)
+    insecure = args.insecure or (sec.insecure and args.keys is None)
+    bopts = BrokerOptions(*(
+        getattr(args, name) or sec.path(name, here)
+        for name in ("broker_ca", "broker_cert", "broker_key", "broker_credentials")
+    ))  # fmt: skip
     try:
+        if insecure and keys_dir is not None:
+            raise UsageError("--insecure does not go with --keys (or the fleet's security.keys)")
         if broker is not None:
-            parse_broker_url(broker)
+            bopts.parse(broker)
+        elif bopts.argv():
+            raise UsageError(
+                "--broker-* options (or the fleet's security.broker_*) go with a broker "
+                "(--broker or the fleet's broker:); the one started here is plain"
+            )
     except UsageError as exc:
         print(f"iapf fly: {exc}", file=sys.stderr)
         return 2
@@ -139,6 +167,9 @@ def run(args: argparse.Namespace) -> int:
         no_arm=args.no_arm,
         signing_keys=signing_keys,
         provision_signing=fleet.provision_signing(),
+        insecure=insecure,
+        keys_dir=keys_dir,
+        broker_options=bopts,
         gcs=args.gcs,
         producer="iapf fly",
         record={

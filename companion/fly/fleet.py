@@ -7,14 +7,19 @@
       F1: {connect: "udpin://0.0.0.0:14541", autopilot: ardupilot}
       F2: "udp:0.0.0.0:14542"                # shorthand: the connection only
       F3: {connect: "udpin://0.0.0.0:14543", signing_key: keys/F3.key, provision: true}
-    security: {}                             # bus security settings, passed through as given
+    security: {keys: keys/}                  # optional: the swarm bus's keys, TLS, credentials
 
 Connections take MAVSDK's URLs or pymavlink's strings (companion.mavlink.url). ``autopilot``
 is what the vehicle is expected to be, recorded in the run folder; the companion itself reads
 the real one from the HEARTBEAT. ``signing_key`` (a path relative to the fleet file) signs that
 vehicle's MAVLink 2 (its companion's ``--signing-key``); ``provision: true`` first sends the key
 to the autopilot over SETUP_SIGNING (``--provision-signing``; only over a link nobody else hears).
-The file is read as hostile input, like a mission file (companion.mission.yamlread).
+``security`` is the swarm bus's (docs/security.md): ``keys`` a folder from `iapf security keys`
+(default: fresh keys in the run folder, RUN/keys), or ``insecure: true`` for an unsigned bus;
+``broker_ca``, ``broker_cert``, ``broker_key``, ``broker_credentials`` as `iapf fly`'s
+``--broker-*`` options (which, like ``--keys`` and ``--insecure``, override the file). Paths are
+relative to the fleet file. The file is read as hostile input, like a mission file
+(companion.mission.yamlread).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from companion.mavlink.signing import load_key
 from companion.mavlink.url import parse_link_url
 from companion.mission import Mission, yamlread
 from companion.mission.loader import format_error, loc_path
+from companion.security.keys import SWARM_KEYS
 from companion.swarm.bus import parse_broker_url
 
 Ident = Annotated[str, Strict(), Field(pattern=r"^[A-Za-z0-9_-]{1,32}$")]
@@ -52,13 +58,31 @@ class FleetVehicle(_Model):
         return {"connect": data} if isinstance(data, str) else data
 
 
+PathText = Annotated[str, Strict(), Field(min_length=1, max_length=4096)]
+
+
+class FleetSecurity(_Model):
+    """The swarm bus's security (module docstring); paths relative to the fleet file."""
+
+    keys: PathText | None = None
+    insecure: Annotated[bool, Strict()] = False
+    broker_ca: PathText | None = None
+    broker_cert: PathText | None = None
+    broker_key: PathText | None = None
+    broker_credentials: PathText | None = None
+
+    def path(self, name: str, folder: Path) -> Path | None:
+        value = getattr(self, name)
+        return None if value is None else folder / value
+
+
 class Fleet(_Model):
-    """A whole fleet file (module docstring); ``security`` is kept as given."""
+    """A whole fleet file (module docstring)."""
 
     fleet_version: Literal[1]
     broker: Annotated[str, Strict()] | None = None
     vehicles: dict[Ident, FleetVehicle]
-    security: dict[str, Any] = Field(default_factory=dict)
+    security: FleetSecurity = Field(default_factory=FleetSecurity)
 
     def signing_keys(self, folder: Path) -> dict[str, Path]:
         """Each signed vehicle's MAVLink 2 key file; relative paths start at ``folder``, the
@@ -119,6 +143,18 @@ def cross_check(fleet: Fleet, mission: Mission, folder: Path = Path()) -> list[s
             parse_link_url(veh.connect)
         except UsageError as exc:
             out.append(f"vehicles.{vid}.connect: {exc}")
+    sec = fleet.security
+    if sec.insecure and sec.keys is not None:
+        out.append("security: insecure: true does not go with keys")
+    if sec.keys is not None and not (folder / sec.keys / SWARM_KEYS).is_file():
+        out.append(
+            f"security.keys: {folder / sec.keys}: no {SWARM_KEYS} there (expected a folder "
+            "written by `iapf security keys`)"
+        )
+    for name in ("broker_ca", "broker_cert", "broker_key", "broker_credentials"):
+        path = sec.path(name, folder)
+        if path is not None and not path.is_file():
+            out.append(f"security.{name}: {path}: no such file")
     for vid, veh in fleet.vehicles.items():
         if veh.provision and veh.signing_key is None:
             out.append(f"vehicles.{vid}.provision: needs a signing_key to send")

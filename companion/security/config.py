@@ -109,8 +109,9 @@ def resolve(
         swarm_keys = swarm_keys or keys_dir / SWARM_KEYS
     if key is None or swarm_keys is None:
         raise UsageError(
-            "the swarm bus is signed: give --keys DIR (from `iapf security keys`), or --key FILE "
-            "and --swarm-keys FILE; --insecure flies unsigned (anyone on the broker can steer)"
+            "the swarm bus is signed: give --keys DIR (RUN/keys of the `iapf run` or `iapf fly` "
+            "that flies it, or the folder `iapf security keys` wrote), or --key FILE and "
+            "--swarm-keys FILE; --insecure flies unsigned (anyone on the broker can steer)"
         )
     return SecurityOptions(key, swarm_keys)
 

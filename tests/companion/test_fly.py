@@ -91,7 +91,7 @@ def write_fleet(tmp_path: Path, ports: dict[str, int]) -> Path:
         f"  F1: {{connect: 'udp:127.0.0.1:{ports['F1']}', autopilot: ardupilot, "
         "signing_key: keys/F1.key, provision: true}\n"
         f"  F2: 'udpin:127.0.0.1:{ports['F2']}'\n"
-        "security: {signing: placeholder}\n"
+        "security: {}\n"
     )
     return fleet
 
@@ -216,6 +216,44 @@ def test_fleet_signing_keys_are_checked_and_mavsdk_cannot_sign(tmp_path: Path) -
         "iapf fly: --link mavsdk cannot sign (MAVSDK's Python binding has no signing API): "
         "the fleet signs L (use --link pymavlink, or drop their signing_key)"
     )
+
+
+def test_the_fleet_security_block_is_checked_and_read(tmp_path: Path) -> None:
+    """security: keys (a folder from `iapf security keys`), insecure, the broker's TLS files;
+    each wrong field is one line naming it; a good block reaches the run (its record)."""
+    from companion.fly.fleet import load_fleet
+    from companion.mission import load_mission
+    from companion.security.keys import generate
+
+    vehicles = (
+        "vehicles:\n  L: 'udpin://0.0.0.0:14540'\n  F1: 'udpin://0.0.0.0:14541'\n"
+        "  F2: 'udpin://0.0.0.0:14542'\n"
+    )
+    fleet = tmp_path / "fleet.yaml"
+    fleet.write_text(
+        "fleet_version: 1\n" + vehicles
+        + "security: {keys: nokeys, insecure: true, broker_ca: ca.pem, signing: on}\n"
+    )  # fmt: skip
+    r = iapf("fly", str(DEMO), "--fleet", str(fleet))
+    assert r.returncode == 2 and r.stderr.strip() == f"{fleet}: security.signing: unknown field"
+    fleet.write_text(fleet.read_text().replace(", signing: on", ""))
+    r = iapf("fly", str(DEMO), "--fleet", str(fleet))
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        f"{fleet}: security: insecure: true does not go with keys",
+        f"{fleet}: security.keys: {tmp_path / 'nokeys'}: no swarm.keys there (expected a "
+        "folder written by `iapf security keys`)",
+        f"{fleet}: security.broker_ca: {tmp_path / 'ca.pem'}: no such file",
+    ]
+    generate(("L", "F1", "F2"), tmp_path / "keys", mission="demo")
+    fleet.write_text("fleet_version: 1\n" + vehicles + "security: {keys: keys}\n")
+    got = load_fleet(fleet, load_mission(DEMO)).security
+    assert got.path("keys", tmp_path) == tmp_path / "keys" and not got.insecure
+    # TLS files without a broker of the fleet's: the broker started here is plain
+    (tmp_path / "ca.pem").write_text("-----BEGIN CERTIFICATE-----\n")
+    fleet.write_text("fleet_version: 1\n" + vehicles + "security: {broker_ca: ca.pem}\n")
+    r = iapf("fly", str(DEMO), "--fleet", str(fleet))
+    assert r.returncode == 2 and r.stderr.strip().startswith("iapf fly: --broker-* options")
 
 
 def test_fleet_files_are_read_as_hostile_input(tmp_path: Path) -> None:
