@@ -59,3 +59,21 @@ def processes_under(folder: Path) -> list[str]:
         if state != "Z" and cwd.is_relative_to(root):
             found.append(f"{proc.name} {cmd.strip()}")
     return found
+
+
+#: PX4 SIH's own words when its simulated sensors stop. Seen on the 2-core test machine under
+#: load, in one instance of three in about a third of the PX4 flights, just after arming
+#: ("BARO #0 failed: TIMEOUT", then "Failsafe: blind land"); PX4 runs its threads SCHED_FIFO
+#: there, so it is not the CPU share, and the cause inside PX4 was not established. The flight
+#: then says nothing about the companions: a test flies it once more.
+SIMULATOR_FAILURES = ("BARO #0 failed:  TIMEOUT", "No valid data from Baro")
+
+
+def simulator_failure(run_dir: Path) -> str | None:
+    """The first SITL instance of ``run_dir`` whose simulated sensors failed, and how."""
+    for log in sorted((run_dir / "sitl").glob("i*/sitl.log")):
+        text = log.read_text(errors="replace")
+        for words in SIMULATOR_FAILURES:
+            if words in text:
+                return f"{log}: {words!r}"
+    return None

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from tests.sitl.conftest import ROOT, processes_under
+from tests.sitl.conftest import ROOT, processes_under, simulator_failure
 
 pytestmark = pytest.mark.sitl
 
@@ -46,6 +46,20 @@ MIN_SEPARATION_M = 2.0  # = limits.min_separation_m above
 
 
 def fly_and_check(sim: str, tmp_path: Path, base: int) -> None:
+    """Fly SHORT and check it; once more if the firmware's own simulator failed (its
+    sensors stopped: conftest.simulator_failure), which says nothing about the companions."""
+    try:
+        fly_once(sim, tmp_path / "first", base)
+    except AssertionError:
+        why = simulator_failure(tmp_path / "first" / "run")
+        if why is None:
+            raise
+        print(f"the firmware's simulator failed ({why}); flying once more")
+        fly_once(sim, tmp_path / "again", base)
+
+
+def fly_once(sim: str, tmp_path: Path, base: int) -> None:
+    tmp_path.mkdir(parents=True)
     mission = tmp_path / "short.yaml"
     mission.write_text(SHORT)
     out = tmp_path / "run"
@@ -81,11 +95,11 @@ def fly_and_check(sim: str, tmp_path: Path, base: int) -> None:
     assert not problems, "; ".join(problems) + "\n" + log
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(480)  # a second flight when the simulator failed (fly_and_check)
 def test_arducopter_flies_three_vehicles_to_the_target(arducopter: object, tmp_path: Path) -> None:
     fly_and_check("arducopter", tmp_path, base=3)
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(480)  # a second flight when the simulator failed (fly_and_check)
 def test_px4_flies_three_vehicles_to_the_target(px4: object, tmp_path: Path) -> None:
     fly_and_check("px4", tmp_path, base=3)

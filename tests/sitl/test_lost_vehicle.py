@@ -34,7 +34,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.fly import sitl
 from companion.fly.merge import read_events
 from tests.companion.test_flight import companion_pid
-from tests.sitl.conftest import ROOT, processes_under
+from tests.sitl.conftest import ROOT, processes_under, simulator_failure
 from tests.support import wait_until
 
 pytestmark = pytest.mark.sitl
@@ -266,7 +266,12 @@ async def kill_the_middle_one(
     output = asyncio.create_task(proc.communicate())
     recorder = asyncio.create_task(record(track, client))
     try:
-        await wait_until(lambda: "go" in phases(out / "vehicles" / KILLED), 200.0, "F1 in go")
+        await wait_until(
+            lambda: "go" in phases(out / "vehicles" / KILLED) or output.done(), 200.0, "F1 in go"
+        )
+        if output.done():  # the run ended before: say how, not a timeout
+            text = output.result()[0].decode(errors="replace")
+            raise AssertionError(f"the run ended before F1's go\n{text[-3000:]}")
         await wait_until(
             lambda: bool(track.pos) and track.pos[-1][1] > KILL_AT_X_M, 30.0, "F1 under way"
         )
@@ -333,7 +338,7 @@ async def kill_the_middle_one(
     assert s["min_separation_m"] >= MIN_SEPARATION_M, report
 
 
-@pytest.mark.timeout(330)
+@pytest.mark.timeout(600)  # a second flight when the simulator failed
 async def test_a_killed_arducopter_follower_is_flown_round_by_the_one_behind(
     arducopter: sitl.Firmware, tmp_path: Path
 ) -> None:
@@ -344,10 +349,15 @@ async def test_a_killed_arducopter_follower_is_flown_round_by_the_one_behind(
     of it, F2 within 6.5-6.8 m while flying round it. Wall time about 100 s."""
     base = 6
     port = sitl.ARDUCOPTER_TCP_BASE + 10 * (base + KILLED_INDEX) + ARDUCOPTER_SERIAL2_OFFSET
-    await kill_the_middle_one(arducopter, tmp_path, base, tcp_client(port), stops_in_place=True)
+    await twice_if_the_simulator_fails(
+        lambda folder: kill_the_middle_one(
+            arducopter, folder, base, tcp_client(port), stops_in_place=True
+        ),
+        tmp_path,
+    )
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)  # a second flight when the simulator failed
 async def test_a_killed_px4_follower_is_avoided_by_the_others(
     px4: sitl.Firmware, tmp_path: Path
 ) -> None:
@@ -357,4 +367,28 @@ async def test_a_killed_px4_follower_is_avoided_by_the_others(
     kill, while going round where F1 had stopped. Wall time 60-80 s."""
     base = 6
     port = PX4_GCS_LOCAL_BASE + base + KILLED_INDEX
-    await kill_the_middle_one(px4, tmp_path, base, udp_client(port), stops_in_place=False)
+    await twice_if_the_simulator_fails(
+        lambda folder: kill_the_middle_one(
+            px4, folder, base, udp_client(port), stops_in_place=False
+        ),
+        tmp_path,
+    )
+
+
+async def twice_if_the_simulator_fails(
+    fly: Callable[[Path], Awaitable[None]], tmp_path: Path
+) -> None:
+    """``fly`` in tmp_path/first; once more in tmp_path/again if the firmware's own simulator
+    failed there (conftest.simulator_failure): that flight says nothing about the companions."""
+    first = tmp_path / "first"
+    first.mkdir()
+    try:
+        await fly(first)
+    except AssertionError:
+        why = simulator_failure(first / "run")
+        if why is None:
+            raise
+        print(f"the firmware's simulator failed ({why}); flying once more")
+        again = tmp_path / "again"
+        again.mkdir()
+        await fly(again)
