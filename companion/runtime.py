@@ -338,19 +338,22 @@ class Companion:
         self.controller = self._make_controller(shaping)
 
     async def _upload_fence(self, link: VehicleLink) -> None:
-        """The mission's geofence as the autopilot's own (companion.mavlink.fence), around
-        this vehicle's start; a refusal is logged and flown without (the clamp stays)."""
+        """The mission's geofence as the autopilot's own (companion.mavlink.fence): the box's
+        polygon and the cylinder around this vehicle's start; a refusal is logged and flown
+        without (the clamp stays)."""
         fence = self.mission.limits.geofence
         if fence is None:
             return
         home = (float(self.start_m[0]), float(self.start_m[1]), 0.0)
         try:
-            params = await upload_fence(link, fence, home, self.tol.start_m, self.journal)
+            up = await upload_fence(link, fence, home, self.tol.start_m, self.journal,
+                                    origin=self.mission.origin)  # fmt: skip
         except (CommandRejected, WaitTimeout) as exc:
             log.error("%s: geofence not uploaded: %s", self.id, exc)
             self.vlog.event(None, "fence_failed", error=str(exc))
             return
-        self.vlog.event(None, "fence", action=fence.breach_action, params=params)
+        self.vlog.event(None, "fence", action=fence.breach_action, params=up.params,
+                        polygon=up.polygon_deg, no_polygon=up.no_polygon)  # fmt: skip
 
     # -- the top ---------------------------------------------------------------------------
 

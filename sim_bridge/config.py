@@ -225,6 +225,16 @@ def load_mission(path: Path) -> tuple[Geodetic, tuple[str, ...], F64]:
     return Geodetic(lat, lon, alt), tuple(ids), np.array(starts, dtype=np.float64)
 
 
+def _message_names(text: str) -> tuple[str, ...]:
+    """``--drop-first``'s MAVLink message names."""
+    known = {cls.msgname for cls in mav.mavlink_map.values()}
+    out = tuple(t.strip().upper() for t in text.split(","))
+    for item in out:
+        if item not in known:
+            raise ConfigError(f"--drop-first: {item!r} is not a MAVLink message name")
+    return out
+
+
 def _commands(text: str) -> tuple[int, ...]:
     """``--drop-ack``'s MAV_CMD names (with or without MAV_CMD_) or numbers."""
     known = mav.enums["MAV_CMD"]
@@ -358,6 +368,13 @@ def parser() -> argparse.ArgumentParser:
         metavar="CMD[,CMD...]",
         help="never send the COMMAND_ACK of these commands (MAV_CMD names or numbers, e.g. "
         "MAV_CMD_NAV_TAKEOFF or 22); the commands are still carried out",
+    )
+    f.add_argument(
+        "--drop-first",
+        default=None,
+        metavar="MSG[,MSG...]",
+        help="do not send each vehicle's first reply of these messages (MAVLink names, e.g. "
+        "MISSION_REQUEST_INT,MISSION_ACK): a lost message the peer must retry",
     )
     m = p.add_argument_group("model")
     m.add_argument(
@@ -543,6 +560,7 @@ def from_args(ns: argparse.Namespace) -> Config:
         wind_dir_deg=wind_dir,
         gust_m_s=ns.gust_m_s,
         drop_ack=_commands(ns.drop_ack) if ns.drop_ack else (),
+        drop_first=_message_names(ns.drop_first) if ns.drop_first else (),
     )
     return Config(
         autopilot=ns.autopilot,

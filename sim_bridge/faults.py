@@ -29,6 +29,9 @@ class FaultConfig:
     # MAV_CMD ids whose COMMAND_ACK is never sent (the command itself is carried out): a
     # companion must judge such a command by the vehicle's state
     drop_ack: tuple[int, ...] = ()
+    # message names whose first reply to each vehicle's peer is not sent (e.g. a lost
+    # MISSION_REQUEST_INT or MISSION_ACK): the peer's retry must recover it
+    drop_first: tuple[str, ...] = ()
 
     @property
     def any_wind(self) -> bool:
@@ -55,6 +58,8 @@ class Faults:
         self.dropped_in = 0
         self.dropped_out = 0
         self.dropped_acks = 0
+        self.dropped_firsts = 0
+        self._dropped_first: set[tuple[int, str]] = set()
 
     def drop_in(self) -> bool:
         if self.cfg.loss > 0.0 and self.rng.random() < self.cfg.loss:
@@ -67,6 +72,14 @@ class Faults:
             self.dropped_out += 1
             return True
         return False
+
+    def drops_first(self, i: int, kind: str) -> bool:
+        """Whether this reply of vehicle ``i`` is its first ``kind`` (withheld, counted)."""
+        if kind not in self.cfg.drop_first or (i, kind) in self._dropped_first:
+            return False
+        self._dropped_first.add((i, kind))
+        self.dropped_firsts += 1
+        return True
 
     def drops_ack(self, command: int) -> bool:
         """Whether the COMMAND_ACK for ``command`` is withheld (counted)."""

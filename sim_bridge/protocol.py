@@ -18,6 +18,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from . import telemetry as tm
 from .faults import Faults
+from .fence_items import FENCE, FenceItems
 from .geo import Layout, geodetic_to_ned
 from .params import ARDUCOPTER_PARAMS, PX4_PARAMS, Encoding, ParamSpec, decode_value, encode_value
 from .physics import F64
@@ -353,6 +354,7 @@ class VehicleLink:
         self.geoid_sep_m = 47.0
         self._home_geo: tuple[float, float, float] | None = None
         self._home_at: F64 | None = None
+        self.fence = FenceItems(index, self._north_east)
 
     # ------------------------------------------------------------ geometry
     def home_geodetic(self) -> tuple[float, float, float]:
@@ -371,6 +373,11 @@ class VehicleLink:
             self._home_at = h.copy()
         assert self._home_geo is not None
         return self._home_geo
+
+    def _north_east(self, lat: float, lon: float) -> tuple[float, float]:
+        """A fence vertex in this vehicle's local frame (north, east) [m]."""
+        ned = geodetic_to_ned(self.layout, self.index, lat, lon, self.home_alt_m())
+        return float(ned[0]), float(ned[1])
 
     def home_alt_m(self) -> float:
         return self.home_geodetic()[2]
@@ -797,7 +804,11 @@ class VehicleLink:
             )
         ]
 
+    # mission protocol: fence items (sim_bridge.fence_items); mission and rally items have
+    # none here: an empty list, an upload refused, a clear acknowledged
     def _on_mission_request_list(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
+        if msg.mission_type == FENCE:
+            return self.fence.on_request_list(msg)
         return [
             mav.MAVLink_mission_count_message(
                 msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type
@@ -805,6 +816,8 @@ class VehicleLink:
         ]
 
     def _on_mission_count(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
+        if msg.mission_type == FENCE:
+            return self._fenced(self.fence.on_count(msg))
         return [
             mav.MAVLink_mission_ack_message(
                 msg.get_srcSystem(),
@@ -814,7 +827,27 @@ class VehicleLink:
             )
         ]
 
+    def _on_mission_item_int(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
+        if msg.mission_type != FENCE:
+            self.counters.ignored += 1
+            return []
+        return self._fenced(self.fence.on_item(msg))
+
+    def _on_mission_request_int(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
+        if msg.mission_type != FENCE:
+            self.counters.ignored += 1
+            return []
+        return self.fence.on_request(msg, legacy=False)
+
+    def _on_mission_request(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
+        if msg.mission_type != FENCE:
+            self.counters.ignored += 1
+            return []
+        return self.fence.on_request(msg, legacy=True)
+
     def _on_mission_clear_all(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
+        if msg.mission_type in (FENCE, M.MAV_MISSION_TYPE_ALL):
+            self._fenced(self.fence.on_clear(msg))
         return [
             mav.MAVLink_mission_ack_message(
                 msg.get_srcSystem(),
@@ -823,6 +856,11 @@ class VehicleLink:
                 msg.mission_type,
             )
         ]
+
+    def _fenced(self, replies: list[Msg]) -> list[Msg]:
+        """The vehicle enforces the fence items' polygon as they now are."""
+        self.vehicle.fence_polygon = self.fence.polygon_ne
+        return replies
 
     def _on_ignored(self, msg: Any, now_s: float, snap: SnapshotFn) -> list[Msg]:
         self.counters.ignored += 1
@@ -844,6 +882,10 @@ class VehicleLink:
         "MISSION_REQUEST_LIST": _on_mission_request_list,
         "MISSION_COUNT": _on_mission_count,
         "MISSION_CLEAR_ALL": _on_mission_clear_all,
+        "MISSION_ITEM_INT": _on_mission_item_int,
+        "MISSION_REQUEST_INT": _on_mission_request_int,
+        "MISSION_REQUEST": _on_mission_request,
+        "MISSION_ACK": _on_ignored,
     }
 
 

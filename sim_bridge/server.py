@@ -443,6 +443,8 @@ class Emulator:
             for reply in replies:
                 if reply.get_type() == "COMMAND_ACK" and self.faults.drops_ack(reply.command):
                     continue
+                if self.faults.drops_first(i, reply.get_type()):
+                    continue
                 enc.send(reply)
                 self.messages_sent += 1
 
@@ -702,11 +704,12 @@ class Emulator:
                 link.counters.summary(),
             )
         f = self.faults
-        if f.cfg.loss > 0:
+        if f.cfg.loss > 0 or f.cfg.drop_ack or f.cfg.drop_first:
             log.info(
-                "faults: dropped %d inbound, %d outbound datagrams, withheld %d COMMAND_ACKs",
-                f.dropped_in, f.dropped_out, f.dropped_acks,
-            )
+                "faults: dropped %d inbound, %d outbound datagrams, withheld %d COMMAND_ACKs "
+                "and %d first replies", f.dropped_in, f.dropped_out, f.dropped_acks,
+                f.dropped_firsts,
+            )  # fmt: skip
         if self.clock.slipped_s > 0 and self.lockstep is None:
             log.warning("simulated clock fell behind real time by %.2f s", self.clock.slipped_s)
         if self.lockstep is not None:

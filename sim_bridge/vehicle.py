@@ -15,6 +15,7 @@ from enum import Enum, auto
 
 import numpy as np
 
+from .fence_items import inside_polygon
 from .params import ParamStore
 from .physics import F64, Physics
 
@@ -127,6 +128,8 @@ class Vehicle:
     #: the fence the vehicle is outside of ("" inside, or no fence), see ``_watch_fence``
     fence_breach: str = ""
     fence_breaches: int = 0
+    #: the uploaded fence polygon (sim_bridge.fence_items): (K, 2) local (north, east) [m]
+    fence_polygon: F64 | None = None
     _booted: int = 0
     _failsafe_mode: Mode | None = None
     _failsafe_at_s: float = math.inf
@@ -399,11 +402,17 @@ class Vehicle:
         self._failsafe_at_s = now_s + self.params["COM_FAIL_ACT_T"]
 
     def _outside_fence(self) -> str:
-        """Which of the autopilot's fences (a cylinder around home) the vehicle is outside of:
-        ArduCopter FENCE_* (circle, max altitude), PX4 GF_MAX_HOR_DIST / GF_MAX_VER_DIST."""
+        """Which of the autopilot's fences the vehicle is outside of: the cylinder around
+        home (ArduCopter FENCE_* circle and max altitude, PX4 GF_MAX_HOR_DIST /
+        GF_MAX_VER_DIST) and the uploaded inclusion polygon (ArduCopter with FENCE_TYPE's
+        polygon bit 4; PX4 whenever one is uploaded), tested horizontally."""
         p = self.params.values
         d = self.pos - self.home_ned
         horizontal, up = float(np.hypot(d[0], d[1])), float(-d[2])
+        poly = self.fence_polygon
+        out_of_polygon = poly is not None and not inside_polygon(
+            poly, float(self.pos[0]), float(self.pos[1])
+        )
         if self.flavour is Flavour.ARDUCOPTER:
             if not p["FENCE_ENABLE"]:
                 return ""
@@ -412,6 +421,8 @@ class Vehicle:
                 return "Circle"
             if kind & 1 and up > p["FENCE_ALT_MAX"]:
                 return "Max Alt"
+            if kind & 4 and out_of_polygon:
+                return "Polygon"
             return ""
         if p["GF_ACTION"] == 0:
             return ""
@@ -419,6 +430,8 @@ class Vehicle:
             return "max distance from home"
         if 0 < p["GF_MAX_VER_DIST"] < up:
             return "max altitude above home"
+        if out_of_polygon:
+            return "outside the fence polygon"
         return ""
 
     def _watch_fence(self, now_s: float) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Protocol
 
 from companion.mavlink.flavour import Flavour
+from companion.mavlink.mission_protocol import MissionChannel
 from companion.mavlink.types import Attitude, GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
 
 #: Lockstep goodbye: a TIMESYNC request (tc1 = 0) with this ts1 (docs/emulator.md, Lockstep).
@@ -91,6 +92,11 @@ class VehicleLink(Protocol):
         ...
 
     def counters(self) -> dict[str, int]: ...
+
+    def mission_protocol(self) -> MissionChannel | None:
+        """The MAVLink mission protocol to this autopilot (fence items), None on a link that
+        cannot speak it (MAVSDK: see MavsdkLink.mission_protocol)."""
+        ...
 
     def take_statustexts(self) -> list[tuple[int, str]]:
         """The autopilot's STATUSTEXT messages (severity, text) since the last call."""

@@ -21,6 +21,8 @@ from companion.mavlink.api import LEAVE_TS1
 from companion.mavlink.codec import MavCodec, MAVLinkMessage
 from companion.mavlink.flavour import Flavour, ModeRequest, flavour_from_heartbeat
 from companion.mavlink.gate import ClockJump, TelemetryGate
+from companion.mavlink.mission_protocol import KINDS as MISSION_KINDS
+from companion.mavlink.mission_protocol import MissionChannel
 from companion.mavlink.transport import Transport, open_transport
 from companion.mavlink.types import Attitude, GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
 from companion.mavlink.url import LinkUrl
@@ -122,6 +124,7 @@ class MavlinkLink:
         self._seq: int | None = None
         self._quality = {"seq_rx": 0, "seq_gaps": 0, "signed_rx": 0}
         self._watched: dict[str, MAVLinkMessage | None] = {}
+        self._mission: MissionChannel | None = None
 
     # -- lifetime -----------------------------------------------------------------------
 
@@ -855,6 +858,26 @@ class MavlinkLink:
         if len(self._statustexts) < 1000:  # bounded: a chatty or hostile peer cannot grow it
             self._statustexts.append((int(msg.severity), text))
 
+    def mission_protocol(self) -> MissionChannel:
+        """The mission protocol to this autopilot (companion.mavlink.mission_protocol), with
+        this link's command timeout and retries."""
+        if self._target is None:
+            raise UsageError("link not connected yet: call wait_connected() first")
+        if self._mission is None:
+            self._mission = MissionChannel(
+                self._codec.mav, self._send, self._target, self.peer,
+                timeout_s=self._cmd_timeout_s, retries=self._cmd_retries, check=self.check,
+            )  # fmt: skip
+        return self._mission
+
+    def _on_mission(self, msg: Any, rx: float) -> None:
+        if msg.target_system not in (0, self._codec.mav.srcSystem):
+            return
+        if msg.target_component not in (0, self._compid):
+            return
+        if self._mission is not None:
+            self._mission.feed(msg)
+
     def take_statustexts(self) -> list[tuple[int, str]]:
         out, self._statustexts = self._statustexts, []
         return out
@@ -884,4 +907,5 @@ _HANDLERS = {
     "COMMAND_ACK": MavlinkLink._on_ack,
     "PARAM_VALUE": MavlinkLink._on_param,
     "STATUSTEXT": MavlinkLink._on_statustext,
+    **dict.fromkeys(MISSION_KINDS, MavlinkLink._on_mission),
 }

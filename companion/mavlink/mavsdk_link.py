@@ -272,6 +272,12 @@ class MavsdkLink:
                 sev = getattr(getattr(st, "type", None), "value", 6)
                 self._statustexts.append((int(sev), str(st.text)[:200]))
 
+    def mission_protocol(self) -> None:
+        """None: MAVSDK's geofence plugin uploads and clears a fence but cannot read the
+        autopilot's own first (and an upload would replace it), so on this link the fence is
+        the parameter cylinder only (companion.mavlink.fence says so in the log)."""
+        return None
+
     def take_statustexts(self) -> list[tuple[int, str]]:
         out, self._statustexts = self._statustexts, []
         return out

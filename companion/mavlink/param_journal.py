@@ -6,7 +6,7 @@ import asyncio
 import contextlib
 import logging
 import math
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 
 from companion.errors import CommandRejected, LinkLost, WaitTimeout
@@ -35,12 +35,19 @@ class ParamJournal:
     """``set`` (or ``remember`` before a command that sets one, e.g. PX4's takeoff and
     MIS_TAKEOFF_ALT) reads a parameter's value before the first change; ``restore`` writes
     every one back and reads it back. ``restoring(link)`` does that when its block ends,
-    however it ends (normal exit, error, Ctrl-C / SIGTERM cancelling the companion)."""
+    however it ends (normal exit, error, Ctrl-C / SIGTERM cancelling the companion).
+    ``undo`` adds another change to take back first (e.g. the fence items it uploaded)."""
 
     def __init__(self, name: str = "vehicle", on_event: EventSink | None = None) -> None:
         self.name = name
         self.original: dict[str, float] = {}
+        self._undo: dict[str, Callable[[VehicleLink], Awaitable[None]]] = {}
         self._on_event = on_event
+
+    def undo(self, what: str, action: Callable[[VehicleLink], Awaitable[None]]) -> None:
+        """At ``restore``, before the parameters, ``await action(link)`` (once; ``what``
+        names it in the log and in the ``undone`` / ``undo_failed`` events)."""
+        self._undo[what] = action
 
     async def remember(self, link: VehicleLink, param: str) -> None:
         """Read ``param`` once, before anything changes it (a failed read raises: a value
@@ -58,6 +65,8 @@ class ParamJournal:
         out: list[Restored] = []
         try:
             async with asyncio.timeout(timeout_s):
+                while self._undo:
+                    await self._undo_one(link, *self._undo.popitem())
                 for param, value in self.original.items():
                     out.append(await self._restore_one(link, param, value))
         except TimeoutError:
@@ -74,6 +83,18 @@ class ParamJournal:
             self._event("params_restored", params={r.name: r.original for r in out if r.ok},
                         failed=[r.name for r in out if not r.ok])  # fmt: skip
         return out
+
+    async def _undo_one(
+        self, link: VehicleLink, what: str, action: Callable[[VehicleLink], Awaitable[None]]
+    ) -> None:
+        try:
+            await action(link)
+        except (CommandRejected, WaitTimeout, LinkLost) as exc:
+            log.error("%s: %s not undone: %s", self.name, what, exc)
+            self._event("undo_failed", what=what, error=str(exc))
+            return
+        log.info("%s: %s undone", self.name, what)
+        self._event("undone", what=what)
 
     async def _restore_one(self, link: VehicleLink, param: str, value: float) -> Restored:
         try:

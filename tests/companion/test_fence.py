@@ -15,14 +15,16 @@ import pytest
 from companion.fly.merge import read_events
 from companion.mavlink.fence import fence_params, upload_fence
 from companion.mavlink.link import MavlinkLink
+from companion.mavlink.mission_protocol import FENCE
 from companion.mavlink.param_journal import ParamJournal
 from companion.mavlink.url import parse_link_url
-from companion.mission.schema import Geofence
+from companion.mission.schema import Geofence, Origin
 from tests.companion.conftest import Mosquitto
 from tests.companion.test_link import SOLO
 from tests.support import free_udp_port_range, wait_until
 
 BOX = Geofence(min_m=(-40.0, -40.0, 2.0), max_m=(40.0, 40.0, 20.0))
+ORIGIN = Origin(lat_deg=47.397742, lon_deg=8.545594, alt_m=488.0)
 FENCE_PARAMS = {
     "px4": ("GF_ACTION", "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST"),
     "ardupilot": ("FENCE_ENABLE", "FENCE_TYPE", "FENCE_ACTION", "FENCE_ALT_MAX", "FENCE_RADIUS"),
@@ -36,6 +38,10 @@ def test_each_vehicle_gets_the_cylinder_around_its_start_that_holds_the_box() ->
     assert ardu == {"FENCE_TYPE": 3.0, "FENCE_RADIUS": 68.0, "FENCE_ALT_MAX": 23.0,
                     "FENCE_ACTION": 1.0, "FENCE_ENABLE": 1.0}  # fmt: skip
     assert list(ardu)[-1] == "FENCE_ENABLE", "enabled once the rest is in"
+    with_polygon = fence_params("ardupilot", BOX, (10.0, 0.0, 0.0), 3.0, polygon=True)
+    assert with_polygon == {**ardu, "FENCE_TYPE": 7.0}  # + the polygon bit 4, same cylinder
+    assert fence_params("px4", BOX, (10.0, 0.0, 0.0), 3.0, polygon=True) == fence_params(
+        "px4", BOX, (10.0, 0.0, 0.0), 3.0)  # PX4: the polygon's action is GF_ACTION
     px4 = fence_params("px4", BOX, (10.0, 0.0, 0.0), 3.0)
     assert px4 == {"GF_MAX_HOR_DIST": 68.0, "GF_MAX_VER_DIST": 23.0, "GF_ACTION": 3.0}
     land = BOX.model_copy(update={"breach_action": "land"})
@@ -76,7 +82,7 @@ async def test_a_setpoint_stream_out_of_the_fence_triggers_the_breach_action(
         await link.wait_connected(20.0)
         journal = ParamJournal("t")
         before = {n: await link.get_param(n) for n in FENCE_PARAMS[autopilot]}
-        written = await upload_fence(link, BOX, (0.0, 0.0, 0.0), 3.0, journal)
+        written = (await upload_fence(link, BOX, (0.0, 0.0, 0.0), 3.0, journal)).params
         radius = written.get("GF_MAX_HOR_DIST") or written["FENCE_RADIUS"]
         assert radius == 60.0  # hypot(40, 40) + 3, rounded up
         await wait_until(lambda: bool((s := link.status()) and s.prearm_ok and s.home_set),
@@ -173,9 +179,12 @@ async def test_after_a_companion_run_every_parameter_it_changed_reads_as_before(
             _, err = await comp.communicate()
         assert comp.returncode == 0, err.decode()[-2000:]
         after = {n: await ground.get_param(n) for n in names}
+        assert await ground.mission_protocol().count(FENCE) == 0, "its fence items cleared"
     events = list(read_events(logs))
     fence = next(e for e in events if e["event"] == "fence")
     assert fence["action"] == "rtl" and set(fence["params"]) == set(FENCE_PARAMS[autopilot])
+    assert len(fence["polygon"]) == 4 and fence["no_polygon"] == ""  # the box went up too
+    assert any(e["event"] == "undone" and e["what"] == "fence items" for e in events)
     changed = {n for n in names if n in fence["params"] and fence["params"][n] != before[n]}
     assert changed, "the fence changed parameters during the flight"
     restored = next(e for e in events if e["event"] == "params_restored")
@@ -236,7 +245,10 @@ async def test_the_mavsdk_backend_uploads_and_restores_the_fence_too(
         await link.wait_connected(30.0)
         before = {n: await link.get_param(n) for n in FENCE_PARAMS["px4"]}
         journal = ParamJournal("t")
-        written = await upload_fence(link, BOX, (0.0, 0.0, 0.0), 3.0, journal)
+        up = await upload_fence(link, BOX, (0.0, 0.0, 0.0), 3.0, journal, origin=ORIGIN)
+        written = up.params
         assert {n: await link.get_param(n) for n in written} == written
+        # MAVSDK's geofence plugin cannot read the autopilot's fence first: the cylinder only
+        assert up.polygon_deg == [] and "MAVSDK" in up.no_polygon
         assert all(r.ok for r in await journal.restore(link))
         assert {n: await link.get_param(n) for n in FENCE_PARAMS["px4"]} == before
