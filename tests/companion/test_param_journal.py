@@ -35,3 +35,22 @@ async def test_a_lost_link_fails_the_restore_not_the_exit() -> None:
         assert "own error" in str(exc)
     else:
         raise AssertionError("the companion's error was swallowed")
+
+
+async def test_an_undo_that_fails_is_an_event_and_the_parameters_are_still_restored() -> None:
+    events: list[tuple[str, dict[str, Any]]] = []
+    journal = ParamJournal("L", on_event=lambda t, name, **f: events.append((name, f)))
+    journal.original = {"FENCE_TYPE": 3.0}
+    order: list[str] = []
+
+    async def clear(link: Any) -> None:
+        order.append("clear")
+        raise LinkLost("tcpout://127.0.0.1:5760 closed the connection")
+
+    journal.undo("fence items", clear)
+    out = await journal.restore(cast(Any, DeadLink()))
+    assert order == ["clear"] and [r.name for r in out] == ["FENCE_TYPE"]
+    failed = [f for name, f in events if name == "undo_failed"]
+    assert failed == [{"what": "fence items",
+                       "error": "tcpout://127.0.0.1:5760 closed the connection"}]  # fmt: skip
+    assert await journal.restore(cast(Any, DeadLink())) and order == ["clear"], "undone once"

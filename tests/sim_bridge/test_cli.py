@@ -62,6 +62,7 @@ ALIAS_BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
         (["--clock-offsets-s", "0,one"], "--clock-offsets-s"),
         (["--clock-offsets-s", "0,1,2", "--vehicles", "2"], "--clock-offsets-s"),
         (["--tcp", "70000"], "--tcp"),
+        (["--drop-first", "MISSION_REQUEST_INT,MISION_ACK"], "--drop-first: 'MISION_ACK'"),
     ],
 )
 def test_bad_options_are_one_line_exit_2(args: list[str], needle: str) -> None:
