@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Protocol
 
 from companion.mavlink.flavour import Flavour
-from companion.mavlink.mission_protocol import MissionChannel
+from companion.mavlink.mission_protocol import MissionItems
 from companion.mavlink.types import Attitude, GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
 
 #: Lockstep goodbye: a TIMESYNC request (tc1 = 0) with this ts1 (docs/emulator.md, Lockstep).
@@ -93,9 +93,9 @@ class VehicleLink(Protocol):
 
     def counters(self) -> dict[str, int]: ...
 
-    def mission_protocol(self) -> MissionChannel | None:
-        """The MAVLink mission protocol to this autopilot (fence items), None on a link that
-        cannot speak it (MAVSDK: see MavsdkLink.mission_protocol)."""
+    def mission_protocol(self) -> MissionItems | None:
+        """The autopilot's mission items (the fence's): the MAVLink mission protocol, or on
+        MAVSDK its geofence plugin (fence items only); None on a link without them."""
         ...
 
     def take_statustexts(self) -> list[tuple[int, str]]:

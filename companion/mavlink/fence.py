@@ -15,8 +15,8 @@ with pymap3d). The polygon is the box's sides; the cylinder stays as the outer b
 the altitude stays in the parameters. It is only uploaded to an autopilot that holds no fence
 items (read first with MISSION_REQUEST_LIST): one that has some keeps them, with a warning,
 and gets the cylinder only. The items uploaded are cleared (MISSION_CLEAR_ALL, FENCE) at the
-end by the parameter journal, before the parameters are put back; the MAVSDK link has no
-mission protocol here (MavsdkLink.mission_protocol) and flies with the cylinder only.
+end by the parameter journal, before the parameters are put back. The MAVSDK link does the
+same through MAVSDK's geofence plugin (download, upload, clear: MavsdkFence).
 
 - ArduCopter: FENCE_TYPE = 3 (max altitude 1 + circle 2), 7 with the polygon (+ 4),
   FENCE_RADIUS, FENCE_ALT_MAX (above home [m]), FENCE_ACTION (0 report, 1 RTL or land,
@@ -147,7 +147,7 @@ async def _upload_polygon(
     """The corners uploaded (and their clearing journalled), or none and why not."""
     channel = link.mission_protocol()
     if channel is None:
-        why = "this link cannot read the autopilot's fence items first (MAVSDK)"
+        why = "this link has no mission protocol"
         log.warning("%s: geofence polygon not uploaded: %s; the cylinder only", link.peer, why)
         return [], why
     try:

@@ -17,6 +17,7 @@ from companion.mavlink.api import LEAVE_TS1
 from companion.mavlink.flavour import Flavour
 from companion.mavlink.gate import TelemetryGate
 from companion.mavlink.link import TYPE_MASK_VEL_ACC, _result_name
+from companion.mavlink.mission_protocol import FENCE, INCLUSION_VERTEX, MissionItem
 from companion.mavlink.types import Attitude, GeoPoint, GlobalFix, Kinematics, Vec3, VehicleStatus
 from companion.mavlink.url import LinkUrl
 
@@ -272,11 +273,11 @@ class MavsdkLink:
                 sev = getattr(getattr(st, "type", None), "value", 6)
                 self._statustexts.append((int(sev), str(st.text)[:200]))
 
-    def mission_protocol(self) -> None:
-        """None: MAVSDK's geofence plugin uploads and clears a fence but cannot read the
-        autopilot's own first (and an upload would replace it), so on this link the fence is
-        the parameter cylinder only (companion.mavlink.fence says so in the log)."""
-        return None
+    def mission_protocol(self) -> MavsdkFence:
+        """The fence items through MAVSDK's geofence plugin (MavsdkFence)."""
+        if self._system is None:
+            raise UsageError("link not connected yet: call wait_connected() first")
+        return MavsdkFence(self._system, self.peer)
 
     def take_statustexts(self) -> list[tuple[int, str]]:
         out, self._statustexts = self._statustexts, []
@@ -489,3 +490,48 @@ class MavsdkLink:
         msg = MavlinkMessage("TIMESYNC", 0, 0, self._sysid, 1, json.dumps(fields))
         self._direct._plugin.send_message(msg)
         self._count["tx"] += 1
+
+
+class MavsdkFence:
+    """Fence items through MAVSDK's geofence plugin (download, upload, clear): inclusion
+    polygons only (what the companion uploads); other mission types are not this plugin's."""
+
+    TIMEOUT_S = 10.0
+
+    def __init__(self, system: Any, peer: str) -> None:
+        from mavsdk.asyncio.plugins.geofence import GeofenceAsync
+
+        self._plugin = GeofenceAsync(system)
+        self._peer = peer
+
+    async def _call(self, what: str, mission_type: int, call: Callable[[], Awaitable[Any]]) -> Any:
+        from mavsdk.asyncio.plugins.geofence import GeofenceError
+
+        if mission_type != FENCE:
+            raise UsageError(f"MAVSDK's geofence plugin has fence items only, not type {mission_type}")
+        try:
+            async with asyncio.timeout(self.TIMEOUT_S):
+                return await call()
+        except TimeoutError:
+            raise WaitTimeout(f"MAVSDK geofence {what} on {self._peer} "
+                              f"within {self.TIMEOUT_S:g} s") from None  # fmt: skip
+        except GeofenceError as exc:
+            res = getattr(exc.result, "result", exc.result)
+            code = int(getattr(res, "value", -1))
+            raise CommandRejected(f"geofence {what}", code, str(res), self._peer) from None
+
+    async def count(self, mission_type: int) -> int:
+        data = await self._call("download", mission_type, self._plugin.download_geofence)
+        return sum(len(p.points) for p in data.polygons) + len(data.circles)
+
+    async def upload(self, mission_type: int, items: list[MissionItem]) -> None:
+        from mavsdk.asyncio.plugins.geofence import FenceType, GeofenceData, Point, Polygon
+
+        if any(it.command != INCLUSION_VERTEX for it in items):
+            raise UsageError("MAVSDK fence upload: inclusion polygon vertices only")
+        polygon = Polygon([Point(it.x_deg, it.y_deg) for it in items], FenceType.INCLUSION)
+        data = GeofenceData([polygon], [])
+        await self._call("upload", mission_type, lambda: self._plugin.upload_geofence(data))
+
+    async def clear(self, mission_type: int) -> None:
+        await self._call("clear", mission_type, self._plugin.clear_geofence)

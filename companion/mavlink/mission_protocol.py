@@ -17,13 +17,14 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.errors import CommandRejected, WaitTimeout
 
 FENCE = mavlink.MAV_MISSION_TYPE_FENCE
+INCLUSION_VERTEX = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
 _TYPE_NAMES = {mavlink.MAV_MISSION_TYPE_MISSION: "mission", FENCE: "fence",
                mavlink.MAV_MISSION_TYPE_RALLY: "rally"}  # fmt: skip
 #: what the GCS side of a transfer receives
@@ -40,6 +41,17 @@ class MissionItem:
     x_deg: float
     y_deg: float
     z_m: float = 0.0
+
+
+class MissionItems(Protocol):
+    """What the fence upload needs of a link's mission protocol (MissionChannel here; the
+    MAVSDK link's geofence plugin): the count, an upload, a clear of one mission type."""
+
+    async def count(self, mission_type: int) -> int: ...
+
+    async def upload(self, mission_type: int, items: list[MissionItem]) -> None: ...
+
+    async def clear(self, mission_type: int) -> None: ...
 
 
 def _result_name(result: int) -> str:

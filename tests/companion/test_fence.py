@@ -248,7 +248,10 @@ async def test_the_mavsdk_backend_uploads_and_restores_the_fence_too(
         up = await upload_fence(link, BOX, (0.0, 0.0, 0.0), 3.0, journal, origin=ORIGIN)
         written = up.params
         assert {n: await link.get_param(n) for n in written} == written
-        # MAVSDK's geofence plugin cannot read the autopilot's fence first: the cylinder only
-        assert up.polygon_deg == [] and "MAVSDK" in up.no_polygon
+        # the polygon through MAVSDK's geofence plugin, read back through it
+        assert len(up.polygon_deg) == 4 and up.no_polygon == ""
+        fence_items = link.mission_protocol()
+        assert await fence_items.count(FENCE) == 4
         assert all(r.ok for r in await journal.restore(link))
         assert {n: await link.get_param(n) for n in FENCE_PARAMS["px4"]} == before
+        assert await fence_items.count(FENCE) == 0, "the journal cleared it"
