@@ -129,8 +129,8 @@ async def upload_fence(
     params = fence_params(link.flavour.name, fence, home_enu_m, home_slack_m, bool(corners))
     for name, value in params.items():
         await journal.set(link, name, value)
-    log.info("%s: geofence uploaded: %s%s", link.peer, params,
-             f", polygon {corners}" if corners else f" (no polygon: {why})" if why else "")  # fmt: skip
+    polygon = f"polygon {corners}" if corners else f"no polygon: {why}" if why else "no polygon"
+    log.info("%s: geofence uploaded: %s, %s", link.peer, params, polygon)
     return FenceUpload(params, corners, why)
 
 
