@@ -34,7 +34,7 @@ from typing import Any, Literal
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.errors import CommandRejected, UsageError, WaitTimeout
+from companion.errors import CommandRejected, PeerError, UsageError, WaitTimeout
 from companion.fly.frames import geodetic_to_mission
 from companion.mavlink.limits import PARAMS as LIMIT_PARAMS
 from companion.mavlink.types import GeoPoint
@@ -433,6 +433,8 @@ async def probe_all(targets: dict[str, str], *, budget_s: float, **kwargs: Any) 
             out[vid] = Probe(vid, url, error=f"no answer within the {budget_s:g} s budget")
         except OSError as exc:
             out[vid] = Probe(vid, url, error=f"cannot open {url} ({exc.strerror or exc})")
+        except (PeerError, UsageError) as exc:  # TCP refused, a serial device not there
+            out[vid] = Probe(vid, url, error=str(exc))
 
     async with asyncio.TaskGroup() as tg:
         for vid, url in targets.items():

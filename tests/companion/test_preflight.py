@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.fly.preflight import EKF_NEEDED, Probe, evaluate, firmware_version, passed
 from companion.mavlink.types import GeoPoint
 from companion.mission import load_mission
-from tests.support import TIMEOUT_SCALE, free_udp_port_range
+from tests.support import TIMEOUT_SCALE, free_tcp_port, free_udp_port_range
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "missions" / "demo.yaml"
@@ -216,3 +216,23 @@ def test_a_vehicle_that_never_answers_fails_within_the_bound(tmp_path: Path) -> 
     )  # fmt: skip
     assert r.returncode == 1, r.stdout + r.stderr
     assert f"FAIL F2 link: no autopilot HEARTBEAT on udpin://127.0.0.1:{port}" in r.stdout
+
+
+@pytest.mark.parametrize("how", ["tcp refused", "no serial device"])
+def test_a_link_that_cannot_be_opened_fails_its_vehicle_in_one_line(
+    tmp_path: Path, how: str
+) -> None:
+    """A TCP autopilot that refuses the connection, a serial device that is not there: that
+    vehicle's row fails with the reason (exit 1), no traceback."""
+    if how == "tcp refused":
+        connect, url = f"tcp:127.0.0.1:{free_tcp_port()}", "tcpout://127.0.0.1:"
+    else:
+        connect, url = f"{tmp_path / 'ttyNONE'},57600", f"serial://{tmp_path / 'ttyNONE'}:57600"
+    r = subprocess.run(
+        [sys.executable, "-m", "companion", "preflight", str(DEMO), "--connect", connect,
+         "--vehicle", "L", "--connect-timeout", "1"],
+        capture_output=True, text=True, cwd=ROOT, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 1 and "Traceback" not in r.stdout + r.stderr, r.stdout + r.stderr
+    fail = [x for x in r.stdout.splitlines() if x.startswith("FAIL L link: ")]
+    assert len(fail) == 1 and url in fail[0], r.stdout
