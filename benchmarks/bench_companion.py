@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import shutil
 import socket
 import subprocess
 import sys
@@ -106,7 +107,10 @@ def mosquitto() -> Iterator[str]:
     with tempfile.TemporaryDirectory() as tmp:
         conf = Path(tmp) / "mosquitto.conf"
         conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\n")
-        proc = subprocess.Popen(["mosquitto", "-c", str(conf)], stderr=subprocess.DEVNULL)
+        binary = shutil.which("mosquitto") or shutil.which("mosquitto", path="/usr/sbin")
+        if binary is None:
+            raise SystemExit("bench_companion: --mosquitto: mosquitto not found (PATH, /usr/sbin)")
+        proc = subprocess.Popen([binary, "-c", str(conf)], stderr=subprocess.DEVNULL)
         try:
             time.sleep(0.5)  # benchmark script, not a test: a short start-up pause is fine
             yield f"mqtt://127.0.0.1:{port}"

@@ -6,8 +6,8 @@ import asyncio
 import datetime
 import getpass
 import ipaddress
+import os
 import secrets
-import shutil
 import subprocess
 import sys
 import time
@@ -33,7 +33,7 @@ from companion.swarm.bus import SwarmBus, parse_broker_url
 from companion.swarm.codec import StateMsg
 from companion.swarm.topics import Topics
 from tests.companion.conftest import Mosquitto, _port_open
-from tests.support import free_tcp_port, wait_until
+from tests.support import free_tcp_port, mosquitto_binary, wait_until
 
 IDS = ("L", "F1", "F2")
 TOPICS = Topics("sec")
@@ -144,8 +144,12 @@ def _tls_files(folder: Path) -> tuple[Path, Path, Path]:
 
 @pytest.fixture(scope="module")
 def secure_broker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureBroker]:
-    if shutil.which("mosquitto") is None:
-        pytest.skip("mosquitto is not installed: the ACL/TLS integration test needs it")
+    binary = mosquitto_binary()
+    if binary is None:
+        why = "mosquitto not found (PATH, /usr/sbin): the ACL/TLS integration test needs it"
+        if os.environ.get("IAPF_REQUIRE_MOSQUITTO"):  # CI installs it: a skip there is a failure
+            pytest.fail(why)
+        pytest.skip(why)
     folder = tmp_path_factory.mktemp("secure-broker")
     ca, cert, key = _tls_files(folder)
     port = free_tcp_port()
@@ -159,7 +163,7 @@ def secure_broker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureBr
     conf.write_text(conf.read_text() + "user " + getpass.getuser() + "\n")
     log = folder / "mosquitto.log"
     with log.open("wb") as err:
-        proc = subprocess.Popen(["mosquitto", "-c", str(conf)], stdout=err, stderr=err)
+        proc = subprocess.Popen([binary, "-c", str(conf)], stdout=err, stderr=err)
     deadline = time.monotonic() + 10.0
     while not _port_open(port):
         if proc.poll() is not None or time.monotonic() > deadline:
