@@ -259,8 +259,25 @@ def _wind(text: str) -> tuple[float, float]:
     return vals[0], vals[1] if len(vals) == 2 else 270.0
 
 
+class _DefaultsShown(argparse.HelpFormatter):
+    """Every option that takes a value says its default, unless its help already does."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if (
+            not action.option_strings
+            or action.nargs == 0  # a flag
+            or action.default is argparse.SUPPRESS
+            or "default" in text
+        ):
+            return text
+        default = "none" if action.default is None else action.default
+        return f"{text} (default: {default})".lstrip()
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
+        formatter_class=_DefaultsShown,
         prog=os.environ.get(PROG_ENV, "python -m sim_bridge"),
         description="MAVLink point-mass emulator: N vehicles that speak like PX4 or ArduCopter, "
         "one UDP socket each on 127.0.0.1.",
@@ -454,7 +471,12 @@ def parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="write the counters (simulated/wall time, lockstep waits and timeouts) as JSON",
     )
-    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    p.add_argument(
+        "--log-level",
+        default="info",
+        choices=("debug", "info", "warning", "error"),
+        help="how much the emulator logs to stderr",
+    )
     return p
 
 

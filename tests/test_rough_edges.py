@@ -94,6 +94,20 @@ def test_run_options_the_issue_names_have_help() -> None:
     assert "--rate RATE companion control rate [Hz] (default: 25.0)" in text
 
 
+def test_every_emulate_option_has_help_with_its_default() -> None:
+    from sim_bridge.config import parser
+
+    p = parser()
+    for action in p._actions:
+        if not action.option_strings or action.dest == "help":
+            continue
+        opt = action.option_strings[-1]
+        assert action.help, f"iapf emulate {opt} has no help"
+        if action.nargs != 0:
+            shown = p._get_formatter()._get_help_string(action) or ""
+            assert "default" in shown, f"iapf emulate {opt}: no default in {shown!r}"
+
+
 def test_emulate_help_names_iapf_emulate() -> None:
     r = iapf("emulate", "--help")
     assert r.returncode == 0
