@@ -42,6 +42,25 @@ def mavsdk_url(url: LinkUrl) -> str:
 _AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1: where PX4 sends its telemetry from
 
 
+def _param_result(exc: Exception) -> str:
+    """A ParamError's result by name: the binding gives the enum or its bare number."""
+    from mavsdk.asyncio.plugins.param import ParamResult
+
+    res = getattr(exc, "result", None)
+    if isinstance(res, int) and not isinstance(res, ParamResult):
+        try:
+            res = ParamResult(res)
+        except ValueError:
+            return str(res)
+    return str(getattr(res, "name", res))
+
+
+def _wrong_type(exc: Exception) -> bool:
+    """The autopilot holds the parameter in another type (PX4's int32 GF_ACTION asked as a
+    float): MAVSDK says WRONG_TYPE or TYPE_MISMATCH (15, seen from PX4 SITL)."""
+    return _param_result(exc) in ("WRONG_TYPE", "TYPE_MISMATCH")
+
+
 class _Fields:
     """A mavlink_direct message as the gate reads it (the pymavlink message interface)."""
 
@@ -373,13 +392,13 @@ class MavsdkLink:
                 try:
                     return float(await param.get_param_float(name))
                 except ParamError as exc:
-                    if getattr(exc.result, "name", "") != "WRONG_TYPE":
+                    if not _wrong_type(exc):
                         raise
                     return float(await param.get_param_int(name))  # e.g. PX4's GF_ACTION
         except TimeoutError:
             raise WaitTimeout(f"parameter {name} from {self.peer}") from None
         except ParamError as exc:
-            raise CommandRejected(f"get_param {name}", -1, str(exc.result), self.peer) from None
+            raise CommandRejected(f"get_param {name}", -1, _param_result(exc), self.peer) from None
 
     async def set_param(self, name: str, value: float) -> None:
         from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
@@ -390,13 +409,13 @@ class MavsdkLink:
                 try:
                     await param.set_param_float(name, value)
                 except ParamError as exc:
-                    if getattr(exc.result, "name", "") != "WRONG_TYPE":
+                    if not _wrong_type(exc):
                         raise
                     await param.set_param_int(name, int(round(value)))
         except TimeoutError:
             raise WaitTimeout(f"parameter {name} set on {self.peer}") from None
         except ParamError as exc:
-            raise CommandRejected(f"set_param {name}", -1, str(exc.result), self.peer) from None
+            raise CommandRejected(f"set_param {name}", -1, _param_result(exc), self.peer) from None
 
     async def arm(self) -> None:
         await self._act("arm", self._action.arm)
