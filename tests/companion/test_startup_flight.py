@@ -337,8 +337,9 @@ def companion_pid(run_pid: int, vehicle: str) -> int:
 async def test_an_autopilot_link_that_dies_is_named_and_exits_1_not_interrupted(
     tmp_path: Path, mosquitto: Mosquitto
 ) -> None:
-    """The autopilot on TCP (ArduCopter SITL's way) goes away while its companion waits in
-    the gate: the companion says the link is lost, publishes it, exits 1 (not 130)."""
+    """The autopilot on TCP (ArduCopter SITL's way) goes away once its companion is connected
+    (before it can arm): the companion says the link is lost, publishes it, exits 1 (not
+    130)."""
     mission = tmp_path / "solo.yaml"
     mission.write_text(SOLO)
     tcp = free_tcp_port()
@@ -376,7 +377,10 @@ async def test_an_autopilot_link_that_dies_is_named_and_exits_1_not_interrupted(
         said = err.decode(errors="replace")
         assert comp.returncode == 1, said
         errors = [e["error"] for e in read_events(logs) if e["event"] == "error"]
-        assert errors and "lost" in errors[-1] and "closed the connection" in errors[-1], errors
+        # the peer going away reads as a closed connection, or as a reset when the companion
+        # was sending at that moment (its fence upload, its parameter reads)
+        gone = ("closed the connection", "Connection reset by peer")
+        assert errors and "lost" in errors[-1] and any(g in errors[-1] for g in gone), errors
         assert "interrupted" not in said
     finally:
         for p in (comp, emu):
