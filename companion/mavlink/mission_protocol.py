@@ -6,8 +6,8 @@ answered again): an upload sends MISSION_COUNT, answers each MISSION_REQUEST_INT
 MISSION_REQUEST) with its MISSION_ITEM_INT and ends on MISSION_ACK; a message that does not
 come back within one timeout has the last one sent again (the count, or the last item, which
 the autopilot answers with the next request or its ACK again). A read sends
-MISSION_REQUEST_LIST for the MISSION_COUNT and, when there are items, cancels the download
-(MISSION_ACK MAV_MISSION_OPERATION_CANCELLED): only the count is wanted. A clear is
+MISSION_REQUEST_LIST for the MISSION_COUNT and ends the download with a MISSION_ACK (ACCEPTED
+for a count of 0, OPERATION_CANCELLED when there are items: only the count is wanted). A clear is
 MISSION_CLEAR_ALL until its MISSION_ACK. Refusals raise CommandRejected with the MAV_MISSION
 result; silence raises WaitTimeout naming what was awaited and from whom.
 """
@@ -147,9 +147,11 @@ class MissionChannel:
             return None
 
         n: int = await self._transfer(mission_type, ask, done)
-        if n > 0:  # only the count was wanted: end the download the protocol's way
-            self._send(self._mav.mission_ack_encode(
-                t[0], t[1], mavlink.MAV_MISSION_OPERATION_CANCELLED, mission_type))  # fmt: skip
+        # end the download the protocol's way: PX4 keeps it open until it hears an ACK, and
+        # refuses the next transaction meanwhile ("WPM: IGN MISSION_COUNT: Busy", answered
+        # with MAV_MISSION_ERROR, seen on PX4 SITL after a count of 0 left unanswered)
+        result = mavlink.MAV_MISSION_OPERATION_CANCELLED if n > 0 else mavlink.MAV_MISSION_ACCEPTED
+        self._send(self._mav.mission_ack_encode(t[0], t[1], result, mission_type))
         return n
 
     async def upload(self, mission_type: int, items: list[MissionItem]) -> None:
