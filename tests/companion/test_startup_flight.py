@@ -377,10 +377,11 @@ async def test_an_autopilot_link_that_dies_is_named_and_exits_1_not_interrupted(
         said = err.decode(errors="replace")
         assert comp.returncode == 1, said
         errors = [e["error"] for e in read_events(logs) if e["event"] == "error"]
-        # the peer going away reads as a closed connection, or as a reset when the companion
-        # was sending at that moment (its fence upload, its parameter reads)
-        gone = ("closed the connection", "Connection reset by peer")
-        assert errors and "lost" in errors[-1] and any(g in errors[-1] for g in gone), errors
+        # the peer going away reads as a closed connection, or (the companion was sending at
+        # that moment: its fence upload, its parameter reads) as a reset or a broken pipe;
+        # whichever the kernel says, the error names the link and says it is lost
+        assert errors and f"tcpout://127.0.0.1:{tcp}" in errors[-1], errors
+        assert f"link to tcpout://127.0.0.1:{tcp}" in errors[-1] and "lost" in errors[-1], errors
         assert "interrupted" not in said
     finally:
         for p in (comp, emu):
