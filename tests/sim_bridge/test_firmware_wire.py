@@ -132,9 +132,10 @@ def test_arducopter_guided_takeoff_climbs_at_wpnav_speed_up() -> None:
         wait_armable(c)
         assert ardu_mode(c, GUIDED) == ACCEPTED
         assert command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ACCEPTED
+        # ArduCopter says so on arming (waited for here: the next command's wait would drop it)
+        recv(c, "STATUSTEXT", 5, lambda m: m.text == "Arming motors")
         assert command(c, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, 15).result == ACCEPTED
-        rate, texts = _climb_rate_m_s(c, 7.0)
-        assert texts[0] == "Arming motors"
+        rate, _ = _climb_rate_m_s(c, 7.0)
         assert 2.3 < rate < 2.75  # WPNAV_SPEED_UP 250 cm/s, shaped with WPNAV_ACCEL_Z 1 m/s^2
 
 
