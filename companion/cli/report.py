@@ -67,7 +67,7 @@ def mission_file(run_dir: Path, given: Path | None, record: dict[str, Any]) -> P
 
 def run(args: argparse.Namespace) -> int:
     from companion.cli.simulate import succeeded, summary_table
-    from companion.fly.merge import flight_stats, merge_logs, read_events
+    from companion.fly.merge import companion_outcome, flight_stats, merge_logs
     from companion.fly.verdict import swarm_verdict
     from companion.report.writer import write_report
 
@@ -100,11 +100,7 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    outcomes: dict[str, str | None] = {}
-    for vid, d in vdirs.items():
-        ends = [e for e in read_events(d) if e.get("event") == "end"]
-        outcome = ends[-1].get("outcome") if ends else None
-        outcomes[vid] = outcome if isinstance(outcome, str) else None
+    outcomes = {vid: companion_outcome(d) for vid, d in vdirs.items()}
     traj = merge_logs(mission, vdirs)
     if traj is None:
         print(f"iapf report: {run_dir}: the leader never reached the go phase", file=sys.stderr)

@@ -103,6 +103,14 @@ def merge_logs(
     )
 
 
+def companion_outcome(folder: Path) -> str | None:
+    """A companion's own last word on how it ended (its events.jsonl "end" event), also when
+    it could not publish it (the bus was down)."""
+    ends = [e for e in read_events(folder) if e.get("event") == "end"]
+    outcome = ends[-1].get("outcome") if ends else None
+    return outcome if isinstance(outcome, str) else None
+
+
 def read_events(folder: Path) -> list[dict[str, object]]:
     path = folder / "events.jsonl"
     if not path.exists():

@@ -37,7 +37,7 @@ from rich.text import Text
 from companion.core.params import control_params
 from companion.errors import MalformedMessage, PeerError, UsageError
 from companion.fly import sitl
-from companion.fly.merge import flight_stats, merge_logs, read_events
+from companion.fly.merge import companion_outcome, flight_stats, merge_logs, read_events
 from companion.fly.operator import KEYS, key_help, operator_command, send_command
 from companion.fly.parent import PARENT_PID_ENV
 from companion.fly.verdict import swarm_verdict
@@ -384,14 +384,6 @@ async def command_keys(
     finally:
         loop.remove_reader(fd)
         termios.tcsetattr(fd, termios.TCSADRAIN, saved)
-
-
-def companion_outcome(folder: Path) -> str | None:
-    """A companion's own last word on how it ended (its events.jsonl "end" event), which it
-    could not publish when the bus was down."""
-    ends = [e for e in read_events(folder) if e.get("event") == "end"]
-    outcome = ends[-1].get("outcome") if ends else None
-    return outcome if isinstance(outcome, str) and outcome else None
 
 
 class Supervisor:
