@@ -39,6 +39,7 @@ from companion.fly.phases import (
     PhaseMachine,
     Timeouts,
 )
+from companion.fly.velocity import VelocityConsistency
 from companion.mavlink import tlog
 from companion.mavlink.api import VehicleLink
 from companion.mavlink.fence import upload_fence
@@ -260,6 +261,8 @@ class Companion:
         self._ff_gain_xy = 1.0
         self._drag_ff = False
         self.drag = DragEstimator()
+        self.velocity = VelocityConsistency()
+        self._bias_logged = np.zeros(3)
         self._drag_logged = 0.0
         self._ahead_logged = 0.0
         self._lost_tracks: dict[str, tuple[int, LostTrack]] = {}
@@ -431,6 +434,7 @@ class Companion:
             "nonfinite_setpoints": self.nonfinite_setpoints,
             "resyncs": self.controller.resyncs,
             "drag_per_s": round(self.drag.per_s, 3),
+            "velocity_restarts": self.velocity.restarts,
             "command_delay_s": self.link.command_delay_s() if hasattr(self, "link") else None,
             "latency_ms_median": percentile_ms(50.0),
             "latency_ms_p99": percentile_ms(99.0),
@@ -446,7 +450,11 @@ class Companion:
     def _final_status(self, bus: SwarmBus, detail: str) -> None:
         bus.set_status(
             StatusMsg(
-                self.id, False, self.machine.phase.value, None, f"exited: {detail}",
+                self.id,
+                False,
+                self.machine.phase.value,
+                None,
+                f"exited: {detail}",
                 digest=self.digest,
             )  # fmt: skip
         )
@@ -488,6 +496,7 @@ class Companion:
                     self.link.answer_step(kin.time_boot_s)
                 continue
             self.drag.update(kin, self.link.attitude())
+            kin = self._consistent(kin)
             if (
                 self._next_tick is not None
                 and kin.time_boot_s < self._next_tick - self._tick_slack_s
@@ -542,6 +551,14 @@ class Companion:
 
         if not await bus.wait_states(all_in, self.cfg.lockstep_wait_s):
             self.lockstep_late += 1
+
+    def _consistent(self, kin: Kinematics) -> Kinematics:
+        """The sample with its velocity made consistent with its position (fly/velocity.py:
+        PX4's EKF2 reports velocities 0.3-0.6 m/s off its positions after braking)."""
+        v = self.velocity.correct(
+            kin.time_boot_s, np.array(kin.pos_ned_m), np.array(kin.vel_ned_m_s)
+        )
+        return dataclasses.replace(kin, vel_ned_m_s=(float(v[0]), float(v[1]), float(v[2])))
 
     def _swarm_t(self, t_boot: float) -> float:
         off = self.link.unix_minus_boot_s()
@@ -729,9 +746,13 @@ class Companion:
             su = bus.statuses.get(vid)
             seen = vid in self._seen_online
             if su is not None and su.digest and su.digest != self.digest:
-                return False, "", (
-                    f"{vid} flies mission digest {su.digest}, {self.id} {self.digest} "
-                    f"({self.mission.name}): not the same mission file"
+                return (
+                    False,
+                    "",
+                    (
+                        f"{vid} flies mission digest {su.digest}, {self.id} {self.digest} "
+                        f"({self.mission.name}): not the same mission file"
+                    ),
                 )
             if seen and su is not None and (su.phase in _ENDED_PHASES or vid in self._lost):
                 why = su.detail or su.phase
@@ -951,7 +972,14 @@ class Companion:
             self.vlog.event(now, "nonfinite_setpoint", count=self.nonfinite_setpoints)
             self.controller.reset_reference()
             return
-        vel_ned = self._frame.vector_to_ned(sp.vel_m_s)
+        # in the autopilot's own velocity estimate, which reads v + bias (fly/velocity.py): what
+        # it holds at v_sp + bias moves the vehicle at v_sp, so an EKF2 bias cannot push a
+        # follower off its slot
+        bias = self.velocity.bias_m_s
+        if float(np.max(np.abs(bias - self._bias_logged))) > 0.2:
+            self._bias_logged = bias.copy()
+            self.vlog.event(now, "velocity_bias", ned_m_s=[round(float(x), 2) for x in bias])
+        vel_ned = self._frame.vector_to_ned(sp.vel_m_s) + bias
         g = self._ff_gain_xy
         acc = sp.acc_m_s2 * np.array([g, g, 1.0])
         c = self.drag.per_s

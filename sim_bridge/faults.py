@@ -113,7 +113,7 @@ class Faults:
 
     def wind(self) -> F64:
         """(N, 3) NED wind at each vehicle [m/s]."""
-        return self.mean_wind[None, :] + self.gust
+        return np.asarray(self.mean_wind[None, :] + self.gust, dtype=float)
 
     def gps_raw(self, i: int, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
         s = self.cfg.gps_noise_m

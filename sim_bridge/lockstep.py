@@ -88,7 +88,7 @@ class Lockstep:
         return True
 
     def _open(self) -> np.ndarray:
-        return self.member & (self.answered_ms < self.asked_ms - STAMP_TOLERANCE_MS)
+        return np.asarray(self.member & (self.answered_ms < self.asked_ms - STAMP_TOLERANCE_MS))
 
     def horizon_s(self) -> float:
         """Simulated time may be stepped up to here [s] (inf: no open question)."""

@@ -23,7 +23,9 @@ def slot_offset(slot: Slot) -> FloatArray:
     d = slot.distance_m
     b = math.radians(slot.bearing_deg)
     e = math.radians(slot.elevation_deg)
-    return -d * np.array([math.cos(e) * math.cos(b), math.cos(e) * math.sin(b), math.sin(e)])
+    return np.array(
+        [-d * math.cos(e) * math.cos(b), -d * math.cos(e) * math.sin(b), -d * math.sin(e)]
+    )
 
 
 def heading_rad(mission: Mission) -> float:

@@ -339,17 +339,17 @@ class Controller:
         sh = self._shaping
         h = float(np.hypot(u[0], u[1]))
         z = abs(float(u[2]))
-        scale = min(
-            1.0, sh.a_xy_m_s2 / h if h > 0 else 1.0, sh.a_z_m_s2 / z if z > 0 else 1.0
-        )
+        scale = min(1.0, sh.a_xy_m_s2 / h if h > 0 else 1.0, sh.a_z_m_s2 / z if z > 0 else 1.0)
         out: FloatArray = u * scale
         return out
 
     def _limit(self, v: FloatArray, q: FloatArray, scale: float = 1.0) -> FloatArray:
         p = self.p
-        v = limit_velocity(
-            v[None, :], p.v_max_m_s * scale, p.climb_m_s * scale, p.descent_m_s * scale
-        )[0]
+        v = np.asarray(
+            limit_velocity(
+                v[None, :], p.v_max_m_s * scale, p.climb_m_s * scale, p.descent_m_s * scale
+            )[0]
+        )
         if self._fence is not None:
             lo, hi = self._fence
             a = p.a_max_m_s2

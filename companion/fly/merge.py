@@ -163,9 +163,7 @@ def flight_stats(mission: Mission, vehicle_dirs: dict[str, Path]) -> dict[str, A
         q = np.full((grid.size, len(present), 3), np.nan)
         for j, s in enumerate(present):
             k = np.clip(np.searchsorted(s["t_s"], grid), 1, s["t_s"].size - 1)
-            near = np.where(
-                np.abs(s["t_s"][k] - grid) < np.abs(s["t_s"][k - 1] - grid), k, k - 1
-            )
+            near = np.where(np.abs(s["t_s"][k] - grid) < np.abs(s["t_s"][k - 1] - grid), k, k - 1)
             ok = np.abs(s["t_s"][near] - grid) <= 0.05
             q[ok, j] = s["q_m"][near[ok]]
         d = np.linalg.norm(q[:, :, None, :] - q[:, None, :, :], axis=-1)

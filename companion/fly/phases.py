@@ -202,7 +202,9 @@ class PhaseMachine:
                 return self._fail(obs, f"takeoff failed: {why}", True, "land")
             # a start-up that fails in the air lands (a resumed vehicle holds where it was)
             startup = self.phase in STARTUP_PHASES and self.resume_to is None
-            return self._fail(obs, f"{action} failed: {why}", airborne, "land" if startup else "hold")
+            return self._fail(
+                obs, f"{action} failed: {why}", airborne, "land" if startup else "hold"
+            )
         if self.finished:
             return None
         age = obs.t_s - self.since_s

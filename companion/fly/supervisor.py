@@ -150,7 +150,9 @@ def bus_security_counters(vehicle_dirs: dict[str, Path]) -> dict[str, Any]:
         end = next((e for e in reversed(events) if e.get("event") == "end"), {})
         counters = end.get("counters")
         bus = counters.get("bus") or {} if isinstance(counters, dict) else {}
-        dropped = {k[len("dropped_") :]: v for k, v in bus.items() if k.startswith("dropped_") and v}
+        dropped = {
+            k[len("dropped_") :]: v for k, v in bus.items() if k.startswith("dropped_") and v
+        }
         out[vid] = {"signed": start.get("signed"), "malformed": bus.get("malformed"),
                     "dropped": dropped}  # fmt: skip
     return out

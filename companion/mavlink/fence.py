@@ -65,8 +65,13 @@ def polygon_items(corners_deg: list[tuple[float, float]]) -> list[MissionItem]:
     vertex count, frame GLOBAL (x/y latitude/longitude degE7 in MISSION_ITEM_INT)."""
     n = float(len(corners_deg))
     return [
-        MissionItem(mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, mavlink.MAV_FRAME_GLOBAL,
-                    (n, 0.0, 0.0, 0.0), lat, lon)  # fmt: skip
+        MissionItem(
+            mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+            mavlink.MAV_FRAME_GLOBAL,
+            (n, 0.0, 0.0, 0.0),
+            lat,
+            lon,
+        )  # fmt: skip
         for lat, lon in corners_deg
     ]
 

@@ -48,6 +48,7 @@ class AutopilotLimits:
     vel_d_acc_xy: float | None = None  # PX4's velocity-loop D gain on measured acceleration
     vel_p_acc_xy: float | None = None  # ... and its P gain
 
+
 async def read_limits(link: VehicleLink) -> AutopilotLimits:
     values: dict[str, float | None] = {}
     for key, (name, scale) in PARAMS[link.flavour.name].items():

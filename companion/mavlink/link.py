@@ -461,9 +461,7 @@ class MavlinkLink:
         finally:
             self._acks.pop(command, None)
 
-    async def _ack_or_state(
-        self, fut: asyncio.Future[int], done: Callable[[], bool]
-    ) -> int | None:
+    async def _ack_or_state(self, fut: asyncio.Future[int], done: Callable[[], bool]) -> int | None:
         """The COMMAND_ACK's result, or None as soon as ``done()`` holds (unbounded: the
         caller's deadline bounds it); the ACK future is left for a later attempt."""
         while not fut.done():

@@ -527,7 +527,9 @@ class MavsdkFence:
         from mavsdk.asyncio.plugins.geofence import GeofenceError
 
         if mission_type != FENCE:
-            raise UsageError(f"MAVSDK's geofence plugin has fence items only, not type {mission_type}")
+            raise UsageError(
+                f"MAVSDK's geofence plugin has fence items only, not type {mission_type}"
+            )
         try:
             async with asyncio.timeout(self.TIMEOUT_S):
                 return await call()
