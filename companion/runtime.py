@@ -356,7 +356,8 @@ class Companion:
             self.vlog.event(None, "fence_failed", error=str(exc))
             return
         self.vlog.event(None, "fence", action=fence.breach_action, params=up.params,
-                        polygon=up.polygon_deg, no_polygon=up.no_polygon)  # fmt: skip
+                        polygon=up.polygon_deg, no_polygon=up.no_polygon,
+                        verified=up.verified)  # fmt: skip
 
     # -- the top ---------------------------------------------------------------------------
 

@@ -1,5 +1,13 @@
 """The ideal-model simulator: q'' = u (eq. 1) for the whole swarm, in process, deterministic.
 
+First the assembly, as on the stack (fly/phases.py ASSEMBLE): the leader holds its start and
+the followers fly to their slots, the same law with the target at the leader's start, until
+every vehicle is within ``tolerances.assemble_m`` of its place and slower than
+``assemble_speed_m_s`` (a follower that starts far from its slot gets there before the leader
+goes, not on the way); longer than ASSEMBLE_TIMEOUT_S is "not assembled", as a companion stops.
+A swarm that starts in place and at rest goes at once. The trajectory and the verdict's times
+start at the leader's go, as the stack's merged logs do; the assembly is summed up on its own.
+
 Semi-implicit Euler at ``sim.dt_s``, split into substeps where the system is stiff (close to an
 obstacle: ~3 k_r / rho^4; close to a neighbour), the control law re-evaluated every substep.
 Stops when the swarm has arrived and stayed so for ``tolerances.settle_s``, at ``sim.t_max_s``, or
@@ -10,6 +18,7 @@ error) has made none for ``sim.give_up_s`` (an escape that circles one cluster f
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +35,7 @@ from companion.core.control import (
 )
 from companion.core.params import control_params
 from companion.core.types import (
+    ASSEMBLE_TIMEOUT_S,
     BoolArray,
     ControlOutput,
     ControlParams,
@@ -36,7 +46,21 @@ from companion.core.types import (
 from companion.mission.schema import Mission
 from companion.report.trajectory import Trajectory
 
-StopReason = Literal["arrived", "t_max", "stalled"]
+StopReason = Literal["arrived", "t_max", "stalled", "not assembled"]
+
+
+@dataclass(frozen=True, slots=True)
+class Assembly:
+    """The assembly before the go: how long it took [s] (0 when the swarm started in place),
+    the smallest distance between any two vehicles (every pair, every step) and to an obstacle
+    during it [m] (inf if none came near), and how many times two vehicles came closer than
+    ``min_separation_m``."""
+
+    duration_s: float
+    min_separation_m: float
+    min_clearance_m: float
+    contacts: int
+    assembled: bool
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +80,8 @@ class SimResult:
     min_separation_m:    smallest distance between two vehicles over every step [m]: exact
                          when below ``avoid_scan_m`` or with a complete graph (else a bound
                          from the graph neighbours)
+    contacts:            times two vehicles came closer than ``min_separation_m`` after the go
+    assembly:            the assembly before the go
     """
 
     trajectory: Trajectory
@@ -68,6 +94,8 @@ class SimResult:
     escape: str
     min_clearance_m: float
     min_separation_m: float
+    contacts: int
+    assembly: Assembly
 
 
 def substeps(
@@ -141,6 +169,97 @@ def _residual(p: ControlParams, q: FloatArray) -> float:
 ProgressFn = Callable[[float, float], None]
 
 
+class _Minima:
+    """Smallest clearance and separation over every control evaluation, and contacts: the
+    times the separation went below ``min_separation_m``. ``all_pairs``: the separation of
+    every pair (exact; the assembly, where followers that are not graph neighbours may cross),
+    else the control step's neighbour distances (exact within ``avoid_scan_m``)."""
+
+    def __init__(self, min_separation_m: float, all_pairs: bool = False) -> None:
+        self.all_pairs = all_pairs
+        self.limit = min_separation_m
+        self.clearance = math.inf
+        self.separation = math.inf
+        self.contacts = 0
+        self._below = False
+
+    def add(self, p: ControlParams, out: ControlOutput, q: FloatArray) -> tuple[float, float]:
+        """Returns the step's (clearance, neighbour distance), what the substeps are sized on."""
+        clear = float(out.clearance_m.min())
+        sep = float(out.neighbour_m.min()) if p.n > 1 else math.inf
+        self.clearance = min(self.clearance, clear)
+        seen = sep
+        if self.all_pairs and p.n > 1:
+            d = q[:, None, :] - q[None, :, :]
+            iu = np.triu_indices(p.n, 1)
+            seen = min(sep, float(np.sqrt(np.einsum("pk,pk->p", d[iu], d[iu])).min()))
+        self.separation = min(self.separation, seen)
+        below = seen < self.limit
+        self.contacts += int(below and not self._below)
+        self._below = below
+        return clear, sep
+
+
+def _advance(
+    p: ControlParams,
+    q: FloatArray,
+    v: FloatArray,
+    t: float,
+    out: ControlOutput,
+    clear: float,
+    sep: float,
+    mission: Mission,
+) -> tuple[FloatArray, FloatArray, float, ControlOutput, int]:
+    """One sample period ``sim.dt_s`` in as many substeps as the state's stiffness needs."""
+    sim = mission.sim
+    n_sub = substeps(p, clear, sep, sim.dt_s, sim.max_substeps)
+    h = sim.dt_s / n_sub
+    steps = 0
+    for k in range(n_sub):
+        if k:
+            out = control_step(p, q, v, t, out.escape)
+            steps += 1
+        q, v = advance(p, q, v, out.u, h)
+        t += h
+    out = control_step(p, q, v, t, out.escape)
+    return q, v, t, out, steps + 1
+
+
+def _assembled(
+    p: ControlParams, mission: Mission, q: FloatArray, v: FloatArray, start: FloatArray
+) -> bool:
+    """The companions' test before the go (runtime: tolerances.assemble_m / assemble_speed_m_s)."""
+    tol = mission.tolerances
+    err = tracking_error_series(p, q[None])[0]
+    err[p.leader] = float(np.linalg.norm(q[p.leader] - start))
+    speed = np.sqrt(np.einsum("ik,ik->i", v, v))
+    return bool((err <= tol.assemble_m).all() and (speed <= tol.assemble_speed_m_s).all())
+
+
+def assemble(
+    p: ControlParams, mission: Mission, q: FloatArray, v: FloatArray
+) -> tuple[FloatArray, FloatArray, ControlOutput, Assembly, int]:
+    """Fly the assembly from (q, v): the law with the target at the leader's start and no
+    escape (a companion keeps no escape state before the go: fly/control.py)."""
+    start = q[p.leader].copy()
+    pa = dataclasses.replace(p, target_m=start, escape=dataclasses.replace(p.escape, enabled=False))
+    minima = _Minima(p.min_separation_m, all_pairs=True)
+    out = control_step(pa, q, v, 0.0, EscapeState.initial(p.n))
+    t, steps, eps = 0.0, 1, 1e-9
+    while True:
+        clear, sep = minima.add(pa, out, q)
+        if _assembled(p, mission, q, v, start):
+            done = True
+            break
+        if t >= ASSEMBLE_TIMEOUT_S - eps:
+            done = False
+            break
+        q, v, t, out, n = _advance(pa, q, v, t, out, clear, sep, mission)
+        steps += n
+    assembly = Assembly(t, minima.separation, minima.clearance, minima.contacts, done)
+    return q, v, out, assembly, steps
+
+
 def simulate(
     mission: Mission,
     *,
@@ -157,8 +276,8 @@ def simulate(
     target = p.target_m
     q: FloatArray = np.array([v.start_m for v in mission.vehicles], dtype=float)
     v: FloatArray = np.zeros_like(q)
+    q, v, _, assembly, steps = assemble(p, mission, q, v)
     t = 0.0
-    steps = 1
     rec = _Recorder()
     period = 1.0 / sim.sample_hz
     next_sample = 0.0
@@ -170,21 +289,21 @@ def simulate(
     best_t = 0.0
     progress_min = mission.escape.progress_min_m
     best_swarm, best_swarm_t = _residual(p, q), 0.0
-    stop: StopReason = "t_max"
-    min_clear = math.inf
-    min_sep = math.inf
+    stop: StopReason = "t_max" if assembly.assembled else "not assembled"
+    minima = _Minima(p.min_separation_m)
     eps = 1e-9
+    # the go starts from the assembled state, the escape from nothing (as on the stack)
     out = control_step(p, q, v, t, EscapeState.initial(p.n))
+    steps += 1
     while True:
         if t >= next_sample - eps:
             rec.add(t, q, v, out)
             next_sample += period
             if progress is not None:
                 progress(t, float(np.linalg.norm(q[lead] - target)))
-        clear = float(out.clearance_m.min())
-        sep = float(out.neighbour_m.min()) if p.n > 1 else math.inf
-        min_clear = min(min_clear, clear)
-        min_sep = min(min_sep, sep)
+        clear, sep = minima.add(p, out, q)
+        if not assembly.assembled:
+            break
         d = q[lead] - target
         dist2 = float(d @ d)
         if (
@@ -218,16 +337,8 @@ def simulate(
             break
         if t >= sim.t_max_s - eps:
             break
-        n_sub = substeps(p, clear, sep, sim.dt_s, sim.max_substeps)
-        h = sim.dt_s / n_sub
-        for k in range(n_sub):
-            if k:
-                out = control_step(p, q, v, t, out.escape)
-                steps += 1
-            q, v = advance(p, q, v, out.u, h)
-            t += h
-        out = control_step(p, q, v, t, out.escape)
-        steps += 1
+        q, v, t, out, n = _advance(p, q, v, t, out, clear, sep, mission)
+        steps += n
     if rec.t[-1] < t - eps:
         rec.add(t, q, v, out)
     reached = stop == "arrived"
@@ -240,6 +351,8 @@ def simulate(
         steps=steps,
         escape_activations=out.escape.activations.copy(),
         escape=escape if escape is not None else mission.escape.method,
-        min_clearance_m=min_clear,
-        min_separation_m=min_sep,
+        min_clearance_m=minima.clearance,
+        min_separation_m=minima.separation,
+        contacts=minima.contacts,
+        assembly=assembly,
     )

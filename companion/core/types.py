@@ -19,6 +19,10 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
 
+#: how long the followers may take to reach their slots before the go [s] (a companion then
+#: stops: "formation not assembled in time"; the simulator stops "not assembled")
+ASSEMBLE_TIMEOUT_S = 60.0
+
 
 @dataclass(frozen=True, slots=True)
 class EscapeParams:

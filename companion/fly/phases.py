@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Literal
 
+from companion.core.types import ASSEMBLE_TIMEOUT_S
+
 
 class Phase(StrEnum):
     CONNECT = "connect"
@@ -64,7 +66,7 @@ class Timeouts:
     operator_s: float = 600.0
     offboard_s: float = 15.0
     swarm_s: float = 60.0
-    assemble_s: float = 60.0
+    assemble_s: float = ASSEMBLE_TIMEOUT_S
     go_s: float = 300.0
     land_s: float = 120.0
     rtl_s: float = 600.0  # return, descent and landing

@@ -2,7 +2,8 @@
 
 ``probe`` (I/O) connects to one autopilot over the pymavlink link, asks for what it does not
 stream by itself (AUTOPILOT_VERSION, GPS_RAW_INT, EKF_STATUS_REPORT, BATTERY_STATUS, HOME),
-listens for ``sample_s`` and reads the limit and fence parameters; it returns a ``Probe``.
+listens for ``sample_s``, reads the limit and fence parameters and downloads the fence items
+(mission protocol); it returns a ``Probe``.
 ``evaluate`` (pure) turns a ``Probe`` into one ``Check`` per item, each ``ok``, ``warn`` or
 ``fail`` with the reason; a vehicle passes when none fails.
 
@@ -18,14 +19,17 @@ What fails (the thresholds are the autopilots' own pre-arm rules where they have
 - the vehicle's UNIX clock (SYSTEM_TIME) more than ``max_clock_offset_s`` off this machine's;
 - link round trip above ``max_rtt_s`` or more than ``max_loss`` of the frames missing.
 
-Autopilot limits below the mission's, and a fence that is off while the mission has one, are
-warnings: the companion flies within the tighter limit and uploads the fence itself.
+Autopilot limits below the mission's, a fence that is off while the mission has one, and fence
+items on the autopilot other than the mission's polygon (the companion keeps them and adds only
+its cylinder, companion.mavlink.fence) are warnings: the companion flies within the tighter
+limit and uploads the fence itself.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -36,7 +40,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.errors import CommandRejected, PeerError, UsageError, WaitTimeout
 from companion.fly.frames import geodetic_to_mission
+from companion.mavlink.fence import box_corners_deg, same_polygon
 from companion.mavlink.limits import PARAMS as LIMIT_PARAMS
+from companion.mavlink.mission_protocol import FENCE, MissionItem
 from companion.mavlink.types import GeoPoint
 from companion.mavlink.url import parse_link_url
 from companion.mission import Mission
@@ -96,6 +102,7 @@ class Probe:
     home: GeoPoint | None = None
     limits: dict[str, float | None] = field(default_factory=dict)  # limits.PARAMS keys, SI
     fence: dict[str, float | None] = field(default_factory=dict)  # FENCE_STATE_PARAMS
+    fence_items: list[MissionItem] | None = None  # what it holds; None: not readable
     signing_key: bool = False  # this side signs and verifies
     signed_rx: int = 0
     clock_offset_s: float | None = None  # vehicle UNIX time - ours [s]
@@ -246,9 +253,28 @@ def _fence(p: Probe, mission: Mission) -> Check:
         on = (p.fence.get("GF_ACTION") or 0) > 0 and (
             (p.fence.get("GF_MAX_HOR_DIST") or 0) > 0 or (p.fence.get("GF_MAX_VER_DIST") or 0) > 0
         )
+    items, theirs = _fence_items(p, mission)
+    value = f"{value}; {items}"
     if mission.limits.geofence is not None and not on:
         return Check("fence", "warn", value, "off on the autopilot (the companion uploads it)")
+    if theirs:
+        why = "kept: the companion adds its cylinder, not the mission's polygon"
+        return Check("fence", "warn", value, why)
     return Check("fence", "ok", value)
+
+
+def _fence_items(p: Probe, mission: Mission) -> tuple[str, bool]:
+    """What the fence items say, and whether they are others than the mission's polygon
+    while the mission has a geofence (the companion then keeps them: no polygon of its own)."""
+    items = p.fence_items
+    if items is None:
+        return "fence items not readable", False
+    if not items:
+        return "no fence items", False
+    fence = mission.limits.geofence
+    if fence is not None and same_polygon(items, box_corners_deg(fence, mission.origin)):
+        return "the mission's polygon (left by an earlier run)", False
+    return f"{len(items)} fence items of its own", fence is not None
 
 
 def _signing(p: Probe) -> Check:
@@ -318,7 +344,23 @@ async def probe(
         await asyncio.sleep(sample_s)
         quality = link.quality()  # since connecting: the sample window and the asking
         limits, fence = await _params(link)
-        return _snapshot(link, vehicle_id, connect, quality, limits, fence, signing_key is not None)
+        items = await _download_fence(link)
+        probe = _snapshot(
+            link, vehicle_id, connect, quality, limits, fence, signing_key is not None
+        )
+        return dataclasses.replace(probe, fence_items=items)
+
+
+async def _download_fence(link: Any) -> list[MissionItem] | None:
+    """The fence items the autopilot holds (None when it does not say: silence, refusal)."""
+    channel = link.mission_protocol()
+    if channel is None:
+        return None
+    try:
+        items: list[MissionItem] = await channel.download(FENCE)
+    except (CommandRejected, WaitTimeout):
+        return None
+    return items
 
 
 async def _ask(link: Any) -> None:

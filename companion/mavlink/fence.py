@@ -14,7 +14,10 @@ items, param1 = 4, the box's corners on the ground converted from the mission fr
 with pymap3d). The polygon is the box's sides; the cylinder stays as the outer backstop and
 the altitude stays in the parameters. It is only uploaded to an autopilot that holds no fence
 items (read first with MISSION_REQUEST_LIST): one that has some keeps them, with a warning,
-and gets the cylinder only. The items uploaded are cleared (MISSION_CLEAR_ALL, FENCE) at the
+and gets the cylinder only. What went up is read back (the download of the same protocol) and
+compared vertex by vertex, to the 1e-7 degree MISSION_ITEM_INT carries: an autopilot holding
+other items than it acknowledged has them cleared again and gets the cylinder only; one whose
+download fails keeps the polygon, said unverified. The items uploaded are cleared (MISSION_CLEAR_ALL, FENCE) at the
 end by the parameter journal, before the parameters are put back. The MAVSDK link does the
 same through MAVSDK's geofence plugin (download, upload, clear: MavsdkFence).
 
@@ -76,6 +79,19 @@ def polygon_items(corners_deg: list[tuple[float, float]]) -> list[MissionItem]:
     ]
 
 
+def same_polygon(items: list[MissionItem], corners_deg: list[tuple[float, float]]) -> bool:
+    """``items`` are the inclusion polygon of ``corners_deg`` (to MISSION_ITEM_INT's degE7)."""
+    if len(items) != len(corners_deg):
+        return False
+    return all(
+        it.command == mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+        and round(it.params[0]) == len(corners_deg)
+        and round(it.x_deg * 1e7) == round(lat * 1e7)
+        and round(it.y_deg * 1e7) == round(lon * 1e7)
+        for it, (lat, lon) in zip(items, corners_deg, strict=True)
+    )
+
+
 def fence_params(
     flavour: str,
     fence: Geofence,
@@ -107,12 +123,14 @@ def fence_params(
 
 @dataclass(frozen=True, slots=True)
 class FenceUpload:
-    """What went up: the parameters written, the polygon's corners [deg] (empty: none), and
-    why there is no polygon ("" when there is one, or none was asked for)."""
+    """What went up: the parameters written, the polygon's corners [deg] (empty: none), why
+    there is no polygon ("" when there is one, or none was asked for), and whether the
+    polygon was read back from the autopilot as sent (False: not read back, see the log)."""
 
     params: dict[str, float]
     polygon_deg: list[tuple[float, float]] = field(default_factory=list)
     no_polygon: str = ""
+    verified: bool = False
 
 
 async def upload_fence(
@@ -128,15 +146,17 @@ async def upload_fence(
     each through ``journal``, so it is restored at the end. Raises CommandRejected /
     WaitTimeout as ``set_param``."""
     corners: list[tuple[float, float]] = []
-    why = ""
+    why, verified = "", False
     if origin is not None:
-        corners, why = await _upload_polygon(link, box_corners_deg(fence, origin), journal)
+        corners, why, verified = await _upload_polygon(
+            link, box_corners_deg(fence, origin), journal
+        )
     params = fence_params(link.flavour.name, fence, home_enu_m, home_slack_m, bool(corners))
     for name, value in params.items():
         await journal.set(link, name, value)
     polygon = f"polygon {corners}" if corners else f"no polygon: {why}" if why else "no polygon"
     log.info("%s: geofence uploaded: %s, %s", link.peer, params, polygon)
-    return FenceUpload(params, corners, why)
+    return FenceUpload(params, corners, why, verified)
 
 
 async def clear_fence_items(link: VehicleLink) -> None:
@@ -148,23 +168,38 @@ async def clear_fence_items(link: VehicleLink) -> None:
 
 async def _upload_polygon(
     link: VehicleLink, corners: list[tuple[float, float]], journal: ParamJournal
-) -> tuple[list[tuple[float, float]], str]:
-    """The corners uploaded (and their clearing journalled), or none and why not."""
+) -> tuple[list[tuple[float, float]], str, bool]:
+    """The corners uploaded (and their clearing journalled), or none and why not; and whether
+    they were read back as sent."""
     channel = link.mission_protocol()
     if channel is None:
         why = "this link has no mission protocol"
         log.warning("%s: geofence polygon not uploaded: %s; the cylinder only", link.peer, why)
-        return [], why
+        return [], why, False
     try:
         held = await channel.count(FENCE)
         if held:
             why = f"the autopilot already holds {held} fence items (kept, not overwritten)"
             log.warning("%s: geofence polygon not uploaded: %s; the cylinder only",
                         link.peer, why)  # fmt: skip
-            return [], why
+            return [], why, False
         journal.undo("fence items", clear_fence_items)
         await channel.upload(FENCE, polygon_items(corners))
     except (CommandRejected, WaitTimeout) as exc:
         log.error("%s: geofence polygon not uploaded: %s; the cylinder only", link.peer, exc)
-        return [], str(exc)
-    return corners, ""
+        return [], str(exc), False
+    try:
+        back = await channel.download(FENCE)
+    except (CommandRejected, WaitTimeout) as exc:
+        log.warning("%s: geofence polygon uploaded but not read back: %s", link.peer, exc)
+        return corners, "", False
+    if not same_polygon(back, corners):
+        why = f"read back differently ({len(back)} items for the {len(corners)} vertices sent)"
+        log.error("%s: geofence polygon %s; cleared, the cylinder only", link.peer, why)
+        try:
+            await channel.clear(FENCE)
+        except (CommandRejected, WaitTimeout) as exc:
+            log.error("%s: the fence items read back wrong could not be cleared: %s",
+                      link.peer, exc)  # fmt: skip
+        return [], why, False
+    return corners, "", True

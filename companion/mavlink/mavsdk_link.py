@@ -12,6 +12,8 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
 from types import TracebackType
 from typing import Any, Self
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from companion.errors import CommandRejected, UsageError, WaitTimeout
 from companion.mavlink.api import LEAVE_TS1
 from companion.mavlink.flavour import Flavour
@@ -544,6 +546,31 @@ class MavsdkFence:
     async def count(self, mission_type: int) -> int:
         data = await self._call("download", mission_type, self._plugin.download_geofence)
         return sum(len(p.points) for p in data.polygons) + len(data.circles)
+
+    async def download(self, mission_type: int) -> list[MissionItem]:
+        """The plugin's polygons as their vertices, its circles as circle items (the fence
+        items the autopilot holds, in MAVLink's terms)."""
+        from mavsdk.asyncio.plugins.geofence import FenceType
+
+        data = await self._call("download", mission_type, self._plugin.download_geofence)
+        out: list[MissionItem] = []
+        for poly in data.polygons:
+            inclusion = poly.fence_type == FenceType.INCLUSION
+            cmd = (
+                INCLUSION_VERTEX
+                if inclusion
+                else mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
+            )
+            n = float(len(poly.points))
+            out += [MissionItem(cmd, mavlink.MAV_FRAME_GLOBAL, (n, 0.0, 0.0, 0.0),
+                                pt.latitude_deg, pt.longitude_deg) for pt in poly.points]  # fmt: skip
+        for c in data.circles:
+            inclusion = c.fence_type == FenceType.INCLUSION
+            cmd = (mavlink.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION if inclusion
+                   else mavlink.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION)  # fmt: skip
+            out.append(MissionItem(cmd, mavlink.MAV_FRAME_GLOBAL, (float(c.radius), 0.0, 0.0, 0.0),
+                                   c.point.latitude_deg, c.point.longitude_deg))  # fmt: skip
+        return out
 
     async def upload(self, mission_type: int, items: list[MissionItem]) -> None:
         from mavsdk.asyncio.plugins.geofence import FenceType, GeofenceData, Point, Polygon

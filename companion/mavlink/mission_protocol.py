@@ -1,5 +1,6 @@
 """The MAVLink mission protocol (https://mavlink.io/en/services/mission.html), the GCS side,
-for one ``mission_type`` at a time: how many items the autopilot holds, an upload, a clear.
+for one ``mission_type`` at a time: how many items the autopilot holds, a download, an upload, a
+clear.
 
 The companion drives every retry (the autopilot may re-request on its own too; a duplicate is
 answered again): an upload sends MISSION_COUNT, answers each MISSION_REQUEST_INT (or legacy
@@ -7,7 +8,9 @@ MISSION_REQUEST) with its MISSION_ITEM_INT and ends on MISSION_ACK; a message th
 come back within one timeout has the last one sent again (the count, or the last item, which
 the autopilot answers with the next request or its ACK again). A read sends
 MISSION_REQUEST_LIST for the MISSION_COUNT and ends the download with a MISSION_ACK (ACCEPTED
-for a count of 0, OPERATION_CANCELLED when there are items: only the count is wanted). A clear is
+for a count of 0, OPERATION_CANCELLED when there are items: only the count is wanted). A download
+goes on from the MISSION_COUNT with a MISSION_REQUEST_INT per item, each answered by its
+MISSION_ITEM_INT, and ends with MISSION_ACK ACCEPTED. A clear is
 MISSION_CLEAR_ALL until its MISSION_ACK. Refusals raise CommandRejected with the MAV_MISSION
 result; silence raises WaitTimeout naming what was awaited and from whom.
 """
@@ -28,7 +31,9 @@ INCLUSION_VERTEX = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
 _TYPE_NAMES = {mavlink.MAV_MISSION_TYPE_MISSION: "mission", FENCE: "fence",
                mavlink.MAV_MISSION_TYPE_RALLY: "rally"}  # fmt: skip
 #: what the GCS side of a transfer receives
-KINDS = frozenset({"MISSION_COUNT", "MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK"})
+KINDS = frozenset(
+    {"MISSION_COUNT", "MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_ACK", "MISSION_ITEM_INT"}
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,9 +50,11 @@ class MissionItem:
 
 class MissionItems(Protocol):
     """What the fence upload needs of a link's mission protocol (MissionChannel here; the
-    MAVSDK link's geofence plugin): the count, an upload, a clear of one mission type."""
+    MAVSDK link's geofence plugin): the count, a download, an upload, a clear of one type."""
 
     async def count(self, mission_type: int) -> int: ...
+
+    async def download(self, mission_type: int) -> list[MissionItem]: ...
 
     async def upload(self, mission_type: int, items: list[MissionItem]) -> None: ...
 
@@ -153,6 +160,50 @@ class MissionChannel:
         result = mavlink.MAV_MISSION_OPERATION_CANCELLED if n > 0 else mavlink.MAV_MISSION_ACCEPTED
         self._send(self._mav.mission_ack_encode(t[0], t[1], result, mission_type))
         return n
+
+    async def download(self, mission_type: int) -> list[MissionItem]:
+        """Every ``mission_type`` item the autopilot holds, in order."""
+        t = self._target
+        what = f"MISSION_REQUEST_LIST ({self._what(mission_type)})"
+        items: list[MissionItem] = []
+        count = -1
+
+        def ask(seq: int) -> _Send:
+            return _Send(self._mav.mission_request_int_encode(t[0], t[1], seq, mission_type))
+
+        def done(msg: Any) -> Any:
+            nonlocal count
+            kind = msg.get_type()
+            if kind == "MISSION_ACK" and msg.type != mavlink.MAV_MISSION_ACCEPTED:
+                raise CommandRejected(what, msg.type, _result_name(msg.type), self._peer)
+            if kind == "MISSION_COUNT" and count < 0:
+                count = int(msg.count)
+                return items if count == 0 else ask(0)
+            if kind == "MISSION_ITEM_INT" and msg.seq == len(items) and count > 0:
+                items.append(
+                    MissionItem(
+                        int(msg.command),
+                        int(msg.frame),
+                        (
+                            float(msg.param1),
+                            float(msg.param2),
+                            float(msg.param3),
+                            float(msg.param4),
+                        ),
+                        msg.x / 1e7,
+                        msg.y / 1e7,
+                        float(msg.z),
+                    )  # fmt: skip
+                )
+                return items if len(items) == count else ask(len(items))
+            return None  # a duplicate, or what an earlier transfer left
+
+        got: list[MissionItem] = await self._transfer(
+            mission_type, self._mav.mission_request_list_encode(t[0], t[1], mission_type), done
+        )
+        self._send(self._mav.mission_ack_encode(t[0], t[1], mavlink.MAV_MISSION_ACCEPTED,
+                                                mission_type))  # fmt: skip
+        return got
 
     async def upload(self, mission_type: int, items: list[MissionItem]) -> None:
         """Replace the autopilot's ``mission_type`` items with ``items``."""

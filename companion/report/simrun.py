@@ -29,6 +29,12 @@ class SimRun:
             "time_to_goal_s": None if r.time_to_goal_s is None else float(r.time_to_goal_s),
             "stop_reason": r.stop_reason,
             "sim_steps": int(r.steps),
+            # as the stack's summary: the assembly before the go is not in the trajectory
+            "assembly_s": float(r.assembly.duration_s),
+            "min_separation_all_phases_m": _finite(
+                min(r.assembly.min_separation_m, r.min_separation_m)
+            ),
+            "collisions_all_phases": int(r.assembly.contacts + r.contacts),
         }
 
 

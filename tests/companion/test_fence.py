@@ -41,7 +41,8 @@ def test_each_vehicle_gets_the_cylinder_around_its_start_that_holds_the_box() ->
     with_polygon = fence_params("ardupilot", BOX, (10.0, 0.0, 0.0), 3.0, polygon=True)
     assert with_polygon == {**ardu, "FENCE_TYPE": 7.0}  # + the polygon bit 4, same cylinder
     assert fence_params("px4", BOX, (10.0, 0.0, 0.0), 3.0, polygon=True) == fence_params(
-        "px4", BOX, (10.0, 0.0, 0.0), 3.0)  # PX4: the polygon's action is GF_ACTION
+        "px4", BOX, (10.0, 0.0, 0.0), 3.0
+    )  # PX4: the polygon's action is GF_ACTION
     px4 = fence_params("px4", BOX, (10.0, 0.0, 0.0), 3.0)
     assert px4 == {"GF_MAX_HOR_DIST": 68.0, "GF_MAX_VER_DIST": 23.0, "GF_ACTION": 3.0}
     land = BOX.model_copy(update={"breach_action": "land"})

@@ -16,7 +16,13 @@ import pymap3d
 import pytest
 
 from companion.errors import CommandRejected, WaitTimeout
-from companion.mavlink.fence import FenceUpload, box_corners_deg, polygon_items, upload_fence
+from companion.mavlink.fence import (
+    FenceUpload,
+    box_corners_deg,
+    polygon_items,
+    same_polygon,
+    upload_fence,
+)
 from companion.mavlink.link import MavlinkLink
 from companion.mavlink.mission_protocol import FENCE, MissionChannel, MissionItem
 from companion.mavlink.param_journal import ParamJournal
@@ -30,6 +36,7 @@ from tests.support import free_udp_port_range, wait_until
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 ORIGIN = Origin(lat_deg=47.397742, lon_deg=8.545594, alt_m=488.0)  # SOLO's
 BOX = Geofence(min_m=(-20.0, -20.0, 2.0), max_m=(60.0, 20.0, 30.0))  # SOLO's
@@ -144,6 +151,7 @@ def test_the_box_polygon_is_uploaded_enforced_inside_the_cylinder_and_cleared(
         journal = ParamJournal("t")
         up = asyncio.run(_upload(emu.base_port, journal))
         assert up.no_polygon == "" and up.polygon_deg == box_corners_deg(BOX, ORIGIN)
+        assert up.verified  # read back vertex by vertex
         # the cylinder stays, around the start, holding the whole box (corner (60, 20) + 3 m)
         radius = up.params.get("GF_MAX_HOR_DIST") or up.params["FENCE_RADIUS"]
         assert radius == math.ceil(math.hypot(60.0, 20.0) + 3.0) == 67.0
@@ -179,6 +187,27 @@ def test_a_lost_mission_request_and_ack_are_retried(tmp_path: Path) -> None:
         assert len(_download(gcs)) == 4
     # the first request for item 0 and the upload's ACK were withheld: the count and the
     # last item were sent again
+    assert "withheld 0 COMMAND_ACKs and 2 first replies" in emu.stderr, emu.stderr[-1500:]
+
+
+async def _up_and_down(port: int) -> list[MissionItem]:
+    async with MavlinkLink(parse_link_url(f"udpin://127.0.0.1:{port}"), name="t",
+                           command_timeout_s=0.5) as link:  # fmt: skip
+        await link.wait_connected(20.0)
+        channel = link.mission_protocol()
+        await channel.upload(FENCE, polygon_items(box_corners_deg(BOX, ORIGIN)))
+        return await channel.download(FENCE)
+
+
+@pytest.mark.timeout(120)
+def test_the_fence_items_are_read_back_through_lost_replies(tmp_path: Path) -> None:
+    with emulator("--mission", str(_solo(tmp_path)), "--boot-s", "1",
+                  "--drop-first", "MISSION_COUNT,MISSION_ITEM_INT") as emu:  # fmt: skip
+        back = asyncio.run(_up_and_down(emu.base_port))
+    corners = box_corners_deg(BOX, ORIGIN)
+    assert same_polygon(back, corners)
+    assert [it.frame for it in back] == [mavlink.MAV_FRAME_GLOBAL] * 4
+    # the download's count and its first item were withheld: the list and item 0 asked again
     assert "withheld 0 COMMAND_ACKs and 2 first replies" in emu.stderr, emu.stderr[-1500:]
 
 

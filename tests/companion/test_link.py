@@ -161,7 +161,9 @@ async def test_a_vehicle_booted_1_km_from_its_start_is_not_armed(
             assert outcome.startswith("refused to start: "), ends
             assert 990.0 < float(outcome.split()[3]) < 1010.0, outcome
             assert "tolerances.start_m" in ends[-1]["outcome"]
-            actions = [e for e in read_events(logs) if e["event"] in ("action_done", "action_failed")]
+            actions = [
+                e for e in read_events(logs) if e["event"] in ("action_done", "action_failed")
+            ]
             assert actions == [], "nothing was commanded"
             status = gcs_link.status()
             assert status is not None and not status.armed

@@ -85,6 +85,32 @@ def test_low_autopilot_limits_and_an_off_fence_warn_but_pass() -> None:
     assert passed(list(checks.values()))
 
 
+def test_the_fence_items_the_autopilot_holds_are_named_and_others_warn() -> None:
+    from companion.mavlink.fence import box_corners_deg, polygon_items
+
+    fence = MISSION.limits.geofence
+    assert fence is not None
+    on = {"FENCE_ENABLE": 1.0, "FENCE_ACTION": 1.0}
+    base = dataclasses.replace(good("ardupilot"), fence=on)
+
+    def row(items: object) -> object:
+        checks = {
+            c.item: c for c in evaluate(dataclasses.replace(base, fence_items=items), MISSION)
+        }  # type: ignore[arg-type]
+        return checks["fence"]
+
+    none = row([])
+    assert none.level == "ok" and "no fence items" in none.value
+    ours = row(polygon_items(box_corners_deg(fence, MISSION.origin)))
+    assert ours.level == "ok" and "the mission's polygon" in ours.value
+    small = fence.model_copy(update={"max_m": (5.0, 5.0, 10.0)})
+    theirs = row(polygon_items(box_corners_deg(small, MISSION.origin)))
+    assert theirs.level == "warn" and "4 fence items of its own" in theirs.value
+    assert "kept" in theirs.why
+    unread = row(None)
+    assert unread.level == "ok" and "fence items not readable" in unread.value
+
+
 def test_firmware_versions_decode_as_the_autopilots_print_them() -> None:
     assert firmware_version((4 << 24) | (5 << 16) | (7 << 8) | 0xFF) == "4.5.7"
     assert firmware_version((1 << 24) | (15 << 16) | (0 << 8) | 0) == "1.15.0-dev"

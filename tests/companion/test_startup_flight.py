@@ -40,9 +40,7 @@ class Heartbeats(asyncio.DatagramProtocol):
                     self.armed.add(m.get_srcSystem())
 
 
-async def emulator(
-    mission: Path, base: int, gcs: int, *extra: str
-) -> asyncio.subprocess.Process:
+async def emulator(mission: Path, base: int, gcs: int, *extra: str) -> asyncio.subprocess.Process:
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sim_bridge", "--mission", str(mission), "--base-port", str(base),
         "--gcs-port", str(gcs), "--speedup", "5", "--lockstep", *extra,

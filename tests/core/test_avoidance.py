@@ -102,10 +102,13 @@ def _crossing(k_v: float) -> dict[str, Any]:
 
 
 def test_followers_that_are_not_neighbours_no_longer_collide() -> None:
+    # they cross in the assembly, before the go (as on the stack): its minimum is every pair's
     blind = simulate(parse_mission(_crossing(0.0)))
-    assert _pair_min(blind.trajectory.q_m) < 1.0  # they fly through each other
+    assert blind.assembly.min_separation_m < 1.0  # they fly through each other
+    assert blind.assembly.contacts >= 1
     res = simulate(parse_mission(_crossing(200.0)))
-    assert res.reached
+    assert res.reached and res.assembly.duration_s > 0.0
+    assert res.assembly.min_separation_m > 2.0 and res.assembly.contacts == 0
     assert res.min_separation_m > 2.0
     assert _pair_min(res.trajectory.q_m) >= res.min_separation_m - 1e-9
 

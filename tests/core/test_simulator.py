@@ -132,3 +132,47 @@ def test_file_step_gives_the_same_run_as_a_10_ms_step(runs: dict, name: str, met
     np.testing.assert_allclose(
         coarse.trajectory.q_m[-1, lead], fine.trajectory.q_m[-1, lead], atol=1.5
     )
+
+
+FAR = [
+    {"id": "L", "start_m": [0.0, 0.0, 30.0]},
+    {"id": "F1", "start_m": [-20.0, -25.0, 30.0]},  # ~21 m from its slot (-8.7, -5)
+    {"id": "F2", "start_m": [-8.660254, 5.0, 30.0]},
+]
+
+
+def test_a_follower_far_from_its_slot_assembles_before_the_go_as_on_the_stack() -> None:
+    from companion.core.control import tracking_error_series
+    from tests.core.helpers import make_mission
+
+    m = make_mission(vehicles=FAR)
+    r = simulate(m)
+    a = r.assembly
+    assert a.assembled and a.duration_s > 5.0  # 21 m at most v_max: it took its time
+    assert a.min_separation_m >= m.limits.min_separation_m and a.contacts == 0
+    tr = r.trajectory
+    # the go starts assembled: the stack's test, tolerances.assemble_m and assemble_speed_m_s
+    err0 = tracking_error_series(control_params(m), tr.q_m[:1])[0]
+    assert err0[1] <= m.tolerances.assemble_m
+    assert np.linalg.norm(tr.q_m[0, 0] - np.array(FAR[0]["start_m"])) <= m.tolerances.assemble_m
+    assert np.linalg.norm(tr.v_m_s[0], axis=1).max() <= m.tolerances.assemble_speed_m_s
+    assert tr.t_s[0] == 0.0 and r.reached
+    # the same mission started in place flies the go the same way, give or take the residue
+    placed = simulate(make_mission())
+    assert placed.assembly.duration_s == 0.0
+    assert r.time_to_goal_s is not None and placed.time_to_goal_s is not None
+    assert abs(r.time_to_goal_s - placed.time_to_goal_s) < 0.1 * placed.time_to_goal_s
+
+
+def test_a_slot_that_cannot_be_reached_is_not_assembled_and_never_goes() -> None:
+    from tests.core.helpers import make_mission, mission_dict
+
+    # F1's slot at the start is inside a ball: it can never come within assemble_m of it
+    balls = [
+        *mission_dict()["obstacles"]["balls"],
+        {"center_m": [-8.66, -5.0, 30.0], "radius_m": 4.0},
+    ]
+    far = [FAR[0], {"id": "F1", "start_m": [-8.66, -15.0, 30.0]}, FAR[2]]
+    r = simulate(make_mission(vehicles=far, obstacles={"balls": balls}))
+    assert r.stop_reason == "not assembled" and not r.reached and not r.assembly.assembled
+    assert r.trajectory.n_samples == 1  # never went

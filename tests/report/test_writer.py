@@ -111,6 +111,8 @@ def test_every_summary_key_is_documented(tmp_path: Path) -> None:
             first_cell = line.split("|")[1]
             documented |= {part.strip("` ") for part in first_cell.split(",")}
     s = write_report(tmp_path, two_vehicle_mission(), straight_flight(), wall_time_s=1.0)
-    simulator_only = {"stop_reason", "sim_steps"}  # added by `iapf simulate` from SimResult
+    # added by `iapf simulate` from SimResult
+    simulator_only = {"stop_reason", "sim_steps", "assembly_s", "min_separation_all_phases_m",
+                      "collisions_all_phases"}  # fmt: skip
     assert set(s) - documented == set()
     assert documented - set(s) == simulator_only

@@ -91,8 +91,24 @@ def fly_once(sim: str, tmp_path: Path, base: int) -> None:
             problems.append(f"{s.get('collisions_all_phases')} collisions before go")
         if s["final_tracking_error_m"] is None or s["final_tracking_error_m"] >= 0.5:
             problems.append(f"final tracking error {s['final_tracking_error_m']} m")
+    problems += fence_problems(out)
     log = proc.stdout[-3000:] + proc.stderr[-2000:]
     assert not problems, "; ".join(problems) + "\n" + log
+
+
+def fence_problems(out: Path) -> list[str]:
+    """Each companion put the mission's box on its autopilot as a polygon and read it back."""
+    problems = []
+    for events in sorted((out / "vehicles").glob("*/events.jsonl")):
+        fence = [e for e in map(json.loads, events.read_text().splitlines())
+                 if e.get("event") == "fence"]  # fmt: skip
+        vid = events.parent.name
+        if not fence:
+            problems.append(f"{vid}: no fence uploaded")
+        elif len(fence[0]["polygon"]) != 4 or not fence[0]["verified"]:
+            problems.append(f"{vid}: fence polygon {fence[0]['polygon']} "
+                            f"verified {fence[0]['verified']}: {fence[0]['no_polygon']}")  # fmt: skip
+    return problems
 
 
 @pytest.mark.timeout(480)  # a second flight when the simulator failed (fly_and_check)
