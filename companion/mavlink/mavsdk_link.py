@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
 from types import TracebackType
@@ -427,7 +428,19 @@ class MavsdkLink:
             "set_takeoff_altitude", lambda: self._action.set_takeoff_altitude(alt_rel_m)
         )
         await self.arm()
-        await self._act("takeoff", self._action.takeoff)
+        home = self._home
+        if self.flavour.name == "px4" and home is not None:
+            # as the pymavlink link does (link.py, takeoff): the altitude in the command, AMSL.
+            # PX4's navigator may still use the old MIS_TAKEOFF_ALT that MAVSDK's takeoff
+            # relies on ("Using default takeoff altitude: 2.5 m" on PX4 SITL with --link
+            # mavsdk, one vehicle of six). mavlink_direct's JSON has no NaN for "here" and
+            # "this yaw" (INVALID_FIELD), so the command names them: home, where the vehicle
+            # stands, and the current yaw [deg].
+            yaw = math.degrees(self._att.yaw_rad) if self._att is not None else 0.0
+            await self._command(22, 0.0, 0.0, 0.0, yaw, home.lat_deg, home.lon_deg,
+                                home.alt_m + alt_rel_m)  # fmt: skip
+        else:
+            await self._act("takeoff", self._action.takeoff)
 
     async def enter_offboard(self) -> None:
         await self._command(176, 1.0, 6.0, 0.0)
@@ -452,12 +465,16 @@ class MavsdkLink:
             raise WaitTimeout(f"mode {mode} reported by {self.peer}") from None
 
     async def _command(self, command: int, *params: float) -> None:
-        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
-
         p = list(params) + [0.0] * (7 - len(params))
         fields = {"target_system": self._sysid, "target_component": 1, "command": command,
                   "confirmation": 0, **{f"param{k + 1}": p[k] for k in range(7)}}  # fmt: skip
-        msg = MavlinkMessage("COMMAND_LONG", 0, 0, self._sysid, 1, json.dumps(fields))
+        await self._send_command("COMMAND_LONG", command, fields)
+
+    async def _send_command(self, kind: str, command: int, fields: dict[str, Any]) -> None:
+        """``kind`` (COMMAND_LONG or COMMAND_INT) through mavlink_direct, until its ACK."""
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
+
+        msg = MavlinkMessage(kind, 0, 0, self._sysid, 1, json.dumps(fields, allow_nan=False))
         name = f"MAV_CMD {command}"
         try:
             async with asyncio.timeout(10.0):
