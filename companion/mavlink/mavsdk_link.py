@@ -16,6 +16,7 @@ from typing import Any, Self
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.errors import CommandRejected, UsageError, WaitTimeout
+from companion.mavlink import tlog
 from companion.mavlink.api import LEAVE_TS1
 from companion.mavlink.flavour import Flavour
 from companion.mavlink.gate import TelemetryGate
@@ -86,6 +87,51 @@ class _Fields:
             raise AttributeError(name) from None
 
 
+class _Reencoder:
+    """The tlog (and ``--gcs`` forward) of a MAVSDK link: MAVSDK keeps the raw bytes to itself,
+    so what this link reads through mavlink_direct and what it sends are re-encoded with
+    pymavlink (the fields are MAVLink's own names) and recorded as received / sent. Only those
+    messages are in it: what MAVSDK's plugins read (HEARTBEAT, SYS_STATUS, ...) is not, and
+    the sequence numbers are the encoder's."""
+
+    #: MAVSDK's companion-computer identity (its Configuration for COMPANION_COMPUTER)
+    OWN = (1, 195)
+
+    def __init__(self, tap: Any) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega
+
+        self._tap = tap
+        self._dialect = ardupilotmega
+        self._codecs: dict[tuple[int, int], Any] = {}
+        self.unencodable = 0
+
+    def _encode(self, name: str, src: tuple[int, int], fields: dict[str, Any]) -> bytes | None:
+        cls = getattr(self._dialect, f"MAVLink_{name.lower()}_message", None)
+        if cls is None:
+            self.unencodable += 1
+            return None
+        codec = self._codecs.get(src)
+        if codec is None:
+            codec = self._codecs[src] = self._dialect.MAVLink(None, srcSystem=src[0],
+                                                              srcComponent=src[1])  # fmt: skip
+        try:
+            msg = cls(**{f: fields.get(f, 0) for f in cls.fieldnames})
+            return bytes(msg.pack(codec))
+        except Exception:  # noqa: BLE001 - a field MAVSDK spells otherwise: not recorded
+            self.unencodable += 1
+            return None
+
+    def received(self, name: str, sysid: int, compid: int, fields: dict[str, Any]) -> None:
+        data = self._encode(name, (sysid, compid), fields)
+        if data is not None:
+            self._tap.received(data)
+
+    def sent(self, name: str, fields: dict[str, Any]) -> None:
+        data = self._encode(name, self.OWN, fields)
+        if data is not None:
+            self._tap.sent(data)
+
+
 class MavsdkLink:
     """PX4 through MAVSDK. Telemetry comes from the telemetry plugin (armed, flight mode,
     health, landed state, home) and from raw LOCAL_POSITION_NED / GPS_GLOBAL_ORIGIN /
@@ -103,6 +149,7 @@ class MavsdkLink:
         self._mavsdk: Any = None
         self._system: Any = None
         self._direct: Any = None
+        self._tlog: _Reencoder | None = None
         self._sysid = 0
         self._kin: Kinematics | None = None
         self._att: Attitude | None = None
@@ -130,6 +177,9 @@ class MavsdkLink:
             raise RuntimeError("MavsdkLink is not re-entrant")
         self._entered = True
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+        tap = tlog.current()
+        self._tlog = _Reencoder(tap) if tap is not None else None
 
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(cfg)
@@ -242,6 +292,8 @@ class MavsdkLink:
             if not ok:
                 continue
             self._count["rx"] += 1
+            if self._tlog is not None:
+                self._tlog.received(name, m.system_id, m.component_id, fields)
             yield fields
 
     async def _sub_raw_local(self) -> None:
@@ -358,7 +410,10 @@ class MavsdkLink:
         return self._unix_minus_boot
 
     def counters(self) -> dict[str, int]:
-        return {**self._count, **self._gate.counts}
+        out = {**self._count, **self._gate.counts}
+        if self._tlog is not None:
+            out["tlog_unencodable"] = self._tlog.unencodable
+        return out
 
     async def next_kinematics(self, timeout_s: float) -> Kinematics:
         try:
@@ -475,6 +530,8 @@ class MavsdkLink:
         from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
 
         msg = MavlinkMessage(kind, 0, 0, self._sysid, 1, json.dumps(fields, allow_nan=False))
+        if self._tlog is not None:
+            self._tlog.sent(kind, fields)
         name = f"MAV_CMD {command}"
         try:
             async with asyncio.timeout(10.0):
@@ -505,6 +562,8 @@ class MavsdkLink:
             "SET_POSITION_TARGET_LOCAL_NED", 0, 0, self._sysid, 1, json.dumps(fields)
         )
         self._direct._plugin.send_message(msg)  # non-blocking enqueue in the C library
+        if self._tlog is not None:
+            self._tlog.sent("SET_POSITION_TARGET_LOCAL_NED", fields)
         self._count["setpoints"] += 1
         self._count["tx"] += 1
 

@@ -21,6 +21,7 @@ from typing import Any
 import aiomqtt
 import numpy as np
 import pytest
+from pymavlink import mavutil
 
 from companion.errors import MalformedMessage
 from companion.fly.log import load_samples
@@ -268,6 +269,17 @@ async def test_link_mavsdk_flies_the_demo_on_px4(tmp_path: Path) -> None:
         end = end_event(out, vid)
         assert end["outcome"] == "success"
         assert end["counters"]["mavlink"]["setpoints"] > 100
+        assert end["counters"]["mavlink"]["tlog_unencodable"] == 0
+        # the tlog holds what the link read and sent through mavlink_direct, re-encoded
+        log = mavutil.mavlink_connection(str(out / "vehicles" / vid / "mavlink.tlog"))
+        kinds: dict[tuple[str, int], int] = {}
+        while (m := log.recv_match()) is not None:
+            key = (m.get_type(), m.get_srcComponent())
+            kinds[key] = kinds.get(key, 0) + 1
+        log.close()
+        assert kinds.get(("LOCAL_POSITION_NED", 1), 0) > 100, kinds
+        assert kinds.get(("SET_POSITION_TARGET_LOCAL_NED", 195), 0) > 100, kinds
+        assert kinds.get(("SYSTEM_TIME", 1), 0) > 0, kinds
 
 
 async def test_sigint_holds_every_vehicle_stops_children_and_flushes_logs(tmp_path: Path) -> None:
