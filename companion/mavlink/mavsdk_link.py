@@ -526,10 +526,11 @@ class MavsdkLink:
         await self._send_command("COMMAND_LONG", command, fields)
 
     async def _send_command(self, kind: str, command: int, fields: dict[str, Any]) -> None:
-        """``kind`` (COMMAND_LONG or COMMAND_INT) through mavlink_direct, until its ACK."""
+        """A ``kind`` (COMMAND_LONG) message through mavlink_direct, until its ACK; recorded in
+        the tlog as sent."""
         from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
 
-        msg = MavlinkMessage(kind, 0, 0, self._sysid, 1, json.dumps(fields, allow_nan=False))
+        msg = MavlinkMessage(kind, 0, 0, self._sysid, 1, json.dumps(fields))
         if self._tlog is not None:
             self._tlog.sent(kind, fields)
         name = f"MAV_CMD {command}"
