@@ -518,13 +518,9 @@ class Emulator:
         if self.estimator is not None:
             pos += ph.pos_err
             vel += ph.vel_err
-        # The vehicle's GPS clock keeps real time: in a real-time run that fell behind (the
-        # simulated clock slipped on a busy machine) its UNIX time is ahead of epoch + t by
-        # the slip, as an autopilot's would be; in lockstep the whole world is simulated.
-        slipped = self.clock.slipped_s if self.lockstep is None else 0.0
         snap = Snapshot(
             ph.t_s,
-            self._unix_epoch_s + slipped,
+            self._unix_epoch_s,
             pos,
             vel,
             roll,
