@@ -782,11 +782,11 @@ class Companion:
 
     def _future_limit(self, vid: str) -> float | None:
         """The latest time a state of ``vid`` may carry now: our clock at the last tick (behind
-        by one tick at most) less its measured offset, plus slack. None before our clock is on
-        UNIX time (there is nothing to compare with)."""
+        by one tick at most) plus its measured lead, plus slack (ClockOffsets.future_limit).
+        None before our clock is on UNIX time (there is nothing to compare with)."""
         if self._swarm_now is None:
             return None
-        return self._swarm_now - self.clocks.offset(vid) + self.cfg.future_slack_s
+        return self.clocks.future_limit(vid, self._swarm_now, self.cfg.future_slack_s)
 
     def _on_stamp(self, vid: str, t_msg_s: float) -> None:
         """Every authentic state's stamp, as it arrives: an offset sample once our own clock is

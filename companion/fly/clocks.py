@@ -3,11 +3,21 @@
 Every state message is stamped with its sender's swarm clock (its autopilot's SYSTEM_TIME).
 Two autopilots' clocks need not agree: ArduCopter SITL instances launched across a second
 boundary are about 1 s apart. A receiver sees ``now - t_msg = offset + delay`` for each new
-message; the median over a window is the offset plus the typical delay (the median, not the
-minimum: a receiver whose own telemetry is late for a moment sees messages "from the
-future", and one such moment must not become an offset). Below ``resolvable_s`` an offset
+message. The delay is never negative, so the offset is near the fastest deliveries: the 10th
+percentile over a window is the offset plus the shortest usual delay. Not the minimum: a
+receiver whose own telemetry is late for a moment sees messages "from the future", and one
+such moment must not become an offset. Not the median: a broker that delivers seconds late for
+part of the window would make that delay an offset, the neighbour's states would be taken as
+fresh, and nothing would extrapolate them over the delay. Below ``resolvable_s`` an offset
 cannot be told from delivery delay and is taken as delay (the raw age stays, as when clocks
 agree); beyond it the neighbour's times are moved onto ours for extrapolation.
+
+A state stamped too far ahead is refused (``future_limit``), but a measured *delay* never
+tightens that bound: only a neighbour whose clock is measured ahead of ours (a negative
+offset) widens it. Under load the bus can deliver seconds late for a while; taken as an offset,
+that delay would have put the first fresh states after it "in the future" and refused them
+(a follower on PX4 SITL with ``--link mavsdk`` on a busy machine dropped its whole formation's
+states for about 10 s after the broker caught up, and braked, leaderless).
 
 Whether a neighbour is alive is never decided on its timestamps: ``receipt_age`` is the time,
 on our own clock, since its newest message was first seen, so a live neighbour is never
@@ -36,6 +46,7 @@ class ClockOffsets:
 
     window_s: float = 10.0
     resolvable_s: float = 0.5
+    quantile: float = 0.1  # of now - t_msg over the window (module docstring)
     _tracks: dict[str, _Track] = field(default_factory=dict)
 
     def observe(
@@ -62,13 +73,20 @@ class ClockOffsets:
         while tr.samples and tr.samples[0][0] < now_s - self.window_s:
             tr.samples.popleft()
         was = abs(tr.offset_s) > self.resolvable_s
-        tr.offset_s = float(np.median([d for _, d in tr.samples]))
+        tr.offset_s = float(np.quantile([d for _, d in tr.samples], self.quantile))
         return was != (abs(tr.offset_s) > self.resolvable_s)
 
     def offset(self, vehicle_id: str) -> float:
-        """Measured offset (our clock minus theirs, plus the typical delay) [s]; 0 when unknown."""
+        """Measured offset (our clock minus theirs, plus the shortest usual delay) [s]; 0 when
+        unknown."""
         tr = self._tracks.get(vehicle_id)
         return 0.0 if tr is None else tr.offset_s
+
+    def future_limit(self, vehicle_id: str, now_s: float, slack_s: float) -> float:
+        """The latest stamp a state of this neighbour may carry at ``now_s`` (our clock): ours
+        plus ``slack_s``, plus how far its clock is measured ahead of ours. A neighbour whose
+        states come late (behind, or delayed) gets no tighter bound than one on time."""
+        return now_s + max(0.0, -self.offset(vehicle_id)) + slack_s
 
     def correction(self, vehicle_id: str) -> float:
         """What to add to this neighbour's timestamps to put them on our clock [s]."""

@@ -73,6 +73,34 @@ def test_one_late_moment_of_our_own_does_not_become_an_offset() -> None:
     assert clocks.correction("L") == 0.0
 
 
+def test_a_bus_late_for_part_of_the_window_is_delay_not_an_offset() -> None:
+    # half the window 2 s late (a busy broker), half on time: the states are extrapolated over
+    # their real age, not moved onto our clock as if they were fresh
+    clocks = ClockOffsets()
+    for k in range(100):
+        now = 100.0 + 0.1 * k
+        clocks.observe("L", k, now - (2.0 if k % 20 < 10 else 0.03), now)
+    assert clocks.correction("L") == 0.0
+    assert abs(clocks.offset("L") - 0.03) < 1e-9
+
+
+def test_states_late_for_a_while_do_not_push_the_fresh_ones_into_the_future() -> None:
+    # the bus delivered 2.1 s late for 10 s (a busy broker), then caught up: the first fresh
+    # states are no later than our clock, and must be taken
+    clocks = ClockOffsets()
+    for k in range(100):
+        now = 100.0 + 0.1 * k
+        clocks.observe("L", k, now - 2.1, now)
+    now = 110.0
+    assert clocks.offset("L") > 2.0
+    assert now - 0.05 <= clocks.future_limit("L", now, slack_s=2.0) == now + 2.0
+    # a neighbour whose clock runs 3 s ahead is learnt: its stamps are allowed its lead
+    for k in range(100):
+        t = 200.0 + 0.1 * k
+        clocks.observe("F1", k, t + 3.0, t)
+    assert abs(clocks.future_limit("F1", 210.0, slack_s=2.0) - 215.0) < 1e-9
+
+
 def test_the_reference_keeps_within_the_autopilot_accelerations() -> None:
     m = parse_mission(_mission(), source="unit")
     p = control_params(m)
