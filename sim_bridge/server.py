@@ -204,6 +204,8 @@ class Emulator:
             self._fixed.append(dests)
         self._delayed: list[_Delayed] = []
         self._delayed_seq = 0
+        # the latest due time per direction, vehicle and peer: jitter delays, never reorders
+        self._last_due: dict[tuple[bool, int, Addr], float] = {}
         self._snap: Snapshot | None = None
         self._unix_epoch_s = time.time()
         if fw and personality.flavour is Flavour.ARDUCOPTER:
@@ -490,8 +492,15 @@ class Emulator:
         return dests
 
     def _delay(self, inbound: bool, i: int, data: bytes, addr: Addr) -> None:
+        """Hold a datagram for the emulated latency + jitter, in order: a datagram never
+        overtakes an earlier one on the same path, as on a telemetry radio (and on most IP
+        paths). A reordering link would lose every overtaken MAVLink 2 signed frame, since
+        signing refuses a timestamp older than the stream's last: with 50 ms of jitter on
+        50 Hz telemetry, 41 % of the autopilot's frames, the armed HEARTBEAT among them."""
         self._delayed_seq += 1
-        due = self.phys.t_s + self.faults.delay_s()
+        key = (inbound, i, addr)
+        due = max(self.phys.t_s + self.faults.delay_s(), self._last_due.get(key, -math.inf))
+        self._last_due[key] = due
         heapq.heappush(self._delayed, _Delayed(due, self._delayed_seq, inbound, i, data, addr))
 
     def _deliver_delayed(self) -> None:
@@ -502,6 +511,9 @@ class Emulator:
                 self._receive(d.index, d.data, d.addr)
             else:
                 self._sendto(d.index, d.data, d.addr)
+        if len(self._last_due) > 256:  # e.g. garbage from many source ports: a past due is moot
+            t = self.phys.t_s
+            self._last_due = {k: due for k, due in self._last_due.items() if due > t}
 
     # ------------------------------------------------------------ the tick
     def snapshot(self, geodetic: bool = True) -> Snapshot:

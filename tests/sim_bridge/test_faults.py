@@ -67,6 +67,23 @@ def test_latency_is_simulated_time_and_loss_drops_datagrams() -> None:
     assert 0.17 <= dropped / (sent + dropped) <= 0.23
 
 
+def test_jitter_delays_but_never_reorders() -> None:
+    # a datagram never overtakes an earlier one (MAVLink 2 signing refuses an overtaken frame)
+    with emulator(
+        "--speedup", "4", "--boot-s", "1", "--latency-ms", "100", "--jitter-ms", "50"
+    ) as emu:
+        c = connect(emu)
+        seqs = []
+        while len(seqs) < 300:
+            msg = recv(c, "LOCAL_POSITION_NED", 3)
+            seqs.append(msg.get_seq())
+            while (m := c.recv_match(blocking=False)) is not None:  # type: ignore[attr-defined]
+                if m.get_srcSystem() == 1:
+                    seqs.append(m.get_seq())
+    steps = [(b - a) % 256 for a, b in zip(seqs, seqs[1:], strict=False)]
+    assert steps and all(0 < d < 128 for d in steps), f"reordered: {sorted(set(steps))[-5:]}"
+
+
 def test_gps_noise_on_raw_gps_only_and_wind_is_held() -> None:
     args = (
         "--speedup",
