@@ -1,27 +1,43 @@
 """`iapf sweep FILE`: Monte Carlo over random ball fields (densities x seeds x escape methods)
-on the ideal model, in a local process pool; a table, sweep.csv, sweep.json and sweep.png."""
+on the ideal model, in a local process pool or on a Dask cluster; a table, sweep.csv,
+sweep.json and sweep.png."""
 
 from __future__ import annotations
 
 import argparse
 import csv
 import json
+import logging
 import math
 import os
+import re
 import sys
 import time
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import ExitStack
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from companion.cli.common import load_or_report, out_dir_problem
+from companion.errors import IapfError
+
+if TYPE_CHECKING:
+    from distributed import Client
+
+    from companion.report.sweep import Job
 
 MAX_RUNS = 100_000
 ESCAPES = ("none", "rotating")
+# What --scheduler takes besides "local": a Dask comm address (IPv6 hosts in brackets).
+SCHEDULER_ADDRESS = re.compile(r"(?:tcp|tls)://(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
+# How long a scheduler gets to answer, and then to have a worker, before we give up on it.
+CONNECT_TIMEOUT_S = 10.0
 
 
 def register(sub: Any) -> None:
@@ -33,9 +49,10 @@ def register(sub: Any) -> None:
             "with a random ball field of that volume density drawn with that seed (the file's "
             "explicit balls kept; the box is the file's obstacles.random region, else the box "
             "around the starts and the target, 15 m wider and 8 m higher and lower), in a local "
-            "process pool. Prints success rate, collisions and path-ratio percentiles per "
-            "family and writes sweep.csv (one row per run), sweep.json and sweep.png. Exit 0 "
-            "once every run is done, 2 on bad input."
+            "process pool or on a Dask cluster (--scheduler). Prints success rate, collisions "
+            "and path-ratio percentiles per family and writes sweep.csv (one row per run), "
+            "sweep.json and sweep.png. Exit 0 once every run is done, 1 when a run raised "
+            "(its density, seed and method named), 2 on bad input or an unreachable scheduler."
         ),
     )
     p.add_argument("file", type=Path, metavar="FILE", help="mission YAML file")
@@ -69,7 +86,16 @@ def register(sub: Any) -> None:
         type=int,
         default=os.cpu_count() or 1,
         metavar="J",
-        help="worker processes (1: in this process)",
+        help="worker processes (1: in this process); with --scheduler local, the cluster's "
+        "workers; ignored with a scheduler address",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run on the Dask scheduler at tcp://HOST:PORT (or tls://), whose workers have "
+        "iapf-swarm installed; 'local' starts a Dask cluster of --jobs processes here "
+        "(default: a local process pool, no Dask)",
     )
     p.add_argument(
         "--out", type=Path, default=None, metavar="DIR", help="default: runs/<name>-sweep/"
@@ -90,6 +116,11 @@ def _bad_input(args: argparse.Namespace) -> str | None:
         return f"--radius-range {lo} {hi}: expected 0 < MIN <= MAX"
     if args.jobs < 1:
         return f"--jobs {args.jobs}: expected at least 1"
+    address = args.scheduler
+    if address is not None and address != "local":
+        m = SCHEDULER_ADDRESS.fullmatch(address)
+        if m is None or not 0 < int(m[1]) < 65536:
+            return f"--scheduler {address}: expected tcp://HOST:PORT, tls://HOST:PORT or local"
     n = len(args.density) * args.seeds * len(args.escape or ESCAPES)
     if n > MAX_RUNS:
         return f"{n} runs: expected at most {MAX_RUNS} (fewer densities, seeds or methods)"
@@ -130,16 +161,30 @@ def run(args: argparse.Namespace) -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     todo = jobs(doc, field, args.density, seeds, args.escape or ESCAPES, str(args.file))
     err = Console(stderr=True, highlight=False)
-    started = time.perf_counter()
-    rows = _run_all(todo, args.jobs, err)
-    wall = time.perf_counter() - started
+    with ExitStack() as stack:
+        backend = _open_backend(args.scheduler, args.jobs, stack)
+        if isinstance(backend, str):
+            print(f"iapf sweep: {backend}", file=sys.stderr)
+            return 2
+        started = time.perf_counter()
+        try:
+            rows = _run_all(len(todo), backend.results(todo), err)
+        except _RunFailed as exc:
+            job = todo[exc.index]
+            print(
+                f"iapf sweep: the run at density {job.density:g}, seed {job.seed}, escape "
+                f"{job.escape} failed {backend.where}: {exc}",
+                file=sys.stderr,
+            )
+            return 1
+        wall = time.perf_counter() - started
     table = aggregate(rows)
     cpu = sum(float(r["wall_time_s"] or 0.0) for r in rows)
 
     out = Console(highlight=False)
     out.print(family_table(mission.name, table))
     out.print(
-        f"{len(rows)} runs in {wall:.1f} s wall on {args.jobs} process(es); "
+        f"{len(rows)} runs in {wall:.1f} s wall {backend.where}; "
         f"one process would take about {cpu:.1f} s (the runs' own times added up)"
     )
     _write_csv(out_dir / "sweep.csv", rows)
@@ -152,7 +197,8 @@ def run(args: argparse.Namespace) -> int:
             "radius_range_m": list(field.radius_range_m),
             "counts": {f"{d:g}": field.count_for(d) for d in args.density},
         },
-        "jobs": args.jobs,
+        "jobs": backend.slots,
+        "backend": backend.meta,
         "wall_time_s": wall,
         "sum_of_run_times_s": cpu,
         "families": table,
@@ -167,10 +213,170 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_all(todo: list[Any], n_jobs: int, console: Console) -> list[dict[str, Any]]:
-    """Every job's row, in job order, with a progress bar on a terminal."""
+class _RunFailed(IapfError):
+    """A run raised instead of returning its row (a bug, or a worker that could not run it)."""
+
+    def __init__(self, index: int, exc: Exception) -> None:
+        super().__init__(" ".join(f"{type(exc).__name__}: {exc}".split()))  # one line
+        self.index = index
+
+
+Results = Iterator[tuple[int, dict[str, Any]]]
+
+
+@dataclass(frozen=True, slots=True)
+class Backend:
+    """Where the runs go. ``results(todo)`` yields (job index, row) as runs finish and raises
+    _RunFailed for a run that raised; ``where`` ends the summary line ("on 2 process(es)"),
+    ``meta`` is sweep.json's "backend", ``slots`` the runs that can go at once."""
+
+    results: Callable[[list[Job]], Results]
+    where: str
+    meta: dict[str, Any]
+    slots: int
+
+
+def _open_backend(scheduler: str | None, n_jobs: int, stack: ExitStack) -> Backend | str:
+    """The backend for --scheduler and --jobs, closed with ``stack``; or why there is none."""
+    if scheduler is None:
+        meta = {"kind": "processes", "jobs": n_jobs}
+        where = f"on {n_jobs} process(es)"
+        return Backend(lambda todo: _in_pool(todo, n_jobs), where, meta, n_jobs)
+    client = _dask_client(scheduler, n_jobs, stack)
+    if isinstance(client, str):
+        return client
+    threads: dict[str, int] = client.nthreads()  # type: ignore[no-untyped-call, unused-ignore]
+    n_threads = sum(threads.values())
+    meta = {"kind": "dask", "address": scheduler, "workers": len(threads), "threads": n_threads}
+    cluster = "a local Dask cluster" if scheduler == "local" else f"the Dask cluster {scheduler}"
+    where = f"on {cluster} ({len(threads)} worker{'' if len(threads) == 1 else 's'})"
+    return Backend(lambda todo: _on_dask(todo, client), where, meta, n_threads)
+
+
+def _dask_client(scheduler: str, n_jobs: int, stack: ExitStack) -> Client | str:
+    """A client of the scheduler at ``scheduler`` with a worker, or of a new local cluster
+    of ``n_jobs`` single-threaded worker processes ("local"); or why there is none. Imported
+    here: without --scheduler, Dask is neither needed nor loaded."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as exc:
+        return f"--scheduler needs Dask: pip install 'iapf-swarm[dask]' ({exc})"
+    # Dask sets its loggers to INFO; here they say only what -v asks for (errors by default)
+    level = logging.getLogger().getEffectiveLevel()
+    logging.getLogger("distributed").setLevel(logging.ERROR if level >= logging.WARNING else level)
+    if scheduler == "local":
+        cluster = LocalCluster(  # type: ignore[no-untyped-call, unused-ignore]
+            n_workers=n_jobs,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+        stack.enter_context(cluster)
+        local: Client = Client(cluster, set_as_default=False)  # type: ignore[no-untyped-call, unused-ignore]
+        stack.enter_context(local)
+        return local
+    why = _not_a_scheduler(scheduler)
+    if why is not None:
+        return f"--scheduler {scheduler}: {why}"
+    try:
+        client: Client = Client(scheduler, timeout=CONNECT_TIMEOUT_S, set_as_default=False)  # type: ignore[no-untyped-call, unused-ignore]
+    except OSError:  # it shook hands a moment ago, and is gone
+        return f"--scheduler {scheduler}: the scheduler stopped answering"
+    stack.enter_context(client)
+    try:
+        client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+    except TimeoutError:
+        return (
+            f"--scheduler {scheduler}: the scheduler has no worker after "
+            f"{CONNECT_TIMEOUT_S:g} s (start some: dask worker {scheduler})"
+        )
+    return client
+
+
+def _not_a_scheduler(address: str) -> str | None:
+    """Why no Dask scheduler answers at ``address``, or None once one shook hands.
+
+    Probed on a loop of our own before Client is made: a Client whose handshake fails on
+    anything but OSError is left half-open and blocks the interpreter's exit for 20 s."""
+    import asyncio
+
+    from distributed.comm.core import connect
+    from distributed.security import Security
+
+    args = Security().get_connection_args("client")  # type: ignore[no-untyped-call, unused-ignore]
+    if address.startswith("tls://") and args["ssl_context"] is None:
+        return (
+            "tls:// needs Dask's TLS settings (distributed.comm.tls.ca-file, "
+            "distributed.comm.tls.client.cert and .key in the Dask config)"
+        )
+
+    async def shake_hands() -> None:
+        async with asyncio.timeout(CONNECT_TIMEOUT_S):
+            comm = await connect(address, timeout=CONNECT_TIMEOUT_S, **args)  # type: ignore[no-untyped-call, unused-ignore]
+            await comm.close()
+
+    try:
+        asyncio.run(shake_hands())
+    except OSError:  # refused, unreachable, closed, or the timeout (TimeoutError)
+        return f"no Dask scheduler answered within {CONNECT_TIMEOUT_S:g} s"
+    except Exception as exc:  # whatever decoding a stranger's bytes raised
+        return f"the peer there is not a Dask scheduler ({type(exc).__name__})"
+    return None
+
+
+def _in_pool(todo: list[Job], n_jobs: int) -> Results:
+    """The rows from a local process pool (1: in this process); a failure cancels the
+    runs not started yet."""
     from companion.report.sweep import run_one
 
+    if n_jobs == 1:
+        for i, job in enumerate(todo):
+            try:
+                row = run_one(job)
+            except Exception as exc:
+                raise _RunFailed(i, exc) from exc
+            yield i, row
+        return
+    pool = ProcessPoolExecutor(max_workers=n_jobs)
+    try:
+        pending: dict[Future[dict[str, Any]], int] = {
+            pool.submit(run_one, job): i for i, job in enumerate(todo)
+        }
+        while pending:
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                i = pending.pop(fut)
+                try:
+                    row = fut.result()
+                except Exception as exc:
+                    raise _RunFailed(i, exc) from exc
+                yield i, row
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _on_dask(todo: list[Job], client: Client) -> Results:
+    """The rows from the Dask cluster behind ``client`` (closing the client on a failure
+    releases the rest, and the scheduler drops them)."""
+    from distributed import as_completed
+
+    from companion.report.sweep import run_one
+
+    # pure=False: one task per job even if two jobs are equal (a density given twice)
+    futures = [client.submit(run_one, job, pure=False) for job in todo]
+    index = {fut.key: i for i, fut in enumerate(futures)}
+    for fut in as_completed(futures, loop=client.loop):  # type: ignore[no-untyped-call, unused-ignore]
+        i = index[fut.key]
+        try:
+            row = fut.result()
+        except Exception as exc:
+            raise _RunFailed(i, exc) from exc
+        yield i, row
+
+
+def _run_all(n: int, results: Results, console: Console) -> list[dict[str, Any]]:
+    """The ``n`` rows from ``results``, in job order, with a progress bar on a terminal."""
     columns = (
         TextColumn("sweep"),
         BarColumn(),
@@ -178,30 +384,15 @@ def _run_all(todo: list[Any], n_jobs: int, console: Console) -> list[dict[str, A
         TextColumn("success {task.fields[ok]}"),
         TimeElapsedColumn(),
     )
-    rows: list[dict[str, Any] | None] = [None] * len(todo)
+    rows: list[dict[str, Any] | None] = [None] * n
     with Progress(*columns, console=console, transient=True,
                   disable=not console.is_terminal) as bar:  # fmt: skip
-        task = bar.add_task("sweep", total=len(todo), ok=0)
+        task = bar.add_task("sweep", total=n, ok=0)
         ok = 0
-
-        def done(i: int, row: dict[str, Any]) -> None:
-            nonlocal ok
+        for i, row in results:
             rows[i] = row
             ok += bool(row["success"])
             bar.update(task, advance=1, ok=ok)
-
-        if n_jobs == 1:
-            for i, job in enumerate(todo):
-                done(i, run_one(job))
-        else:
-            with ProcessPoolExecutor(max_workers=n_jobs) as pool:
-                pending: dict[Future[dict[str, Any]], int] = {
-                    pool.submit(run_one, job): i for i, job in enumerate(todo)
-                }
-                while pending:
-                    finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        done(pending.pop(fut), fut.result())
     return [r for r in rows if r is not None]
 
 
