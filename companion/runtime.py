@@ -370,6 +370,7 @@ class Companion:
             vlog.event(None, "start", mission=self.mission.name, connect=cfg.connect, link=cfg.link,
                        broker=str(self.broker), signed=self.auth is not None)  # fmt: skip
             topics = Topics(self.mission.name)
+            interrupted = False  # Ctrl-C / SIGTERM: the end event says so, not "no outcome"
             bus = SwarmBus(self.broker, topics, self.id, self.sources, auth=self.auth,
                            future_limit=self._future_limit, on_stamp=self._on_stamp,
                            vehicles=self.ids)  # fmt: skip
@@ -394,6 +395,7 @@ class Companion:
                         task = asyncio.current_task()
                         if task is not None:
                             task.uncancel()
+                        interrupted = True
                         await self._safe_stop("interrupted")
                         self._final_status(bus, "interrupted")
                         await self._drain_status()
@@ -416,7 +418,8 @@ class Companion:
                 log.error("%s: %s", self.id, exc)
                 return 1
             finally:
-                vlog.event(None, "end", outcome=self.machine.outcome, counters=self.counters())
+                outcome = self.machine.outcome or ("interrupted" if interrupted else None)
+                vlog.event(None, "end", outcome=outcome, counters=self.counters())
         return 0 if self.machine.success else 1
 
     def counters(self) -> dict[str, object]:

@@ -317,7 +317,7 @@ async def test_sigint_holds_every_vehicle_stops_children_and_flushes_logs(tmp_pa
     for vid in ("L", "F1", "F2"):
         events = read_events(out / "vehicles" / vid)
         assert any(e["event"] == "safe_stop" for e in events), vid
-        assert events[-1]["event"] == "end"
+        assert events[-1]["event"] == "end" and events[-1]["outcome"] == "interrupted"
         assert (out / "vehicles" / vid / "samples.npz").stat().st_size > 0
 
 
