@@ -188,6 +188,10 @@ class Emulator:
         self.lockstep: Lockstep | None = None
         if cfg.lockstep:
             hold = cfg.faults.latency_s + cfg.faults.jitter_s
+            if hold > 0.0:
+                # a question's stamp is whole ms and it is delivered at the first physics step
+                # at or after its due time: two steps more, or time stops one step short of it
+                hold += 2.0 / cfg.physics_hz
             self.lockstep = Lockstep(n, hold_s=hold)
             self._peek = [mav.MAVLink(None) for _ in range(n)]
         self._answer = asyncio.Event()

@@ -51,6 +51,38 @@ def test_latency_lets_time_run_until_the_question_can_arrive() -> None:
     assert ls.blocking(0.194) == [0]
 
 
+def test_questions_in_flight_hold_time_from_the_oldest() -> None:
+    # 200 ms of latency, a question every 40 ms: five are on their way at once, and time may
+    # run only to the oldest unanswered one plus the latency (each new one must not push the
+    # horizon ahead of time: it did, and lockstep never held)
+    ls = Lockstep(1, hold_s=0.2)
+    assert ls.answered(0, 0, now_ms=0)
+    t_ms, held_at = 0, None
+    while t_ms < 5000 and held_at is None:
+        if t_ms % 40 == 0 and t_ms > 0:
+            ls.asked(0, t_ms)
+        if ls.blocking((t_ms + 4) / 1000.0):
+            held_at = t_ms
+        t_ms += 4
+    assert held_at == 240, held_at
+    # an answer to an older question moves the horizon to the next one; the newest, to none
+    assert ls.answered(0, 40, now_ms=240)
+    assert math.isclose(ls.horizon_s(), 0.28)
+    assert ls.answered(0, 240, now_ms=240)
+    assert ls.horizon_s() == math.inf
+
+
+def test_a_member_running_late_still_answers() -> None:
+    # a member whose answers come in more than the join window late still answers its
+    # questions (counted), instead of being neither waited for nor dropped
+    ls = Lockstep(1, hold_s=0.0)
+    ls.answered(0, 0, now_ms=0)
+    ls.asked(0, 40)
+    assert ls.answered(0, 40, now_ms=40 + 1500)
+    assert ls.horizon_s() == math.inf and ls.summary()["late_answers"] == 1
+    assert not ls.answered(0, 20, now_ms=3000), "older than its newest answer: not an answer"
+
+
 def test_answers_not_on_simulated_time_are_not_lockstep() -> None:
     ls = Lockstep(1)
     # a client stamping TIMESYNC with its own (e.g. steady) clock
@@ -194,6 +226,31 @@ async def test_a_slow_controller_is_never_outrun(tmp_path: Path) -> None:
     assert lock["timeouts"][1] == 0  # the plain client is never a member
     assert lock["answers"] >= n - 1
     assert lock["waits"] > 0
+
+
+async def test_with_latency_a_slow_controller_is_still_waited_for(tmp_path: Path) -> None:
+    """150 ms + 50 ms of emulated latency each way at --speedup max: a member answering after
+    30 wall ms is waited for (it was not: each new question moved the horizon ahead, the
+    emulator ran free and the answers fell seconds behind). Its answers reach the emulator
+    at most a round trip of emulated latency after the step they answer."""
+    stats = tmp_path / "stats.json"
+    args = ("--lockstep", "--speedup", "max", "--boot-s", "0", "--stats-out", str(stats),
+            "--latency-ms", "150", "--jitter-ms", "50")  # fmt: skip
+    async with run_emulator(*args, vehicles=1) as emu:
+        (slow,) = await _peers(emu.base_port, [{"answering": True, "delay_s": 0.03}])
+        await wait_until(lambda: len(slow.lag_ms) >= 100, timeout_s=90.0)
+        slow.transport.close()
+    # the answers to questions sent before its first answer made it a member, and still on
+    # their way then, come in late: from one second after it joined, each is in step
+    t_join = slow.answered_ms[0]
+    in_step = [lag for lag, t in zip(slow.lag_ms, slow.answered_ms, strict=True)
+               if t >= t_join + 1000.0]  # fmt: skip
+    assert len(in_step) >= 40
+    # tc1 - ts1: the question's way out (<= 208 ms with the grid margin) and the answer's
+    # way in (<= 200 ms) of simulated time, whatever the machine's load
+    assert max(in_step) <= 420.0, f"simulated time ran ahead by up to {max(in_step)} ms"
+    lock = json.loads(stats.read_text())["lockstep"]
+    assert lock["waits"] > 0 and lock["timeouts_total"] == 0
 
 
 async def test_without_lockstep_the_same_controller_is_outrun() -> None:
