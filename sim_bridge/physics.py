@@ -78,6 +78,11 @@ class Physics:
     #: against it (zero when there is no wind)
     wind: F64 = field(init=False)
     drag_per_s: float = 0.0
+    #: what the wind pushes with [1/s]: a typical airframe's drag, 0.3 (10 m/s of wind takes
+    #: 3 m/s^2, 17 deg of tilt). Apart from ``drag_per_s`` because PX4 SIH's fitted self-drag
+    #: (1.0/s) would make 10 m/s of wind a 1 g push, at PX4's 45 deg tilt limit: no PX4 vehicle
+    #: could hold its place in it
+    wind_push_per_s: float = 0.3
     k_int: float = 0.0
     _integ: F64 = field(init=False)
     #: (N, 3) acceleration the rotors produce beyond hovering, wind not included [m/s^2]
@@ -156,7 +161,10 @@ class Physics:
         # What the rotors produce (besides hovering); the attitude follows from it.
         self.thrust = np.where(self.armed[:, None], a, 0.0)
         if self.drag_per_s > 0.0:
-            a += self.drag_per_s * (self.wind - vel)
+            # the wind does not lift or slide a vehicle standing on the ground (a vertical
+            # gust lifted armed, idling PX4 vehicles: "Takeoff detected" before any take-off)
+            push = np.where(self.on_ground[:, None], 0.0, self.wind_push_per_s * self.wind)
+            a += push - self.drag_per_s * vel
         # Disarmed: no thrust, the vehicle falls.
         a = np.where(self.armed[:, None], a, np.array([0.0, 0.0, GRAVITY_M_S2]))
         vel += a * dt

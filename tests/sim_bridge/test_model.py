@@ -269,3 +269,20 @@ def test_the_emulator_core_is_identical_however_time_is_batched() -> None:
     slow, fast = flight(0.004), flight(0.04)  # 1 step per tick vs 10 per tick
     assert np.array_equal(slow, fast)
     assert np.linalg.norm(slow[1, :2] - slow[0, :2]) > 3.0
+
+
+def test_the_wind_pushes_a_flying_vehicle_but_never_lifts_a_grounded_one() -> None:
+    # PX4 SIH's fitted self-drag (1.0/s) is not what the wind pushes with: 10 m/s of wind
+    # is a typical airframe's 3 m/s^2, within PX4's tilt limit; and a gust with an upward
+    # component does not lift an armed vehicle standing on the ground
+    ph = Physics(2)
+    ph.place(0, np.array([0.0, 0.0, 0.0]))
+    ph.place(1, np.array([5.0, 0.0, 0.0]))
+    ph.pos[1, 2] = -10.0
+    ph.armed[:] = True
+    ph.drag_per_s = 1.0
+    ph.wind[:] = [10.0, 0.0, -1.0]
+    ph.step_thrust(np.zeros((2, 3)), DT)  # the first step finds vehicle 1 in the air
+    ph.step_thrust(np.zeros((2, 3)), DT)
+    assert ph.on_ground[0] and np.array_equal(ph.pos[0], [0.0, 0.0, 0.0])
+    assert ph.acc[1] == pytest.approx([3.0, 0.0, -0.3])
