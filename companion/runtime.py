@@ -158,6 +158,7 @@ async def open_link(cfg: CompanionConfig, name: str) -> AsyncIterator[VehicleLin
             telemetry_hz=cfg.telemetry_hz or cfg.rate_hz,
             signing_key=None if cfg.provision_signing else key,
             provision_signing_key=key if cfg.provision_signing else None,
+            vehicle_clock=cfg.lockstep,  # simulated time: its waits are in it too
         ) as plink:
             await plink.wait_connected(cfg.connect_timeout_s)
             yield plink

@@ -10,7 +10,7 @@ import statistics
 import struct
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from types import TracebackType
 from typing import Any, Self
 
@@ -34,6 +34,9 @@ CLIMBING_M_S = 0.3  # armed and rising this fast: a take-off is under way
 _NAN = float("nan")
 _INT_PARAM_TYPES = frozenset(range(1, 7))  # MAV_PARAM_TYPE_UINT8 .. INT32
 SIGNING_LINK_ID = 1  # this companion's link id in its signed frames (0 is the autopilot's)
+#: on the vehicle's clock a wait still ends after this many times its length of wall time
+#: (an emulator that stopped stepping must not hang the companion)
+VEHICLE_CLOCK_BACKSTOP = 20.0
 
 
 def _result_name(result: int) -> str:
@@ -68,8 +71,13 @@ class MavlinkLink:
         component_id: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
         signing_key: bytes | None = None,
         provision_signing_key: bytes | None = None,
+        vehicle_clock: bool = False,
     ) -> None:
         self._url = url
+        # command and parameter waits measured on the vehicle's clock (lockstep: simulated
+        # time, which a busy machine slows down) instead of the wall clock
+        self._vehicle_clock = vehicle_clock
+        self._vdeadlines: list[tuple[float, asyncio.Timeout]] = []
         self._name = name
         self._telemetry_hz = telemetry_hz
         self._cmd_timeout_s = command_timeout_s
@@ -422,7 +430,7 @@ class MavlinkLink:
                 self._send(self._command_long(command, *p, confirmation=attempt))
                 result: int | None
                 try:
-                    async with asyncio.timeout(self._cmd_timeout_s):
+                    async with self._timeout(self._cmd_timeout_s):
                         if done is None:
                             result = await asyncio.shield(fut)
                         else:
@@ -436,7 +444,7 @@ class MavlinkLink:
                     fut = asyncio.get_running_loop().create_future()
                     self._acks[command] = fut
                     try:
-                        async with asyncio.timeout(10 * self._cmd_timeout_s):
+                        async with self._timeout(10 * self._cmd_timeout_s):
                             result = await fut
                     except TimeoutError:
                         raise WaitTimeout(
@@ -450,7 +458,7 @@ class MavlinkLink:
                 return
             if done is not None:
                 with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(self._cmd_timeout_s):
+                    async with self._timeout(self._cmd_timeout_s):
                         await self._wait_state(done)
                 if judged_done("every ACK was lost"):
                     return
@@ -504,7 +512,8 @@ class MavlinkLink:
         before is read first there. A PARAM_VALUE lost on the way back is asked for again
         with PARAM_REQUEST_READ (the set is not sent twice when it took); a read that shows
         the old value means the set was lost, and it is sent again. Raises CommandRejected
-        when the autopilot answers the set itself with another value (it kept its own)."""
+        when the autopilot answers the set twice with another value (it kept its own): one
+        such answer may be the late PARAM_VALUE of an earlier, timed-out read."""
         assert self._target is not None
         if self.flavour.name == "px4" and name not in self._param_types:
             await self.get_param(name)
@@ -519,6 +528,7 @@ class MavlinkLink:
         def same(got: float) -> bool:
             return math.isclose(got, value, rel_tol=1e-5, abs_tol=1e-6)
 
+        kept = 0  # answers to a set that carried another value
         for _ in range(self._cmd_retries + 1):
             got = await self._param_exchange(name, set_msg)
             if got is None:  # the set or its answer was lost: read back
@@ -526,7 +536,12 @@ class MavlinkLink:
                 if got is None or not same(got):
                     continue  # nothing came back, or the set never arrived: set again
             elif not same(got):
-                raise CommandRejected(f"PARAM_SET {name}={value:g}", -1, f"kept {got:g}", self.peer)
+                kept += 1
+                if kept >= 2:
+                    raise CommandRejected(
+                        f"PARAM_SET {name}={value:g}", -1, f"kept {got:g}", self.peer
+                    )
+                continue  # perhaps a late answer to an earlier read: set again
             return
         raise WaitTimeout(
             f"PARAM_VALUE {name} from {self.peer} ({self._cmd_retries + 1} sets and read-backs)"
@@ -541,7 +556,7 @@ class MavlinkLink:
         self._params[name] = fut
         try:
             self._send(msg)
-            async with asyncio.timeout(self._cmd_timeout_s):
+            async with self._timeout(self._cmd_timeout_s):
                 return await fut
         except TimeoutError:
             return None
@@ -560,9 +575,40 @@ class MavlinkLink:
                 return got
         raise WaitTimeout(f"PARAM_VALUE {name} from {self.peer}")
 
+    @contextlib.asynccontextmanager
+    async def _timeout(self, timeout_s: float) -> AsyncIterator[None]:
+        """``asyncio.timeout(timeout_s)``, but on the vehicle's clock when the link was made
+        with ``vehicle_clock`` (lockstep): a command's or a parameter's answer then has as
+        much simulated time as on an idle machine however slowly the machine steps it (on
+        the wall clock a busy machine at 0.3x real time turned 150 ms of emulated latency into
+        a timed-out read whose late answer was taken for the next set's). The wait ends on
+        the first LOCAL_POSITION_NED at or past its deadline, or after
+        ``VEHICLE_CLOCK_BACKSTOP`` times its length of wall time."""
+        if not self._vehicle_clock or self._kin is None:
+            async with asyncio.timeout(timeout_s):
+                yield
+            return
+        async with asyncio.timeout(VEHICLE_CLOCK_BACKSTOP * timeout_s) as cm:
+            entry = (self._kin.time_boot_s + timeout_s, cm)
+            self._vdeadlines.append(entry)
+            try:
+                yield
+            finally:
+                with contextlib.suppress(ValueError):
+                    self._vdeadlines.remove(entry)
+
+    def _expire(self, t_boot_s: float) -> None:
+        """End the waits whose vehicle-clock deadline is at or before ``t_boot_s``."""
+        now = asyncio.get_running_loop().time()
+        due = [e for e in self._vdeadlines if e[0] <= t_boot_s]
+        for entry in due:
+            self._vdeadlines.remove(entry)
+            if not entry[1].expired():
+                entry[1].reschedule(now)
+
     async def _wait_heartbeat(self, pred: Any, what: str, timeout_s: float = 5.0) -> None:
         try:
-            async with asyncio.timeout(timeout_s):
+            async with self._timeout(timeout_s):
                 while not pred():
                     self.check()
                     self._hb_event.clear()
@@ -758,6 +804,7 @@ class MavlinkLink:
             )  # fmt: skip
         self._kin = None
         self._kin_returned_t = -1.0
+        self._expire(math.inf)  # the vehicle's clock restarted: its deadlines are meaningless
 
     def _on_heartbeat(self, msg: Any, rx: float) -> None:
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self._target:
@@ -772,6 +819,8 @@ class MavlinkLink:
         t = msg.time_boot_ms / 1000.0
         prev = self._kin
         self._kin = Kinematics(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), rx)
+        if self._vdeadlines:
+            self._expire(t)
         self._kin_event.set()
         self._changed.set()
         if prev is None or int(t) != int(prev.time_boot_s):
