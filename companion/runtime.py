@@ -8,6 +8,7 @@ import dataclasses
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,6 +67,7 @@ LATENCY_BINS = 20_000  # the last bin holds everything above 2 s
 #: companions' verdict (companion.fly.verdict), so no margin is needed for the two to agree,
 #: and 80 % of them made PX4 arrivals (estimate wander near the 0.5 m slot tolerance) 30 s late.
 ARRIVAL_MARGIN = 1.0
+BARRIER_MIN_S = 0.05  # the lockstep step barrier's shortest bound [wall s]
 # refusals that mean "not yet" (MAV_RESULT, and MAVSDK's names for it)
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
 # a silent neighbour last seen in one of these may still be in the air: an obstacle
@@ -274,6 +276,8 @@ class Companion:
         self._ref_next: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._tick_t: float | None = None
         self.lockstep_late = 0  # steps computed without every in-step neighbour's state
+        # wall seconds the step barrier took when every neighbour's state came (its bound)
+        self._barrier_waits: deque[float] = deque(maxlen=200)
         self.nonfinite_telemetry = 0  # LOCAL_POSITION_NED samples dropped (NaN/inf)
         self.nonfinite_setpoints = 0  # setpoints not sent (NaN/inf)
         self.last_sp: Setpoint | None = None
@@ -554,8 +558,23 @@ class Companion:
         def all_in() -> bool:
             return all((their_t(vid) or -math.inf) >= now - 0.5 * period for vid in waited)
 
-        if not await bus.wait_states(all_in, self.cfg.lockstep_wait_s):
+        t0 = time.perf_counter()
+        if await bus.wait_states(all_in, self._barrier_bound_s()):
+            self._barrier_waits.append(time.perf_counter() - t0)
+        else:
             self.lockstep_late += 1
+
+    def _barrier_bound_s(self) -> float:
+        """How long the step barrier waits: three times the 90th percentile of the last 200
+        complete barriers (at least BARRIER_MIN_S, at most ``lockstep_wait_s``). A neighbour
+        whose question was lost (emulated loss) skips the step and never publishes it; at 20 %
+        loss some neighbour of five missed most steps, and a fixed 1 wall s wait for it
+        slowed a run to 0.07x real time. A busy machine's slower broker raises the bound."""
+        waits = self._barrier_waits
+        if len(waits) < 20:
+            return self.cfg.lockstep_wait_s
+        p90 = float(np.percentile(np.fromiter(waits, float, len(waits)), 90.0))
+        return min(self.cfg.lockstep_wait_s, max(BARRIER_MIN_S, 3.0 * p90))
 
     def _consistent(self, kin: Kinematics) -> Kinematics:
         """The sample with its velocity made consistent with its position (fly/velocity.py:

@@ -250,21 +250,24 @@ async def test_a_take_off_that_levels_off_0_2_m_low_completes(
                 await p.wait()
 
 
+@pytest.mark.timeout(900)
 async def test_20_percent_loss_on_iapf_run_starts_and_succeeds_or_lands_everyone(
     tmp_path: Path,
 ) -> None:
     """`iapf run` with every datagram lost with probability 0.2, both ways: either the mission
     starts and succeeds, or every vehicle is landed or never armed; never one hovering in the
-    autopilot's hold. (Without lockstep: a lost lockstep question or answer costs the
-    emulator its 2 wall s wait, so simulated time would crawl; see the report.)"""
+    autopilot's hold. In lockstep, as every emulator-backed test: without it the verdict
+    depended on the load (a busy machine ran the emulator at 1.6x of its 4x, and the mission
+    ran into its go timeout). The bound is a hang guard only: 20 % loss runs at 0.2-0.5x real
+    time on a loaded 2-core machine (the step barrier's bound, docs/companion.md)."""
     out = tmp_path / "run"
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "companion", "run", str(DEMO), "--loss", "0.2", "--no-lockstep",
-        "--speedup", "4", "--out", str(out), "--no-plots",
+        sys.executable, "-m", "companion", "run", str(DEMO), "--loss", "0.2",
+        "--speedup", "max", "--out", str(out), "--no-plots",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=ROOT,
     )  # fmt: skip
     try:
-        async with asyncio.timeout(170):
+        async with asyncio.timeout(800):
             text, _ = await proc.communicate()
     finally:
         if proc.returncode is None:
