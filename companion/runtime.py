@@ -15,7 +15,6 @@ from typing import Literal
 
 import numpy as np
 
-from companion.core import arrival
 from companion.core.params import control_params
 from companion.errors import (
     CommandRejected,
@@ -29,16 +28,15 @@ from companion.fly.control import Balls, Controller, Mode, Setpoint, Shaping, Wo
 from companion.fly.drag import DragEstimator
 from companion.fly.frames import VehicleFrame, geodetic_to_mission
 from companion.fly.log import VehicleLog
-from companion.fly.lost import CoastModel, LostTrack, lost_ball, predict
 from companion.fly.phases import (
     STARTUP_PHASES,
-    SWARM_READY_PHASES,
     Action,
     Observation,
     Phase,
     PhaseMachine,
     Timeouts,
 )
+from companion.fly.swarm_view import SwarmView, extrapolate
 from companion.fly.velocity import VelocityConsistency
 from companion.mavlink import tlog
 from companion.mavlink.api import VehicleLink
@@ -62,18 +60,8 @@ LinkKind = Literal["pymavlink", "mavsdk"]
 TLOG = "mavlink.tlog"  # in --log: both directions of the autopilot link (companion.mavlink.tlog)
 LATENCY_BIN_MS = 0.1
 LATENCY_BINS = 20_000  # the last bin holds everything above 2 s
-#: A companion's arrival test uses the mission's tolerances as they are: the report takes the
-#: companions' verdict (companion.fly.verdict), so no margin is needed for the two to agree,
-#: and 80 % of them made PX4 arrivals (estimate wander near the 0.5 m slot tolerance) 30 s late.
-ARRIVAL_MARGIN = 1.0
 # refusals that mean "not yet" (MAV_RESULT, and MAVSDK's names for it)
 _TRY_AGAIN = frozenset({"MAV_RESULT_TEMPORARILY_REJECTED", "BUSY", "COMMAND_DENIED"})
-# a silent neighbour last seen in one of these may still be in the air: an obstacle
-_AIRBORNE_PHASES = frozenset(
-    p.value for p in (*SWARM_READY_PHASES, Phase.OFFBOARD, Phase.TAKEOFF, Phase.HOLD)
-) | {Phase.PAUSED.value, Phase.RTL.value}
-# a vehicle whose status shows one of these during the swarm's start-up has ended its mission
-_ENDED_PHASES = frozenset({"failed", "hold", "land", "rtl", "done"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,22 +158,6 @@ def finite_kinematics(kin: Kinematics) -> bool:
     )
 
 
-def extrapolate(
-    st: StateMsg, now_s: float, max_age_s: float = 0.5, *, reference: bool = False
-) -> tuple[np.ndarray, np.ndarray]:
-    """A neighbour's position and velocity at ``now_s`` from its last state (constant
-    commanded acceleration over the message's age, capped at ``max_age_s``); with
-    ``reference`` its reference state when it sent one (else its measured state)."""
-    ref = reference and st.q_ref_m is not None and st.v_ref_m_s is not None
-    age = min(max(now_s - st.t_s - (st.ref_ahead_s if ref else 0.0), 0.0), max_age_s)
-    q = np.asarray(st.q_ref_m if ref else st.q_m, dtype=float)
-    v = np.asarray(st.v_ref_m_s if ref else st.v_m_s, dtype=float)
-    if st.a_m_s2 is None:
-        return q + age * v, v
-    a = np.asarray(st.a_m_s2, dtype=float)
-    return q + age * v + 0.5 * age * age * a, v + age * a
-
-
 class Companion:
     """One vehicle of the swarm: run() flies the mission and returns the exit status."""
 
@@ -238,18 +210,13 @@ class Companion:
         self._action_task: asyncio.Task[None] | None = None  # the vehicle action running
         self._action_failed: tuple[Action, str] | None = None
         self._streaming_since: float | None = None
-        self._obstructed = False  # follower: settled off an obstructed slot (published)
         self._next_tick: float | None = None
         # a sample this close before the tick is taken for it (telemetry timestamps jitter)
         self._tick_slack_s = 0.25 / cfg.rate_hz
         self._last_pub = -1e18
         self._status_t = -1e18
         self._seq = 0
-        self._lost: set[str] = set()
-        self._seen_online: set[str] = set()
-        self._offline_since: dict[str, tuple[float, float]] = {}
-        self._best_dist = float("inf")
-        self._best_t = 0.0
+        self._wall = time.monotonic  # the lost grace's wall clock
         self._t_wall0 = time.perf_counter()
         # telemetry-to-setpoint latency: a fixed histogram (0.1 ms bins up to 2 s), so memory
         # stays flat however long the flight
@@ -265,10 +232,19 @@ class Companion:
         self._bias_logged = np.zeros(3)
         self._drag_logged = 0.0
         self._ahead_logged = 0.0
-        self._lost_tracks: dict[str, tuple[int, LostTrack]] = {}
         self.clocks = ClockOffsets()
-        self._arrived_since: float | None = None
-        self._in_slot = False
+        # the swarm-level bookkeeping and rules (lost vehicles, the leader, arrival), pure
+        self.view = SwarmView(
+            self.mission,
+            self.id,
+            digest=self.digest,
+            sources=self.sources,
+            clocks=self.clocks,
+            lost_grace_s=cfg.lost_grace_s,
+            neighbour_max_age_s=cfg.neighbour_max_age_s,
+            lost_growth_m_s=cfg.lost_growth_m_s,
+            lost_radius_max_m=cfg.lost_radius_max_m,
+        )
         # lockstep: the reference at the next tick (q_ref, v_ref) and the time of this one
         self._ref_next: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._tick_t: float | None = None
@@ -589,112 +565,28 @@ class Companion:
         for severity, text in link.take_statustexts():
             self.vlog.event(t, "statustext", severity=severity, text=text)
         commands = [c for c in bus.take_commands() if c.vehicle in (None, self.id)]
+        view = self.view
+        for kind, fields in view.observe_statuses(bus, t, now, self._wall()):
+            self.vlog.event(t, kind, **fields)
         statuses = bus.statuses
-        for vid, su in statuses.items():
-            if su.online:
-                self._seen_online.add(vid)
-                if vid in self._offline_since:
-                    del self._offline_since[vid]
-                    if vid in self._lost:
-                        self._lost.discard(vid)
-                        self.vlog.event(t, "vehicle_back", vehicle=vid)
-            elif vid in self._seen_online and vid != self.id:
-                # A last-will can also come from a broker restart: lost only if it stays away.
-                # The grace runs on vehicle time and on the wall clock both: a broker
-                # restart takes wall time whatever the simulation speed-up.
-                since, since_wall = self._offline_since.setdefault(vid, (t, time.monotonic()))
-                fresh = bus.neighbours.get(vid)
-                if (
-                    vid not in self._lost
-                    and t - since >= self.cfg.lost_grace_s
-                    and time.monotonic() - since_wall >= self.cfg.lost_grace_s
-                    and (fresh is None or self._age(vid, fresh, now) > self.cfg.neighbour_max_age_s)
-                ):
-                    self.vlog.event(t, "vehicle_lost", vehicle=vid, detail=su.detail)
-                    self._lost.add(vid)
-        others = [vid for vid in self.ids if vid != self.id]
-        swarm_ready = all(self._ready(statuses.get(vid), now) for vid in others)
-        lead_id = self.ids[self.leader]
-        lead_status = statuses.get(lead_id)
-        lead_state = bus.neighbours.get(lead_id)
-        leader_phase = None
-        if (
-            lead_state is not None
-            and self._age(lead_id, lead_state, now) < self.cfg.neighbour_max_age_s
-        ):
-            leader_phase = lead_state.phase
-        elif lead_status is not None:
-            leader_phase = lead_status.phase
-        leader_success = (
-            lead_status is not None and lead_status.detail.endswith("success")
-        ) or leader_phase == "arrived"
-        ended = ("hold", "land", "failed", "done")
-        if (
-            leader_phase in ended
-            and not leader_success
-            and (lead_status is None or lead_status.phase not in ended)
-        ):
-            # the retained status carries the leader's outcome: decide on it, not on a state
-            # message that may have overtaken it
-            leader_phase = None
-        followers = [vid for vid in others if vid != lead_id and vid not in self._lost]
-        fstat = [statuses.get(vid) for vid in followers]
-        followers_ready = all(
-            f is not None and f.online and f.phase in ("ready", "go") for f in fstat
-        )
-        followers_in_slot = all(f is not None and f.online and f.in_slot for f in fstat)
+        swarm_ready = view.swarm_ready(statuses, now)
+        leader_phase, leader_success = view.leader(bus, now)
+        followers_ready, followers_in_slot = view.followers(statuses)
         p = self.params
-        speed = float(np.linalg.norm(v))
-        if m.phase is Phase.GO or m.phase is Phase.ARRIVED:
-            # the core's one arrival rule (companion.core.arrival, as in `iapf simulate`), on
-            # this vehicle's view of the swarm: a goal counts as obstructed only when an
-            # obstacle really holds the vehicle off it, as near as it lets it be; on the
-            # measured states (the report's), not on the references; this view (neighbours a
-            # message old and extrapolated) differs from the report's time-aligned logs by a
-            # few centimetres, and the report keeps both (``arrival_on_logs``)
-            world, _ = self._world(now, q, v, reference=False)
-            pa = dataclasses.replace(
-                p,
-                goal_radius_m=ARRIVAL_MARGIN * p.goal_radius_m,
-                slot_tolerance_m=ARRIVAL_MARGIN * p.slot_tolerance_m,
-            )
-            if world.present[self.leader]:
-                verdict = arrival(pa, world.q_m, world.v_m_s, world.present)
-                self._in_slot = bool(verdict.in_place[self.index])
-                self._obstructed = bool(verdict.obstructed[self.index])
-            else:
-                self._in_slot = self._obstructed = False
-        else:
-            # assembly is tighter: the ideal model starts exactly in place and at rest, and
-            # plain APF's trap in front of a ball on the start-target line is a knife edge
-            tol, slow = self.tol.assemble_m, self.tol.assemble_speed_m_s
-            if self.is_leader:
-                err = float(np.linalg.norm(q - self.start_m))
-            else:
-                err_f = self._tracking_error(q, now)
-                err = float("inf") if err_f is None else err_f
-            self._in_slot = err <= tol and speed <= slow
-            self._obstructed = False
-        # arrival must hold for tolerances.settle_s (the report's rule): touching the goal
-        # radius for one instant is not arriving
-        in_place = self.is_leader and self._in_slot and followers_in_slot
-        if not in_place or m.phase is not Phase.GO:
-            self._arrived_since = None
-        elif self._arrived_since is None:
-            self._arrived_since = t
-        arrived = self._arrived_since is not None and t - self._arrived_since >= self.tol.settle_s
+        going = m.phase is Phase.GO
+        world = None
+        if going or m.phase is Phase.ARRIVED:
+            world, _ = self._world(now, q, v, reference=False)  # measured states (the report's)
+        view.judge_slot(p, q, v, now, bus.neighbours, world)
+        arrived = view.arrived(t, going, followers_in_slot)
         stalled = False
-        if self.is_leader and m.phase is Phase.GO:
-            d = float(np.linalg.norm(q - p.target_m))
-            if d < self._best_dist - self.mission.escape.progress_min_m:
-                self._best_dist, self._best_t = d, t
+        if self.is_leader and going:
             esc = self.controller.escape
             i = self.index
             escape_left = p.escape.enabled and (
                 int(esc.activations[i]) < p.escape.max_activations or bool(esc.active[i])
             )
-            # the simulator's rule: no progress for sim.stall_stop_s and no escape left to try
-            stalled = t - self._best_t >= self.mission.sim.stall_stop_s and not escape_left
+            stalled = view.stalled(p, t, q, escape_left)
         cmd = commands[-1].command if commands else None
         if commands:
             self.vlog.event(t, "command", command=cmd, sender=commands[-1].sender)
@@ -712,13 +604,13 @@ class Companion:
             offboard_mode=st.mode == link.flavour.offboard.name,
             streaming_since_s=self._streaming_since,
             swarm_ready=swarm_ready,
-            in_slot=self._in_slot,
+            in_slot=view.in_slot,
             followers_ready=followers_ready,
             leader_phase=leader_phase,
-            leader_lost=lead_id in self._lost,
+            leader_lost=view.leader_lost,
             leader_success=leader_success,
             arrived=arrived,
-            preflight_error=self._preflight(q, now, st.armed)
+            preflight_error=view.preflight(q, now, st.armed, bus.neighbours)
             if m.phase in (Phase.CONNECT, Phase.HEALTHY, Phase.GATE)
             else None,
             gate_open=gate_open,
@@ -735,53 +627,12 @@ class Companion:
         return obs, q, v
 
     def _gate(self, now: float) -> tuple[bool, str, str | None]:
-        """The arming gate on this vehicle's view of the bus: (open, what it waits for, why
-        the swarm's start-up is over). Open once the bus is up and every vehicle of the
-        mission is online with a fresh status, healthy and on this mission's digest, and the
-        state of every vehicle this one flies on has come in. A digest mismatch, or a vehicle
-        seen online in this run that ended its mission or went away, ends the start-up."""
-        bus = self.bus
-        if not bus.connected:
-            return False, f"swarm bus not connected (broker {self.broker})", None
-        waiting: list[str] = []
-        for vid in self.ids:
-            if vid == self.id:
-                continue
-            su = bus.statuses.get(vid)
-            seen = vid in self._seen_online
-            if su is not None and su.digest and su.digest != self.digest:
-                return (
-                    False,
-                    "",
-                    (
-                        f"{vid} flies mission digest {su.digest}, {self.id} {self.digest} "
-                        f"({self.mission.name}): not the same mission file"
-                    ),
-                )
-            if seen and su is not None and (su.phase in _ENDED_PHASES or vid in self._lost):
-                why = su.detail or su.phase
-                return False, "", f"{vid} ended its start-up ({why})"
-            if su is None or not su.online:
-                waiting.append(f"{vid} offline")
-            elif not su.digest:
-                waiting.append(f"{vid} has sent no mission digest")
-            elif not su.healthy:
-                waiting.append(f"{vid} not healthy ({su.phase})")
-            elif su.t_s is None or abs(now - su.t_s) >= 5.0:
-                waiting.append(f"{vid}'s status is stale")
-            elif vid in self.sources and vid not in bus.neighbours:
-                waiting.append(f"no state from {vid}")
-        return not waiting, ", ".join(waiting), None
+        """The arming gate on this vehicle's view of the bus (SwarmView.gate)."""
+        return self.view.gate(self.bus, now, str(self.broker))
 
-    def _ready(self, su: StatusMsg | None, now: float) -> bool:
-        if su is None or not su.online or su.phase not in SWARM_READY_PHASES:
-            return False
-        return su.t_s is not None and abs(now - su.t_s) < 5.0
-
-    def _age(self, vid: str, st: StateMsg, now: float) -> float:
-        """How long ago (our clock) this neighbour's newest state came in: its liveness never
-        depends on its clock agreeing with ours."""
-        return self.clocks.receipt_age(vid, now)
+    @property
+    def _seen_online(self) -> set[str]:
+        return self.view.seen_online
 
     def _future_limit(self, vid: str) -> float | None:
         """The latest time a state of ``vid`` may carry now: our clock at the last tick (behind
@@ -813,34 +664,6 @@ class Companion:
         for vid, st in self.bus.neighbours.items():
             self.clocks.observe(vid, st.seq, st.t_s, now, offset=False)
 
-    def _preflight(self, q: np.ndarray, now: float, armed: bool) -> str | None:
-        """Why this vehicle must not arm: too far from its start, or too close to another."""
-        if armed:
-            return None  # a pilot armed it (--no-arm): not ours to refuse
-        d = float(np.linalg.norm(q[:2] - self.start_m[:2]))
-        if d > self.tol.start_m:
-            return (
-                f"{d:.1f} m from its start position ({self.start_m[0]:g}, {self.start_m[1]:g}) "
-                f"of the mission (tolerances.start_m {self.tol.start_m:g} m): not arming"
-            )
-        sep = self.mission.limits.min_separation_m
-        for vid, st in self.bus.neighbours.items():
-            r = float(np.linalg.norm(np.asarray(st.q_m) - q))
-            if r < sep and self._age(vid, st, now) < 5.0:
-                return (
-                    f"{r:.2f} m from {vid} on the ground (limits.min_separation_m {sep:g} m): "
-                    "not arming"
-                )
-        return None
-
-    def _tracking_error(self, q: np.ndarray, now: float) -> float | None:
-        lead_id = self.ids[self.leader]
-        lead = self.bus.neighbours.get(lead_id)
-        if lead is None or self._age(lead_id, lead, now) > self.cfg.neighbour_max_age_s:
-            return None
-        q_l, _ = extrapolate(lead, now - self.clocks.correction(lead_id))
-        return float(np.linalg.norm(q - (q_l + self.params.offsets_m[self.index])))
-
     def _on_phase(self, prev: Phase, new: Phase, t: float, q: np.ndarray, why: str) -> None:
         log.info("%s: phase %s -> %s %s", self.id, prev.value, new.value, why)
         self.vlog.event(
@@ -858,7 +681,7 @@ class Companion:
             self.controller.hold_point = q.copy() if resumed else self.start_m.copy()
         if new is Phase.GO:
             self.controller.escape = self.controller.escape.__class__.initial(self.params.n, t)
-            self._best_dist, self._best_t = float("inf"), t
+            self.view.start_go(t)
 
     def _start_action(self, tg: asyncio.TaskGroup, action: Action) -> None:
         """One vehicle action at a time: a new one (a land on a failed start-up, a hold on a
@@ -1066,50 +889,9 @@ class Companion:
         )
 
     def _silent_balls(self, now: float) -> Balls | None:
-        """Neighbours that flew and went silent, as balls moving along what their autopilot
-        does without setpoints (fly/lost.py, the same autopilot as ours assumed) and growing
-        with the state's age."""
-        cfg = self.cfg
-        if not self.bus.connected:
-            return None  # our own outage: everyone is silent, nobody is known to be lost
-        ages = {vid: self._age(vid, st, now) for vid, st in self.bus.neighbours.items()}
-        silent = {vid for vid, age in ages.items() if age > cfg.neighbour_max_age_s}
-        if len(ages) > 1 and len(silent) == len(ages) and not silent <= self._lost:
-            return None  # all silent at once: more likely our link than all of them
-        centers, radii = [], []
-        for vid, st in self.bus.neighbours.items():
-            if vid not in silent or st.phase not in _AIRBORNE_PHASES:
-                continue
-            track = self._lost_tracks.get(vid)
-            if track is None or track[0] != st.seq:
-                model = CoastModel.for_autopilot(
-                    self.link.flavour.name, self.params.a_max_m_s2, self.params.v_max_m_s
-                )
-                home = self.mission.vehicles[self.ids.index(vid)].start_m
-                track = (
-                    st.seq,
-                    predict(
-                        np.asarray(st.q_m, dtype=float),
-                        np.asarray(st.v_m_s, dtype=float),
-                        None if st.a_m_s2 is None else np.asarray(st.a_m_s2, dtype=float),
-                        model,
-                        self.params.v_max_m_s,
-                        home_m=np.asarray(home, dtype=float),
-                    ),
-                )
-                self._lost_tracks[vid] = track
-            centre, radius = lost_ball(
-                track[1],
-                min(ages[vid], 1e3),
-                vehicle_radius_m=self.mission.limits.vehicle_radius_m,
-                growth_m_s=cfg.lost_growth_m_s,
-                radius_max_m=cfg.lost_radius_max_m,
-            )
-            centers.append(centre)
-            radii.append(radius)
-        if not centers:
-            return None
-        return np.asarray(centers), np.round(np.asarray(radii), 1)
+        """Neighbours that flew and went silent, as obstacles (SwarmView.silent_balls; the
+        same autopilot as ours assumed)."""
+        return self.view.silent_balls(self.bus, now, self.params, self.link.flavour.name)
 
     def _publish_status(self, now: float) -> None:
         m = self.machine
@@ -1122,8 +904,8 @@ class Companion:
                 m.phase.value,
                 self._status_t,
                 detail=m.outcome or "",
-                in_slot=bool(getattr(self, "_in_slot", False)),
-                obstructed=self._obstructed,
+                in_slot=self.view.in_slot,
+                obstructed=self.view.obstructed,
                 digest=self.digest,
                 # passed its own pre-arm checks (past the healthy phase, not failed)
                 healthy=m.phase not in (Phase.CONNECT, Phase.HEALTHY, Phase.FAILED),
@@ -1150,7 +932,7 @@ class Companion:
         leader_axis = None
         lead_id = self.ids[self.leader]
         fresh = self.bus.fresh_neighbours(
-            lambda vid, st: self._age(vid, st, now), self.cfg.neighbour_max_age_s
+            lambda vid, st: self.view.age(vid, now), self.cfg.neighbour_max_age_s
         )
         for vid, st in fresh.items():
             j = self.ids.index(vid)
