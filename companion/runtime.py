@@ -8,7 +8,8 @@ import dataclasses
 import logging
 import math
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -48,7 +49,7 @@ from companion.mavlink.url import parse_link_url
 from companion.mission import Mission, load_mission
 from companion.mission.digest import mission_digest
 from companion.security.config import BrokerOptions, SecurityOptions, bus_auth
-from companion.swarm.bus import SwarmBus
+from companion.swarm.bus import BusTransport, SwarmBus
 from companion.swarm.codec import StateMsg, StatusMsg
 from companion.swarm.topics import Topics
 
@@ -158,11 +159,34 @@ def finite_kinematics(kin: Kinematics) -> bool:
     )
 
 
-class Companion:
-    """One vehicle of the swarm: run() flies the mission and returns the exit status."""
+#: Opens the vehicle link a companion flies through (``open_link``, or a fake's).
+LinkOpener = Callable[[CompanionConfig, str], AbstractAsyncContextManager[VehicleLink]]
 
-    def __init__(self, cfg: CompanionConfig, mission: Mission | None = None) -> None:
+
+class Companion:
+    """One vehicle of the swarm: run() flies the mission and returns the exit status.
+
+    What it talks to can be injected, for a companion run in-process (companion.testing):
+    ``open_link(cfg, vehicle_id)`` opens the vehicle link (default: the autopilot at
+    ``cfg.connect``), ``bus_transport`` connects the swarm bus (default: MQTT to
+    ``cfg.broker``), and ``clock`` is the wall clock in seconds that the rules which also run
+    on wall time read (the lost grace, the log's part timer, latencies: default
+    ``time.perf_counter``, which the real links stamp their samples with). Everything else
+    runs on the vehicle's clock and on the event loop's (its deadlines and sleeps).
+    """
+
+    def __init__(
+        self,
+        cfg: CompanionConfig,
+        mission: Mission | None = None,
+        *,
+        open_link: LinkOpener = open_link,
+        bus_transport: BusTransport | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
         self.cfg = cfg
+        self._open_link = open_link
+        self._bus_transport = bus_transport
         self.mission = mission or load_mission(cfg.mission_path)
         ids = self.mission.vehicle_ids
         if cfg.vehicle_id not in ids:
@@ -216,8 +240,8 @@ class Companion:
         self._last_pub = -1e18
         self._status_t = -1e18
         self._seq = 0
-        self._wall = time.monotonic  # the lost grace's wall clock
-        self._t_wall0 = time.perf_counter()
+        self._wall = clock
+        self._t_wall0 = clock()
         # telemetry-to-setpoint latency: a fixed histogram (0.1 ms bins up to 2 s), so memory
         # stays flat however long the flight
         self.latency_hist = np.zeros(LATENCY_BINS + 1, dtype=np.int64)
@@ -340,7 +364,7 @@ class Companion:
     async def run(self) -> int:
         cfg = self.cfg
         folder = cfg.log_dir
-        with VehicleLog(folder, self.id) as vlog:
+        with VehicleLog(folder, self.id, wall=self._wall) as vlog:
             self.vlog = vlog
             self.journal = ParamJournal(self.id, on_event=vlog.event)
             vlog.event(None, "start", mission=self.mission.name, connect=cfg.connect, link=cfg.link,
@@ -349,12 +373,12 @@ class Companion:
             interrupted = False  # Ctrl-C / SIGTERM: the end event says so, not "no outcome"
             bus = SwarmBus(self.broker, topics, self.id, self.sources, auth=self.auth,
                            future_limit=self._future_limit, on_stamp=self._on_stamp,
-                           vehicles=self.ids)  # fmt: skip
+                           vehicles=self.ids, transport=self._bus_transport)  # fmt: skip
             try:
                 async with (
                     bus,
                     tlog.arecording(folder / TLOG if folder else None, tlog.gcs_address(cfg.gcs)),
-                    open_link(cfg, self.id) as link,
+                    self._open_link(cfg, self.id) as link,
                     self.journal.restoring(link),  # every changed parameter, at any exit
                     # exits first: restoring parameters must not be waited on by a lockstep
                     # emulator that still counts this vehicle as a member
@@ -419,7 +443,7 @@ class Companion:
             "latency_ms_median": percentile_ms(50.0),
             "latency_ms_p99": percentile_ms(99.0),
             "cpu_s": time.process_time(),
-            "wall_s": time.perf_counter() - self._t_wall0,
+            "wall_s": self._wall() - self._t_wall0,
         }
         if hasattr(self, "link"):
             out["mavlink"] = self.link.counters()
@@ -698,7 +722,7 @@ class Companion:
         if after is not None:
             await asyncio.wait([after])  # the superseded action's command is off the link first
         link = self.link
-        t0 = time.perf_counter()
+        t0 = self._wall()
         try:
             if action == "arm_takeoff":
                 await self._arm_takeoff()
@@ -715,7 +739,7 @@ class Companion:
             self.vlog.event(None, "action_failed", action=action, error=str(exc))
             self._action_failed = (action, str(exc))
             return
-        self.vlog.event(None, "action_done", action=action, wall_s=time.perf_counter() - t0)
+        self.vlog.event(None, "action_done", action=action, wall_s=self._wall() - t0)
         self._action_done = action
 
     async def _arm_takeoff(self) -> None:
@@ -821,7 +845,7 @@ class Companion:
             (float(vel_ned[0]), float(vel_ned[1]), float(vel_ned[2])),
             (float(acc_ned[0]), float(acc_ned[1]), float(acc_ned[2])),
         )
-        latency_ms = (time.perf_counter() - kin.rx_perf_s) * 1000.0
+        latency_ms = (self._wall() - kin.rx_perf_s) * 1000.0
         self.latency_hist[min(int(latency_ms / LATENCY_BIN_MS), LATENCY_BINS)] += 1
         self.ticks += 1
         self.last_setpoint_enu = (sp.vel_m_s, sp.acc_m_s2)

@@ -1,13 +1,20 @@
-"""The swarm bus client: aiomqtt with reconnect and backoff, retained status, last-will."""
+"""The swarm bus client: aiomqtt with reconnect and backoff, retained status, last-will.
+
+The policy (what is subscribed, kept, dropped and counted, reconnects) is here; the MQTT
+connection itself is behind ``BusTransport``, a one-method transport: an aiomqtt client by
+default, or any broker with the same shape, e.g. the in-memory one that companion.testing
+ships for in-process tests (as httpx ships MockTransport).
+"""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import AsyncIterator, Callable, Iterable
+from contextlib import AbstractAsyncContextManager
 from types import TracebackType
-from typing import Any, Self
+from typing import Any, Protocol, Self
 
 import aiomqtt
 
@@ -19,7 +26,7 @@ from companion.swarm.codec import CommandMsg, StateMsg, StatusMsg
 from companion.swarm.topics import Topics
 from companion.swarm.url import BrokerUrl, client_id, parse_broker_url
 
-__all__ = ["BrokerUrl", "SwarmBus", "parse_broker_url"]
+__all__ = ["BrokerUrl", "BusClient", "BusTransport", "SwarmBus", "parse_broker_url"]
 
 log = logging.getLogger(__name__)
 
@@ -28,6 +35,39 @@ DROP_REASONS = (
     "invalid", "not_json", "too_large", "too_deep", "unsigned", "bad_signature",
     "unknown_sender", "replay", "future", "wrong_topic",
 )  # fmt: skip
+
+
+class BusMessage(Protocol):
+    """One message taken from the broker (aiomqtt.Message has these)."""
+
+    @property
+    def topic(self) -> object: ...  # str() of it is the topic name
+
+    @property
+    def payload(self) -> object: ...
+
+
+class BusClient(Protocol):
+    """One connection to the broker, as the bus uses it (aiomqtt.Client has it). A broker
+    outage is raised as ``aiomqtt.MqttError`` from any of these: the bus reconnects."""
+
+    async def subscribe(self, topic: str, qos: int = 0) -> Any: ...
+
+    async def publish(
+        self, topic: str, payload: bytes, qos: int = 0, retain: bool = False
+    ) -> None: ...
+
+    @property
+    def messages(self) -> AsyncIterator[Any]: ...
+
+
+class BusTransport(Protocol):
+    """Connects to a broker: ``async with transport.connect(client_id, will) as client``;
+    the broker publishes ``will`` if the connection ends without a clean disconnect."""
+
+    def connect(
+        self, client_id: str, will: aiomqtt.Will, keepalive_s: int
+    ) -> AbstractAsyncContextManager[BusClient]: ...
 
 
 class SwarmBus:
@@ -46,6 +86,7 @@ class SwarmBus:
     state stamped later is dropped as ``future`` so it cannot hold back the real ones;
     ``on_stamp(vid, t_s)`` sees every authentic state's stamp first (the clock offset that
     limit comes from is measured on them all). ``vehicles`` are the mission's ids: statuses of others are not kept.
+    ``transport`` connects to the broker (default: aiomqtt to ``broker``).
     """
 
     def __init__(
@@ -63,6 +104,7 @@ class SwarmBus:
         future_limit: Callable[[str], float | None] | None = None,
         on_stamp: Callable[[str, float], None] | None = None,
         vehicles: Iterable[str] | None = None,
+        transport: BusTransport | None = None,
     ) -> None:
         self._broker = broker
         self._topics = topics
@@ -76,6 +118,7 @@ class SwarmBus:
         self._future_limit = future_limit
         self._on_stamp = on_stamp
         self._vehicles = None if vehicles is None else frozenset(vehicles)
+        self._transport = transport
         self._entered = False
         self._task: asyncio.Task[None] | None = None
         self._tg: asyncio.TaskGroup | None = None
@@ -217,7 +260,22 @@ class SwarmBus:
 
     # -- the connection -------------------------------------------------------------------
 
-    _client: aiomqtt.Client | None = None
+    _client: BusClient | None = None
+
+    def _connect(self, will: aiomqtt.Will) -> AbstractAsyncContextManager[BusClient]:
+        if self._transport is not None:
+            return self._transport.connect(self._client_id, will, self._keepalive)
+        return aiomqtt.Client(
+            self._broker.host,
+            self._broker.port,
+            identifier=self._client_id,
+            username=self._broker.username,
+            password=self._broker.password,
+            tls_context=self._tls,
+            will=will,
+            keepalive=self._keepalive,
+            timeout=2.0,
+        )
 
     def _seal(self, topic: str, body: dict[str, Any], *, will: bool = False) -> bytes:
         if self._auth is None or self._auth.signer is None:
@@ -236,17 +294,7 @@ class SwarmBus:
                 retain=True,
             )
             try:
-                async with aiomqtt.Client(
-                    self._broker.host,
-                    self._broker.port,
-                    identifier=self._client_id,
-                    username=self._broker.username,
-                    password=self._broker.password,
-                    tls_context=self._tls,
-                    will=will,
-                    keepalive=self._keepalive,
-                    timeout=2.0,
-                ) as client:
+                async with self._connect(will) as client:
                     self._client = client
                     await client.subscribe(self._topics.all_status, qos=1)
                     await client.subscribe(self._topics.cmd, qos=1)
@@ -276,7 +324,7 @@ class SwarmBus:
             await asyncio.sleep(delay)
             delay = min(2 * delay, self._backoff[1])
 
-    async def _publisher(self, client: aiomqtt.Client) -> None:
+    async def _publisher(self, client: BusClient) -> None:
         topic = self._topics.state(self._id)
         while True:
             await self._out_event.wait()
@@ -286,7 +334,7 @@ class SwarmBus:
                 await client.publish(topic, self._seal(topic, codec.state_body(msg)), qos=0)
                 self.counters["published"] += 1
 
-    async def _status_publisher(self, client: aiomqtt.Client) -> None:
+    async def _status_publisher(self, client: BusClient) -> None:
         topic = self._topics.status(self._id)
         while True:
             await self._status_dirty.wait()
