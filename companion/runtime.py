@@ -403,11 +403,13 @@ class Companion:
                     except BaseExceptionGroup as eg:
                         exc = eg.exceptions[0]
                         # a dead link or bus is named as such (LinkLost, BusFailed), and the
-                        # vehicle left in the autopilot's hold / landing where it can be
+                        # vehicle left in the autopilot's hold / landing where it can be; the
+                        # others are told it exited (a silent autopilot, WaitTimeout, too:
+                        # else its retained status stays online and its followers fly on
+                        # without it until their go timeout)
                         await self._safe_stop(f"error: {exc}")
-                        if isinstance(exc, ResourceFailed):
-                            self._final_status(bus, f"error: {exc}")
-                            await self._drain_status()
+                        self._final_status(bus, f"error: {exc}")
+                        await self._drain_status()
                         raise exc from None
                     if not self.machine.success and self.machine.outcome:
                         log.error("%s: %s", self.id, self.machine.outcome)
