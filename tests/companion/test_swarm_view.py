@@ -1,0 +1,112 @@
+"""The swarm view (companion/fly/swarm_view.py) on its own: statuses and states in, verdicts out,
+every time a parameter (no bus, no clock)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from companion.core.params import control_params
+from companion.fly.clocks import ClockOffsets
+from companion.fly.swarm_view import SwarmView
+from companion.mission import load_mission
+from companion.swarm.codec import StateMsg, StatusMsg
+
+DEMO = Path(__file__).resolve().parents[2] / "missions" / "demo.yaml"
+MISSION = load_mission(DEMO)
+
+
+@dataclass
+class Bus:
+    connected: bool = True
+    statuses: dict[str, StatusMsg] = field(default_factory=dict)
+    neighbours: dict[str, StateMsg] = field(default_factory=dict)
+
+
+def view(vid: str = "F1") -> SwarmView:
+    return SwarmView(
+        MISSION,
+        vid,
+        digest="d",
+        sources={"L", "F2"},
+        clocks=ClockOffsets(),
+        lost_grace_s=2.0,
+        neighbour_max_age_s=1.0,
+    )
+
+
+def state(vid: str, phase: str, seq: int = 1, t: float = 100.0) -> StateMsg:
+    return StateMsg(vid, seq, t, (0.0, 0.0, 15.0), (0.0, 0.0, 0.0), phase, True, False, None)
+
+
+def test_an_offline_vehicle_is_lost_after_the_grace_in_vehicle_and_wall_time() -> None:
+    v, bus = view(), Bus()
+    bus.statuses["L"] = StatusMsg("L", True, "go", 100.0)
+    assert v.observe_statuses(bus, 10.0, 100.0, wall_s=0.0) == []
+    bus.statuses["L"] = StatusMsg("L", False, "go", None, "lost")
+    assert v.observe_statuses(bus, 10.5, 100.5, wall_s=0.5) == []  # offline since here
+    assert v.observe_statuses(bus, 12.6, 102.6, wall_s=1.0) == [], "wall time: not yet"
+    assert v.observe_statuses(bus, 12.7, 102.7, wall_s=2.6) == [
+        ("vehicle_lost", {"vehicle": "L", "detail": "lost"})
+    ]
+    assert v.leader_lost
+    bus.statuses["L"] = StatusMsg("L", True, "go", 103.0)
+    assert v.observe_statuses(bus, 13.0, 103.0, wall_s=3.0) == [("vehicle_back", {"vehicle": "L"})]
+    assert not v.leader_lost
+
+
+def test_a_retained_offline_status_of_an_earlier_run_is_never_a_loss() -> None:
+    v, bus = view(), Bus()
+    bus.statuses["L"] = StatusMsg("L", False, "done", None, "exited: success")
+    for k in range(10):
+        assert v.observe_statuses(bus, 10.0 + k, 100.0 + k, wall_s=float(k)) == []
+    assert not v.lost
+
+
+def test_the_leader_phase_is_its_fresh_state_and_its_outcome_the_status() -> None:
+    v, bus = view(), Bus()
+    bus.statuses["L"] = StatusMsg("L", True, "assemble", 100.0)
+    assert v.leader(bus, 100.0) == ("assemble", False)
+    bus.neighbours["L"] = state("L", "go")
+    v.clocks.observe("L", 1, 100.0, 100.0, offset=False)
+    assert v.leader(bus, 100.5) == ("go", False), "the state's, while fresh"
+    assert v.leader(bus, 101.5) == ("assemble", False), "stale: the status'"
+    bus.neighbours["L"] = state("L", "hold", seq=2)
+    v.clocks.observe("L", 2, 101.0, 101.5, offset=False)
+    assert v.leader(bus, 101.6) == (None, False), "a hold state ahead of its status: wait"
+    bus.statuses["L"] = StatusMsg("L", True, "arrived", 101.6, detail="success")
+    assert v.leader(bus, 101.7)[1]
+
+
+def test_arrival_holds_for_the_settle_time_and_only_in_go() -> None:
+    v = view("L")
+    settle = MISSION.tolerances.settle_s
+    v.in_slot = True
+    assert not v.arrived(10.0, True, followers_in_slot=True)
+    assert not v.arrived(10.0 + settle / 2, True, followers_in_slot=True)
+    assert not v.arrived(10.0 + settle, True, followers_in_slot=False), "a follower left"
+    assert not v.arrived(11.0 + settle, True, followers_in_slot=True), "the clock starts over"
+    assert v.arrived(11.0 + 2 * settle, True, followers_in_slot=True)
+    assert not v.arrived(12.0 + 2 * settle, False, followers_in_slot=True)
+
+
+def test_a_silent_airborne_neighbour_is_a_ball_where_its_autopilot_takes_it() -> None:
+    v, bus = view(), Bus()
+    p = control_params(MISSION)
+    bus.neighbours["L"] = StateMsg(
+        "L", 7, 100.0, (10.0, 0.0, 15.0), (3.0, 0.0, 0.0), "go", True, False, None
+    )
+    bus.neighbours["F2"] = state("F2", "go")
+    v.clocks.observe("L", 7, 100.0, 100.0, offset=False)
+    v.clocks.observe("F2", 1, 100.0, 100.0, offset=False)
+    v.clocks.observe("F2", 2, 100.0, 103.0, offset=False)  # F2 keeps talking
+    balls = v.silent_balls(bus, 103.0, p, "px4")
+    assert balls is not None
+    centres, radii = balls
+    assert centres.shape == (1, 3) and centres[0][0] > 10.0, "coasted on from where it was"
+    assert radii[0] > MISSION.limits.vehicle_radius_m
+    bus.connected = False
+    assert v.silent_balls(bus, 103.0, p, "px4") is None, "our own outage: nobody is known lost"
+    assert np.isfinite(centres).all()
