@@ -5,7 +5,8 @@ negative up). What it does per mode, PX4's way (ArduCopter's names with ``flavou
 
 - disarmed: on the ground, still (booted in PX4 POSCTL / ArduCopter STABILIZE);
 - take-off (PX4 AUTO.TAKEOFF; ArduCopter GUIDED after NAV_TAKEOFF): climbs at ``climb_m_s``
-  to the altitude asked, then holds there (PX4: in AUTO.LOITER);
+  to the altitude asked, slowing down over the last metres, then holds there (PX4: in
+  AUTO.LOITER);
 - offboard (OFFBOARD / GUIDED): follows the last velocity + acceleration setpoint through a
   first-order velocity loop (``tau_s``); a setpoint older than ``setpoint_timeout_s`` makes it
   hold (PX4's COM_OF_LOSS_T failsafe, simplified); OFFBOARD is refused (TEMPORARILY_REJECTED)
@@ -147,7 +148,9 @@ class FakeVehicle:
         fl, v, q = self.modes, self.vel_ned_m_s, self.pos_ned_m
         brake = -v / self.tau_s
         if self._takeoff_z is not None:
-            acc = (np.array([0.0, 0.0, -self.climb_m_s]) - v) / self.tau_s
+            # climb at climb_m_s, slowing down over the last metres (1 s position time constant)
+            vz = -min(self.climb_m_s, max(q[2] - self._takeoff_z, 0.0) / 1.0)
+            acc = (np.array([0.0, 0.0, vz]) - v) / self.tau_s
             if q[2] <= self._takeoff_z + 0.05:
                 self._takeoff_z = None
                 self.landed_state = LANDED_IN_AIR
