@@ -1,7 +1,8 @@
 """Whole companions flown in-process: the real runtime over the shipped fakes (companion.testing:
 FakeVehicleLink, InMemoryBus, VirtualClock), no sockets, no broker, no wall clock. Each test
 is a mission from start-up on, in virtual time: a phase sequence, a lost leader, a take-off
-whose ACK is lost, a refused command, a hold that supersedes a running action, a NaN sample."""
+whose ACK is lost, a refused command, a hold that supersedes a running action, a NaN sample,
+a killed follower."""
 
 from __future__ import annotations
 
@@ -258,3 +259,24 @@ def test_a_nan_sample_is_dropped_and_counted_and_no_nan_setpoint_is_sent(tmp_pat
         assert comp.nonfinite_setpoints == 0
         assert comp.machine.outcome == "success"
     assert all_finite(sw), "no NaN setpoint ever reached the autopilot"
+
+
+def test_a_killed_follower_is_lost_and_the_others_arrive_without_it(tmp_path: Path) -> None:
+    m = tiny(tmp_path, three=True)
+    clock = VirtualClock()
+    sw = swarm(m, clock)
+
+    async def kill_f2() -> None:
+        await wait_until(lambda: sw.companions["F2"].machine.phase.value == "go", 60.0, "F2's go")
+        sw.bus.kill("F2")  # its broker connection dies: the broker publishes its will
+        sw.links["F2"].go_silent()
+
+    rc = fly(clock, sw, kill_f2)
+    assert rc["L"] == 0 and rc["F1"] == 0 and rc["F2"] == 1
+    for vid in ("L", "F1"):
+        assert sw.companions[vid].view.lost == {"F2"}, vid
+        assert sw.companions[vid].machine.outcome == "success", vid
+    retained = sw.bus.status("tiny", "F2")
+    assert retained is not None and retained.detail == "lost", "the will, not a final status"
+    lead = mission_position(m, sw, "L")
+    assert np.linalg.norm(lead - np.array(m.target_m)) < 1.5, lead
