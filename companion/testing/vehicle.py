@@ -9,8 +9,8 @@ negative up). What it does per mode, PX4's way (ArduCopter's names with ``flavou
   AUTO.LOITER);
 - offboard (OFFBOARD / GUIDED): follows the last velocity + acceleration setpoint through a
   first-order velocity loop (``tau_s``); a setpoint older than ``setpoint_timeout_s`` makes it
-  hold (PX4's COM_OF_LOSS_T failsafe, simplified); OFFBOARD is refused (TEMPORARILY_REJECTED)
-  unless setpoints are streaming;
+  hold (PX4's COM_OF_LOSS_T failsafe, simplified; ArduCopter brakes and stays in GUIDED);
+  PX4 refuses OFFBOARD (TEMPORARILY_REJECTED) unless setpoints are streaming;
 - hold (AUTO.LOITER / BRAKE): brakes to a stop;
 - land (AUTO.LAND / LAND): brakes horizontally, descends at ``descent_m_s``, disarms on touch-down;
 - rtl (AUTO.RTL / RTL): flies back above its boot point at ``rtl_m_s``, then lands.
