@@ -414,6 +414,9 @@ def run_one(job: tuple[Scenario, str, str | None, bool, list[str]]) -> dict[str,
         "final_tracking_error_m",
         "max_tracking_error_m",
         "path_length_ratio",
+        "shortest_path_m",
+        "path_ratio_vs_shortest",
+        "strict_reached",
         "escape_activations",
         "escape_duration_s",
         "obstructed_slots",
@@ -441,6 +444,7 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]
         for method in METHODS:
             sel = [r for r in rows if r["method"] == method and fam in ("all", r["family"])]
             times = [r["time_to_goal_s"] for r in sel if r["reached"]]
+            vs = sorted(r["path_ratio_vs_shortest"] for r in sel if r["path_ratio_vs_shortest"])
             n = len(sel)
             table[fam][method] = {
                 "runs": n,
@@ -450,8 +454,18 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]
                 "collisions": sum(r["collisions"] for r in sel),
                 "success_rate": sum(r["success"] for r in sel) / n if n else None,
                 "mean_time_to_goal_s": sum(times) / len(times) if times else None,
+                "strict": sum(bool(r["success"] and r["strict_reached"]) for r in sel),
+                # leader path / lone-vehicle shortest path (companion/core/shortest.py)
+                "median_path_vs_shortest": _median(vs),
             }
     return table
+
+
+def _median(x: list[float]) -> float | None:
+    if not x:
+        return None
+    k = len(x) // 2
+    return x[k] if len(x) % 2 else 0.5 * (x[k - 1] + x[k])
 
 
 def print_table(table: dict[str, dict[str, dict[str, Any]]]) -> None:
@@ -465,6 +479,7 @@ def print_table(table: dict[str, dict[str, dict[str, Any]]]) -> None:
         t.add_column(f"{method}: success", justify="right")
         t.add_column("coll.", justify="right")
         t.add_column("mean t", justify="right")
+        t.add_column("vs sp", justify="right")
     last = list(table)[-2] if len(table) > 1 else None
     for fam, by in table.items():
         cells = [fam, str(by[METHODS[0]]["runs"])]
@@ -476,10 +491,14 @@ def print_table(table: dict[str, dict[str, dict[str, Any]]]) -> None:
                 f"{m['success']}/{m['runs']} {100 * rate:3.0f}%" if rate is not None else "-",
                 str(m["with_collision"]),
                 f"{mean_t:.1f} s" if mean_t else "-",
+                _fmt(m["median_path_vs_shortest"], 3),
             ]
         t.add_row(*cells, end_section=fam == last)
-    Console(width=110).print(t)
-    print("coll. = runs with at least one collision; mean t = mean time to goal of reached runs")
+    Console(width=130).print(t)
+    print(
+        "coll. = runs with at least one collision; mean t = mean time to goal of reached runs; "
+        "vs sp = median leader path / lone-vehicle shortest path"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -553,6 +572,7 @@ def _progress(row: dict[str, Any]) -> None:
         f"dist={row['final_distance_to_target_m']:.1f} esc={row['escape_activations']} "
         f"slot_clear={_fmt(row['final_slot_clearance_m'])} "
         f"err={_fmt(row['final_tracking_error_m'])} "
+        f"path={_fmt(row['path_length_ratio'], 3)} vs_sp={_fmt(row['path_ratio_vs_shortest'], 3)} "
         f"obstructed={','.join(row['obstructed_slots'] or []) or '-'} "
         f"wall={row['wall_time_s']:.2f}s",
         file=sys.stderr,
@@ -560,8 +580,8 @@ def _progress(row: dict[str, Any]) -> None:
     )
 
 
-def _fmt(x: float | None) -> str:
-    return "-" if x is None else f"{x:.1f}"
+def _fmt(x: float | None, digits: int = 1) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
 
 
 if __name__ == "__main__":

@@ -247,6 +247,23 @@ def arrival_index(t_s: FloatArray, mask: BoolArray, hold_s: float = 0.0) -> int 
     return None
 
 
+def _shortest_m(start: FloatArray, scene: Scene) -> float | None:
+    """The lone-vehicle shortest path from ``start`` to the target [m]: a point outside every
+    ball grown by twice the vehicle radius (its own radius plus as much clearance), None when
+    the start is unknown or there is no way (companion.core.shortest)."""
+    if not np.all(np.isfinite(start)):
+        return None
+    from companion.core.shortest import shortest_path_length_m
+
+    return shortest_path_length_m(
+        start,
+        scene.target_m,
+        scene.obstacle_centres_m,
+        scene.obstacle_radii_m,
+        inflate_m=2.0 * scene.vehicle_radius_m,
+    )
+
+
 def _nan_to_none(x: float) -> float | None:
     return None if not np.isfinite(x) else float(x)
 
@@ -296,6 +313,11 @@ def compute_summary(
     out["path_length_m"] = length
     out["straight_line_m"] = straight
     out["path_length_ratio"] = length / straight if straight > 1e-9 else None
+    shortest = _shortest_m(q[0, lead], scene)
+    out["shortest_path_m"] = shortest
+    out["path_ratio_vs_shortest"] = (
+        length / shortest if shortest is not None and shortest > 1e-9 else None
+    )
     out["final_distance_to_target_m"] = float(np.linalg.norm(q[-1, lead] - scene.target_m))
     out["final_leader_speed_m_s"] = float(np.linalg.norm(tr.v_m_s[-1, lead]))
 

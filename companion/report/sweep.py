@@ -32,6 +32,7 @@ ROW_KEYS = (
     "min_separation_m",
     "min_clearance_m",
     "path_length_ratio",
+    "path_ratio_vs_shortest",
     "time_to_goal_s",
     "final_distance_to_target_m",
     "max_tracking_error_m",
@@ -189,6 +190,7 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         ok = [r for r in sel if r["success"]]
         reached = [r for r in sel if r["reached"]]
         p50, p90 = _percentiles([r["path_length_ratio"] for r in reached], (50, 90))
+        s50 = _percentiles([r["path_ratio_vs_shortest"] for r in reached], (50,))[0]
         e50, e90 = _percentiles([r["max_tracking_error_m"] for r in sel], (50, 90))
         t50 = _percentiles([r["time_to_goal_s"] for r in reached], (50,))[0]
         stops: dict[str, int] = {}
@@ -207,6 +209,7 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "collisions": sum(int(r["collisions"] or 0) for r in sel),
                 "path_ratio_p50": p50,
                 "path_ratio_p90": p90,
+                "path_vs_shortest_p50": s50,
                 "max_tracking_error_p50_m": e50,
                 "max_tracking_error_p90_m": e90,
                 "time_to_goal_p50_s": t50,

@@ -249,3 +249,24 @@ def test_pruned_pair_scan_matches_brute_force() -> None:
     assert events > 0
     assert s["collisions_vehicle"] == events
     assert s["min_separation_m"] == pytest.approx(float(np.nanmin(sep)))
+
+
+def test_path_ratio_vs_the_lone_vehicle_shortest_path() -> None:
+    # no obstacle: the shortest path is the straight line, both ratios agree
+    pts = np.array([[0, 0, 0], [3, 0, 0], [3, 4, 0], [3, 4, 12]], dtype=float)
+    s = compute_summary(make_trajectory(pts[:, None, :]), _scene(target_m=pts[-1]))
+    assert s["shortest_path_m"] == pytest.approx(13.0)
+    assert s["path_ratio_vs_shortest"] == pytest.approx(19.0 / 13.0)
+    # a ball of radius 4 (grown by 2 x 0.5 m) centred on a 40 m line: two tangents and an arc
+    q = np.array([[0.0, 0.0, 0.0], [20.0, 8.0, 0.0], [40.0, 0.0, 0.0]])
+    scene = _scene(
+        target_m=q[-1],
+        obstacle_centres_m=np.array([[20.0, 0.0, 0.0]]),
+        obstacle_radii_m=np.array([4.0]),
+        vehicle_radius_m=0.5,
+    )
+    s = compute_summary(make_trajectory(q[:, None, :]), scene)
+    a, d = 5.0, 20.0
+    exact = 2.0 * np.sqrt(d * d - a * a) + a * (np.pi - 2.0 * np.arccos(a / d))
+    assert s["shortest_path_m"] == pytest.approx(exact, rel=2e-3)
+    assert s["path_ratio_vs_shortest"] == pytest.approx(s["path_length_m"] / exact, rel=2e-3)
