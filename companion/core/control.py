@@ -7,6 +7,7 @@ and the neighbours it has heard from marked present (absent rows may hold anythi
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -22,6 +23,7 @@ from companion.core.forces import (
     mission_repulsion,
     saturate,
 )
+from companion.core.guide import guide_step
 from companion.core.types import (
     BoolArray,
     ControlOutput,
@@ -130,7 +132,14 @@ def control_step(
         q = np.where(pres[:, None], q, 0.0)
         v = np.where(pres[:, None], v, 0.0)
     goal = goals(p, q, pres)
-    f_a = attraction(q, goal, p.k_t, p.d_star_m)
+    guide = None
+    if p.escape.enabled and p.escape.guide and pres[p.leader]:
+        guide = guide_step(p, q[p.leader], t_s, escape.guide_m, escape.guide_planned_s)
+        pull = goal.copy()
+        pull[p.leader] = guide[0]
+        f_a = attraction(q, pull, p.k_t, p.d_star_m)
+    else:
+        f_a = attraction(q, goal, p.k_t, p.d_star_m)
     f_r, _, clearance = _repulse(
         p,
         q,
@@ -171,6 +180,8 @@ def control_step(
         q=q,
         held=_held(p, q, goal, pres),
     )
+    if guide is not None:  # (update_escape's state starts without a guide)
+        esc = dataclasses.replace(esc, guide_m=guide[1], guide_planned_s=guide[2])
     u = saturate(f_cons + f_e + f_d, p.a_max_m_s2)
     if not all_in:
         absent = ~pres

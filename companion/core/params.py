@@ -18,6 +18,8 @@ from companion.core.grid import build_grid
 from companion.core.types import ControlParams, EscapeParams, FloatArray
 from companion.mission.schema import Mission
 
+GUIDE_FLOOR_M = 2.0  # without a geofence the guide stays this high (ENU z) [m]
+
 
 def _frozen(a: FloatArray) -> FloatArray:
     a = np.ascontiguousarray(a, dtype=float)
@@ -52,6 +54,11 @@ def control_params(
     # within d* of the target the leader holds it by attraction alone (the formation's pull has
     # faded, GNRON keeps the target an equilibrium): an escape there only sends it off on a loop
     tol[mission.leader_index] = max(tol_.goal_radius_m, g.d_star_m)
+    box_lo: tuple[float, float, float] = (-np.inf, -np.inf, GUIDE_FLOOR_M)
+    box_hi: tuple[float, float, float] = (np.inf, np.inf, np.inf)
+    if lim.geofence is not None:
+        lo, hi = lim.geofence.min_m, lim.geofence.max_m
+        box_lo, box_hi = (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
     everyone = np.ones(n, dtype=bool)
     everyone.setflags(write=False)
     lead_mask = np.zeros(n, dtype=bool)
@@ -114,6 +121,13 @@ def control_params(
             relax_beyond_m=g.d_star_m,
             memory_radius_m=esc.memory_radius_m,
             max_repeats=esc.max_repeats,
+            guide=esc.guide,
+            guide_clearance_m=esc.guide_clearance_m,
+            guide_lookahead_m=esc.guide_lookahead_m,
+            guide_replan_m=esc.guide_replan_m,
+            guide_replan_s=esc.guide_replan_s,
+            guide_box_min_m=box_lo,
+            guide_box_max_m=box_hi,
         ),
         trigger_min_m=_frozen(tol),
         all_present=everyone,

@@ -48,6 +48,14 @@ class EscapeParams:
     relax_beyond_m: float  # a stuck leader relaxes the followers' trigger only this far out [m]
     memory_radius_m: float  # activations that start this close count as the same place [m]
     max_repeats: int  # ... and at most this many start at one place (per vehicle)
+    guide: bool = False  # the leader follows the lone-vehicle shortest path (core/guide.py)
+    guide_clearance_m: float = 0.0  # off the balls, beyond vehicle radius + half width [m]
+    guide_lookahead_m: float = 12.0  # the leader is pulled this far along it [m]
+    guide_replan_m: float = 10.0  # planned again when the leader is farther off it [m] ...
+    guide_replan_s: float = 2.0  # ... at most this often [s]
+    # the guide stays in this box (the geofence; else above 2 m) [m]
+    guide_box_min_m: tuple[float, float, float] = (-np.inf, -np.inf, 2.0)
+    guide_box_max_m: tuple[float, float, float] = (np.inf, np.inf, np.inf)
 
 
 @dataclass(frozen=True, slots=True)
@@ -136,6 +144,8 @@ class EscapeState:
     no_progress:        verdict of the last complete window
     starts_m:           (N, K, 3) where each vehicle was when its activations started [m]
                         (NaN rows unused; K grows with the activations; (0, 0, 3) before any)
+    guide_m:            (K, 3) the leader's guide (escape.guide; (0, 3) before it is planned)
+    guide_planned_s:    when it was planned [s]
     """
 
     active: BoolArray
@@ -149,6 +159,8 @@ class EscapeState:
     window_ref_m: FloatArray
     no_progress: BoolArray
     starts_m: FloatArray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    guide_m: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    guide_planned_s: float = -np.inf
 
     @classmethod
     def initial(cls, n: int, t_s: float = 0.0) -> EscapeState:

@@ -242,6 +242,12 @@ class Escape(_Model):
     # remembered escapes: no activation within memory_radius_m of max_repeats earlier ones
     memory_radius_m: NonNegNum = 10.0  # [m]; 0 forgets
     max_repeats: Count = 3
+    # the leader follows the lone-vehicle shortest path (companion/core/guide.py)
+    guide: bool = False
+    guide_clearance_m: NonNegNum = 0.0  # [m] off the balls, beyond vehicle radius + half width
+    guide_lookahead_m: PosNum = 12.0  # [m] along the path
+    guide_replan_m: PosNum = 10.0  # [m] off the path: planned again ...
+    guide_replan_s: PosNum = 2.0  # [s] ... at most this often
 
     @model_validator(mode="before")
     @classmethod
