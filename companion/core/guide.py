@@ -1,17 +1,19 @@
-"""The leader's guide (``escape.guide``): the attraction pulls toward a point a little way along
-the lone-vehicle shortest path to the target instead of straight at the target.
+"""The leader's guide (``escape.guide``; EscapeParams.guide_*): the attraction pulls toward a
+point a little way along the lone-vehicle shortest path to the target, not straight at it.
 
 The rotating field gets a formation out of a trap once it is stuck in it; the guide keeps the
 leader from flying into it (a cup opening toward it, a wall across the line: the straight pull
 leads in and the way out is long). The path (companion.core.shortest, the graph stage only: it
 is a direction to follow, not a length to report) is planned from the leader's position round
 the balls grown by the vehicle radius, ``guide_clearance_m`` and the formation's half width
-across its heading (a leader that passes a wall as closely as a lone vehicle would leaves its
-wing on the wall), inside the geofence (without one: above 2 m, not under the field), and planned again when the
-leader is more than ``guide_replan_m`` off it or cannot see the point it is pulled to, at most
-once per ``guide_replan_s``; while the pull point is hidden round a bend the leader is pulled
-to the end of its leg instead. Within ``guide_lookahead_m`` of the target along the path the pull
-is the target's own: arrival, GNRON and the repulsion are unchanged. Only the leader is guided;
+across its heading, at most ``guide_half_width_max_m`` (a leader that passes a wall as closely
+as a lone vehicle would leaves its wing on the wall; a wide formation grown by all of it finds
+every gap closed and goes round whole fields, while its followers can squeeze through), inside
+the geofence (without one: above 2 m, not under the field), and planned again when the leader
+is more than ``guide_replan_m`` off it or cannot see the point it is pulled to, at most once
+per ``guide_replan_s``; while the pull point is hidden round a bend the leader is pulled to the
+end of its leg instead. Within ``guide_lookahead_m`` of the target along the path the pull is
+the target's own: arrival, GNRON and the repulsion are unchanged. Only the leader is guided;
 the followers keep their slots (DESIGN.md section 3).
 """
 
@@ -62,7 +64,9 @@ def plan(p: ControlParams, q: FloatArray) -> FloatArray:
         target,
         p.centers_m,
         p.radii_m,
-        inflate_m=p.vehicle_radius_m + p.escape.guide_clearance_m + half_width_m(p),
+        inflate_m=p.vehicle_radius_m
+        + p.escape.guide_clearance_m
+        + min(half_width_m(p), p.escape.guide_half_width_max_m),
         refine=False,
         box_m=(np.array(p.escape.guide_box_min_m), np.array(p.escape.guide_box_max_m)),
     )

@@ -53,6 +53,7 @@ class EscapeParams:
     guide_lookahead_m: float = 12.0  # the leader is pulled this far along it [m]
     guide_replan_m: float = 10.0  # planned again when the leader is farther off it [m] ...
     guide_replan_s: float = 2.0  # ... at most this often [s]
+    guide_half_width_max_m: float = 12.0  # the half width counted, at most [m]
     # the guide stays in this box (the geofence; else above 2 m) [m]
     guide_box_min_m: tuple[float, float, float] = (-np.inf, -np.inf, 2.0)
     guide_box_max_m: tuple[float, float, float] = (np.inf, np.inf, np.inf)

@@ -223,6 +223,23 @@ class Limits(_Model):
     geofence: Geofence | None = None
 
 
+class Guide(_Model):
+    """The leader follows the lone-vehicle shortest path (companion/core/guide.py)."""
+
+    enabled: bool = False
+    clearance_m: NonNegNum = 0.0  # [m] off the balls, beyond vehicle radius + half width
+    lookahead_m: PosNum = 12.0  # [m] along the path
+    replan_m: PosNum = 10.0  # [m] off the path: planned again ...
+    replan_s: PosNum = 2.0  # [s] ... at most this often
+    # [m] the formation's half width counted in the growth, at most (null: all of it)
+    half_width_max_m: NonNegNum | None = 12.0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _bool_is_enabled(cls, data: object) -> object:
+        return {"enabled": data} if isinstance(data, bool) else data
+
+
 class Escape(_Model):
     """The local-minimum escape: ``none`` is traditional APF, ``rotating`` the paper's IAPF."""
 
@@ -242,12 +259,7 @@ class Escape(_Model):
     # remembered escapes: no activation within memory_radius_m of max_repeats earlier ones
     memory_radius_m: NonNegNum = 10.0  # [m]; 0 forgets
     max_repeats: Count = 3
-    # the leader follows the lone-vehicle shortest path (companion/core/guide.py)
-    guide: bool = False
-    guide_clearance_m: NonNegNum = 0.0  # [m] off the balls, beyond vehicle radius + half width
-    guide_lookahead_m: PosNum = 12.0  # [m] along the path
-    guide_replan_m: PosNum = 10.0  # [m] off the path: planned again ...
-    guide_replan_s: PosNum = 2.0  # [s] ... at most this often
+    guide: Guide = Guide()  # ``guide: true`` is short for ``guide: {enabled: true}``
 
     @model_validator(mode="before")
     @classmethod

@@ -43,6 +43,22 @@ def test_the_guide_keeps_the_formation_half_width_off_the_balls() -> None:
     assert np.linalg.norm(legs - c, axis=1).min() >= grown * (1.0 - 1e-6)
 
 
+def test_a_wide_formation_counts_at_most_guide_half_width_max_m() -> None:
+    m = make_mission(
+        vehicles=[{"id": "L", "start_m": [0.0, 0.0, 30.0]}],
+        formation={"lattice": {"shape": "triangular", "count": 20, "side_m": 10.0}},
+        escape={"method": "rotating", "guide": True},
+    )
+    p = control_params(m)
+    assert half_width_m(p) == pytest.approx(25.0)  # the fifth row: 5 of 6, +-25 m
+    assert p.escape.guide_half_width_max_m == 12.0
+    path = plan(p, np.array([0.0, 0.0, 30.0]))
+    s = np.linspace(0.0, 1.0, 400)[:, None]
+    legs = np.concatenate([a + s * (b - a) for a, b in zip(path[:-1], path[1:], strict=True)])
+    gap = np.linalg.norm(legs - p.centers_m[0], axis=1).min() - p.radii_m[0] - 0.5
+    assert 12.0 * (1.0 - 1e-6) <= gap < 25.0 * 0.8  # grown by 12 m, not by 25
+
+
 def test_without_a_geofence_the_guide_stays_above_the_floor() -> None:
     # a broad row of balls 5 m apart right above the line: under their seams would be
     # shortest, but below the 2 m floor
