@@ -12,6 +12,7 @@ wall clock ``wall_s``, and acts on the answers; nothing here sleeps, sends or re
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections.abc import Iterable, Mapping
 from typing import Protocol
 
@@ -36,6 +37,9 @@ AIRBORNE_PHASES = frozenset(
 ) | {Phase.PAUSED.value, Phase.RTL.value}
 # a vehicle whose status shows one of these during the swarm's start-up has ended its mission
 ENDED_PHASES = frozenset({"failed", "hold", "land", "rtl", "done"})
+#: the detail of a vehicle that ended its start-up because another did: every vehicle then
+#: names the one whose start-up failed first, whichever of the two statuses it saw first
+_CHAINED = re.compile(r"^refused to start: (\S+ ended its start-up \(.*\))$")
 
 #: What the view reports happened (event kind, fields), for the runtime to log.
 Event = tuple[str, dict[str, object]]
@@ -311,6 +315,9 @@ class SwarmView:
                 )
             if seen and su is not None and (su.phase in ENDED_PHASES or vid in self.lost):
                 why = su.detail or su.phase
+                root = _CHAINED.match(why)
+                if root is not None:  # it ended for a third vehicle: name that one, as it did
+                    return False, "", root[1]
                 return False, "", f"{vid} ended its start-up ({why})"
             if su is None or not su.online:
                 waiting.append(f"{vid} offline")

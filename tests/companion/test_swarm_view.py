@@ -110,3 +110,20 @@ def test_a_silent_airborne_neighbour_is_a_ball_where_its_autopilot_takes_it() ->
     bus.connected = False
     assert v.silent_balls(bus, 103.0, p, "px4") is None, "our own outage: nobody is known lost"
     assert np.isfinite(centres).all()
+
+
+def test_a_start_up_ended_for_a_third_vehicle_names_that_vehicle() -> None:
+    """F2 landed because L was lost in its take-off: F1 names L, as F2 did, whichever status
+    it saw first, so every vehicle of the swarm reports the same cause."""
+    v, bus = view(), Bus()
+    for vid in ("L", "F2"):
+        bus.statuses[vid] = StatusMsg(vid, True, "takeoff", 100.0)
+    v.observe_statuses(bus, 10.0, 100.0, wall_s=0.0)
+    bus.statuses["F2"] = StatusMsg(
+        "F2", True, "land", 101.0, "refused to start: L ended its start-up (lost)"
+    )
+    assert v.gate(bus, 101.0, "mqtt://b") == (False, "", "L ended its start-up (lost)")
+    bus.statuses["F2"] = StatusMsg("F2", True, "land", 101.0, "refused to start: F2 is 3.2 m off")
+    assert v.gate(bus, 101.0, "mqtt://b") == (
+        False, "", "F2 ended its start-up (refused to start: F2 is 3.2 m off)"
+    )  # fmt: skip
