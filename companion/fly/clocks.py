@@ -26,10 +26,10 @@ dropped as stale because its clock differs (nor kept because its clock runs ahea
 
 from __future__ import annotations
 
+import bisect
+import math
 from collections import deque
 from dataclasses import dataclass, field
-
-import numpy as np
 
 
 @dataclass
@@ -37,7 +37,21 @@ class _Track:
     seq: int = -1
     seen_s: float = -float("inf")  # our clock when the newest message was first seen
     samples: deque[tuple[float, float]] = field(default_factory=deque)  # (now, now - t_msg)
+    ordered: list[float] = field(default_factory=list)  # the samples' now - t_msg, sorted
     offset_s: float = 0.0
+
+
+def quantile_sorted(ordered: list[float], q: float) -> float:
+    """``numpy.quantile(ordered, q)`` (its default, linear method, the same float operations)
+    of a sorted, non-empty list: O(1) instead of a copy and a partition per message."""
+    n = len(ordered)
+    virtual = (n - 1) * q
+    lo = math.floor(virtual)
+    hi = min(lo + 1, n - 1)
+    gamma = virtual - lo
+    a, b = ordered[lo], ordered[hi]
+    diff = b - a
+    return b - diff * (1 - gamma) if gamma >= 0.5 else a + diff * gamma
 
 
 @dataclass
@@ -69,11 +83,14 @@ class ClockOffsets:
         refused as stamped too far ahead, so a neighbour whose clock runs seconds ahead is
         learnt instead of refused for ever. True as ``observe``."""
         tr = self._tracks.setdefault(vehicle_id, _Track())
-        tr.samples.append((now_s, now_s - t_msg_s))
+        delay = now_s - t_msg_s
+        tr.samples.append((now_s, delay))
+        bisect.insort(tr.ordered, delay)
         while tr.samples and tr.samples[0][0] < now_s - self.window_s:
-            tr.samples.popleft()
+            _, old = tr.samples.popleft()
+            del tr.ordered[bisect.bisect_left(tr.ordered, old)]
         was = abs(tr.offset_s) > self.resolvable_s
-        tr.offset_s = float(np.quantile([d for _, d in tr.samples], self.quantile))
+        tr.offset_s = quantile_sorted(tr.ordered, self.quantile)
         return was != (abs(tr.offset_s) > self.resolvable_s)
 
     def offset(self, vehicle_id: str) -> float:

@@ -48,6 +48,21 @@ def test_a_neighbour_one_second_behind_is_measured_and_moved_onto_our_clock() ->
     assert clocks.observe("F1", 49, 0.0, 2000.0) is False, "the same message is not a new sample"
 
 
+def test_the_offset_is_numpys_quantile_over_the_window() -> None:
+    """The sorted window gives numpy.quantile's value exactly (it used to call it per message)."""
+    rng = np.random.default_rng(7)
+    clocks = ClockOffsets(window_s=2.0)
+    window: list[tuple[float, float]] = []
+    now = 50.0
+    for _ in range(600):
+        now += float(rng.exponential(0.04))
+        delay = float(rng.choice([0.0, 0.02, 0.3])) + float(rng.normal(0.0, 0.05))
+        t_msg = now - delay
+        clocks.observe_offset("F1", t_msg, now)
+        window = [(t, d) for t, d in [*window, (now, now - t_msg)] if t >= now - 2.0]
+        assert clocks.offset("F1") == float(np.quantile([d for _, d in window], 0.1))
+
+
 def test_receipts_count_even_before_offsets_can_be_measured() -> None:
     clocks = ClockOffsets()
     clocks.observe("F1", 1, 5.0, 7.0, offset=False)  # our clock not on UNIX time yet
