@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 
 from companion.core import arrival
+from companion.core.neighbourhood import listen_radius_m
 from companion.core.params import control_params
 from companion.errors import (
     CommandRejected,
@@ -373,7 +374,9 @@ class Companion:
             interrupted = False  # Ctrl-C / SIGTERM: the end event says so, not "no outcome"
             bus = SwarmBus(self.broker, topics, self.id, self.sources, auth=self.auth,
                            future_limit=self._future_limit, on_stamp=self._on_stamp,
-                           vehicles=self.ids)  # fmt: skip
+                           vehicles=self.ids,
+                           # and every vehicle near enough to avoid, whatever the graph
+                           near_m=listen_radius_m(self.params))  # fmt: skip
             try:
                 async with (
                     bus,

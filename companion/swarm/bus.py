@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 from collections.abc import Callable, Iterable
 from types import TracebackType
 from typing import Any, Self
 
 import aiomqtt
+import paho.mqtt.client as paho
 
+from companion.core.neighbourhood import near_vehicles
 from companion.errors import BusFailed, MalformedMessage
 from companion.security.envelope import BusAuth
 from companion.security.keys import OPERATOR
@@ -30,12 +33,40 @@ DROP_REASONS = (
 )  # fmt: skip
 
 
+#: how often the vehicles to listen to beyond the graph are looked at again [s]
+NEAR_PERIOD_S = 0.25
+
+
+class _Client(aiomqtt.Client):
+    """aiomqtt's client, each incoming message handed to ``deliver`` as paho reads it (in the
+    event loop): aiomqtt's message iterator costs two tasks and an ``asyncio.wait`` per
+    message, most of a companion's bus CPU. A message ``deliver`` raises on goes the iterator's
+    way, so the error is raised in the bus loop as before; and were ``_on_message`` no longer
+    aiomqtt's paho callback, every message would go that way (the same, slower)."""
+
+    deliver: Callable[[str, bytes | bytearray], None] | None = None
+
+    def _on_message(self, client: paho.Client, userdata: Any, message: paho.MQTTMessage) -> None:
+        deliver = self.deliver
+        if deliver is not None:
+            try:
+                deliver(message.topic, message.payload)
+                return
+            except Exception:  # re-raised in the bus loop, from the iterator
+                pass
+        super()._on_message(client, userdata, message)
+
+
 class SwarmBus:
     """One vehicle's view of the swarm bus.
 
     Publishes this vehicle's state (latest value wins) and a retained status whose last-will
-    says offline; subscribes to the states of ``state_sources`` only (its graph neighbours and
-    the leader), to every vehicle's status and to the command topic. The connection is
+    says offline; subscribes to the states of ``state_sources`` (its graph neighbours and the
+    leader), to every vehicle's status and to the command topic. With ``near_m`` it also
+    takes the states of every other vehicle within ``near_m`` of its own newest state (judged
+    on their states while it takes them, else on the position in their status, which it sends
+    with its own: core/neighbourhood.py), the ones it has to avoid whatever the graph; a
+    vehicle it lets go (farther than ``KEEP_FACTOR`` x ``near_m``) leaves ``neighbours``. The connection is
     re-established with exponential backoff whenever the broker goes away. Malformed, stale and
     out-of-order messages are dropped and counted, never raised.
 
@@ -63,6 +94,7 @@ class SwarmBus:
         future_limit: Callable[[str], float | None] | None = None,
         on_stamp: Callable[[str, float], None] | None = None,
         vehicles: Iterable[str] | None = None,
+        near_m: float | None = None,
     ) -> None:
         self._broker = broker
         self._topics = topics
@@ -76,6 +108,8 @@ class SwarmBus:
         self._future_limit = future_limit
         self._on_stamp = on_stamp
         self._vehicles = None if vehicles is None else frozenset(vehicles)
+        self._near_m = near_m if near_m is not None and near_m > 0.0 else None
+        self.near: set[str] = set()  # the vehicles beyond the sources whose states it takes
         self._entered = False
         self._task: asyncio.Task[None] | None = None
         self._tg: asyncio.TaskGroup | None = None
@@ -236,7 +270,7 @@ class SwarmBus:
                 retain=True,
             )
             try:
-                async with aiomqtt.Client(
+                async with _Client(
                     self._broker.host,
                     self._broker.port,
                     identifier=self._client_id,
@@ -248,6 +282,8 @@ class SwarmBus:
                     timeout=2.0,
                 ) as client:
                     self._client = client
+                    self.near = set()
+                    client.deliver = self._deliver
                     await client.subscribe(self._topics.all_status, qos=1)
                     await client.subscribe(self._topics.cmd, qos=1)
                     for vid in sorted(self._sources):
@@ -260,6 +296,8 @@ class SwarmBus:
                     async with asyncio.TaskGroup() as tg:
                         tg.create_task(self._publisher(client))
                         tg.create_task(self._status_publisher(client))
+                        if self._near_m is not None:
+                            tg.create_task(self._near_keeper(client, self._near_m))
                         async for message in client.messages:
                             self._on_message(str(message.topic), message.payload)
             except* aiomqtt.MqttError as eg:
@@ -291,10 +329,42 @@ class SwarmBus:
         while True:
             await self._status_dirty.wait()
             self._status_dirty.clear()
-            body = codec.status_body(self._status)
+            status, own = self._status, self._out_state
+            if status.online and own is not None and status.q_m is None:
+                status = dataclasses.replace(status, q_m=own.q_m)
+            body = codec.status_body(status)
             await client.publish(topic, self._seal(topic, body), qos=1, retain=True)
             if not self._status_dirty.is_set():
                 self._status_sent.set()
+
+    async def _near_keeper(self, client: aiomqtt.Client, radius_m: float) -> None:
+        """Take the states of the vehicles within ``radius_m`` beyond the sources, and let go
+        of those that went away (``near_vehicles``), every NEAR_PERIOD_S."""
+        while True:
+            await asyncio.sleep(NEAR_PERIOD_S)
+            own = self._out_state
+            if own is None:
+                continue
+            positions = {}
+            for vid, su in self.statuses.items():
+                if vid == self._id or vid in self._sources:
+                    continue
+                st = self.neighbours.get(vid) if vid in self.near else None
+                pos = st.q_m if st is not None else su.q_m
+                if pos is not None:
+                    positions[vid] = pos
+            want = near_vehicles(own.q_m, positions, radius_m, self.near)
+            for vid in sorted(want - self.near):
+                await client.subscribe(self._topics.state(vid), qos=0)
+                self.near.add(vid)
+            for vid in sorted(self.near - want):
+                self.near.discard(vid)  # its states in flight are now unexpected
+                self.neighbours.pop(vid, None)
+                self._stale.discard(vid)
+                await client.unsubscribe(self._topics.state(vid))
+
+    def _deliver(self, topic: str, payload: bytes | bytearray) -> None:
+        self._on_message(topic, payload)
 
     def _load(self, topic: str, key_id: str, payload: bytes, kind: str) -> dict[str, Any]:
         if self._auth is None:
@@ -340,8 +410,8 @@ class SwarmBus:
             log.debug("%s: dropped message on %s (%s): %s", self._id, topic, exc.reason, exc)
 
     def _on_state(self, topic: str, vid: str, payload: bytes) -> None:
-        if vid not in self._sources:
-            self.counters["unexpected"] += 1  # e.g. our own state, or a non-neighbour's
+        if vid not in self._sources and vid not in self.near:
+            self.counters["unexpected"] += 1  # e.g. our own state, or a far vehicle's
             return
         st = codec.state_from(self._load(topic, vid, payload, "state"))
         if st.vehicle_id != vid:

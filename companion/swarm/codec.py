@@ -74,6 +74,9 @@ class StatusMsg:
     # own pre-arm checks (GPS, home, estimator, start position)
     digest: str = ""
     healthy: bool = False
+    # where the sender was (mission ENU [m], its newest state's position when the status was
+    # sent; None before it had one): whom to listen to beyond the graph (core.neighbourhood)
+    q_m: Vec3 | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,6 +142,8 @@ def status_body(m: StatusMsg) -> dict[str, Any]:
     body["obstructed"] = m.obstructed
     body["digest"] = m.digest
     body["healthy"] = m.healthy
+    if m.q_m is not None:
+        body["q"] = _vec(m.q_m)
     return body
 
 
@@ -310,6 +315,7 @@ def status_from(obj: dict[str, Any]) -> StatusMsg:
         obstructed=_bool(obj, "obstructed") if "obstructed" in obj else False,
         digest=_digest(obj),
         healthy=_bool(obj, "healthy") if "healthy" in obj else False,
+        q_m=_vec3(obj, "q", optional=True),
     )
 
 

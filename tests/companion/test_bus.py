@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import os
 import signal
 import sys
@@ -71,6 +72,43 @@ async def test_bus_over_mosquitto(mosquitto: Mosquitto) -> None:
 
 async def test_bus_over_the_embedded_broker(amqtt_broker: str) -> None:
     await exchange(amqtt_broker)
+
+
+async def test_a_bus_takes_the_states_of_near_vehicles_whatever_the_graph(
+    mosquitto: Mosquitto,
+) -> None:
+    """Issue 11 item 5: F1 (graph neighbour L only) takes F2's states while F2 is within its
+    near radius (F2's status says where it is), and lets go of them once F2 is far."""
+    b = parse_broker_url(mosquitto.url)
+    async with (
+        SwarmBus(b, TOPICS, "F1", ["L"], near_m=30.0) as f1,
+        SwarmBus(b, TOPICS, "F2", ["L"]) as f2,
+    ):
+        assert await f1.wait_connected(10.0) and await f2.wait_connected(10.0)
+        t, x = 300.0, 10.0
+
+        def f2_flies() -> None:
+            nonlocal t
+            t += 0.1
+            f1.publish_state(dataclasses.replace(state("F1", t), q_m=(0.0, 0.0, 3.0)))
+            f2.publish_state(dataclasses.replace(state("F2", t), q_m=(x, 0.0, 3.0)))
+            f2.set_status(StatusMsg("F2", True, "go", round(t)))  # once a second, as companions
+
+        def heard() -> bool:
+            f2_flies()
+            return "F2" in f1.neighbours
+
+        await wait_until(heard, 15.0, "F1 hears F2, which is near though not a neighbour")
+        assert f1.statuses["F2"].q_m == (10.0, 0.0, 3.0), "the status says where F2 is"
+        assert f1.near == {"F2"}
+        x = 500.0
+
+        def gone() -> bool:
+            f2_flies()
+            return "F2" not in f1.neighbours and not f1.near
+
+        await wait_until(gone, 15.0, "F1 lets go of F2 once it is far")
+        assert "F1" not in f2.neighbours, "F2 has no near radius: its graph only"
 
 
 async def test_last_will_marks_a_killed_vehicle_offline(mosquitto: Mosquitto) -> None:

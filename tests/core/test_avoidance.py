@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -10,8 +11,16 @@ import pytest
 import yaml
 
 from companion.core import control_params, energy
+from companion.core.control import control_step
 from companion.core.forces import avoidance, close_pairs
+from companion.core.neighbourhood import (
+    LISTEN_UPDATE_S,
+    avoidance_reach_m,
+    listen_radius_m,
+    near_vehicles,
+)
 from companion.core.simulator import simulate
+from companion.core.types import EscapeState
 from companion.errors import MissionError
 from companion.mission import load_mission, parse_mission
 from tests.core.helpers import make_mission, mission_dict, num_grad
@@ -246,3 +255,45 @@ def test_range_graph_fields_are_checked() -> None:
         make_mission(graph={"kind": "radius"})
     with pytest.raises(MissionError, match="k only goes with kind 'nearest'"):
         make_mission(graph={"kind": "complete", "k": 3})
+
+
+def test_a_companion_listens_to_and_avoids_a_vehicle_that_is_not_its_neighbour() -> None:
+    """Issue 11 item 5: with a sparse graph a follower's view held only its graph neighbours
+    and the leader, so two vehicles that are not neighbours never repelled each other. It now
+    listens to every vehicle within the listen radius (``near_vehicles``) and the core's
+    avoidance acts between every present pair."""
+    p = control_params(parse_mission(_lattice_dict()))
+    q = p.offsets_m + np.array([0.0, 0.0, 30.0])  # every vehicle on its slot
+    i = 10
+    far = [j for j in range(p.n) if j != i and not p.adjacency[i, j]]
+    j = max(far, key=lambda k: float(np.linalg.norm(q[k] - q[i])))  # a far non-neighbour
+    q[j] = q[i] + np.array([1.6, 0.0, 0.0])  # has come close
+    ids = [f"V{k}" for k in range(p.n)]
+    radius = listen_radius_m(p)
+    assert radius >= avoidance_reach_m(p) + 2.0 * p.v_max_m_s * LISTEN_UPDATE_S - 1e-9
+    positions = {ids[k]: (float(x), float(y), float(z)) for k, (x, y, z) in enumerate(q)}
+    near = near_vehicles(positions[ids[i]], positions, radius)
+    assert ids[j] in near
+    assert len(near) < p.n // 2, "far vehicles are not listened to"
+    # a vehicle once listened to is let go only well beyond the radius
+    out = q[i] + np.array([1.1 * radius, 0.0, 0.0])
+    moved = {**positions, ids[j]: (float(out[0]), float(out[1]), float(out[2]))}
+    assert ids[j] in near_vehicles(positions[ids[i]], moved, radius, near)
+    assert ids[j] not in near_vehicles(positions[ids[i]], moved, radius)
+    v = np.zeros_like(q)
+    graph_only = p.adjacency[i].copy()
+    graph_only[i] = True
+    with_near = graph_only.copy()
+    with_near[[ids.index(vid) for vid in near]] = True
+    esc = EscapeState.initial(p.n)
+    before = control_step(p, q, v, 0.0, esc, graph_only).f_formation[i]
+    after = control_step(p, q, v, 0.0, esc, with_near).f_formation[i]
+    away = (q[i] - q[j]) / np.linalg.norm(q[i] - q[j])
+    assert abs(float(before @ away)) < 1e-6, "the graph alone does not see it"
+    assert float(after @ away) > 10.0, "pushed away from it"
+
+
+def test_no_avoidance_no_listening() -> None:
+    p = control_params(parse_mission(_lattice_dict()))
+    off = dataclasses.replace(p, k_v=0.0)
+    assert avoidance_reach_m(off) == 0.0 and listen_radius_m(off) == 0.0
