@@ -138,7 +138,11 @@ class VehicleLog:
                 self._rows = _empty_rows()
             return
         self._parts += 1
-        _save(self.folder / f"samples.part-{self._parts:05d}.npz", self._arrays(self._rows))
+        _save(
+            self.folder / f"samples.part-{self._parts:05d}.npz",
+            _pack(self._arrays(self._rows)),
+            compress=False,
+        )
         self._rows = _empty_rows()
 
     def _arrays(self, r: dict[str, list[Any]]) -> dict[str, np.ndarray]:
@@ -170,11 +174,45 @@ def _empty_rows() -> dict[str, list[Any]]:
     return {k: [] for k in (*SAMPLE_FIELDS_3, *SAMPLE_FIELDS_1, "phase", "escape_active")}
 
 
-def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
+#: a part's columns: each per-sample field's, in this order (3 for a vector, else 1)
+_PACKED = (*SAMPLE_FIELDS_3, *SAMPLE_FIELDS_1, "phase", "escape_active")
+_WIDTH = {k: 3 if k in SAMPLE_FIELDS_3 else 1 for k in _PACKED}
+_DTYPE = {"phase": np.int16, "escape_active": bool}
+
+
+def _pack(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A part's arrays as one float table (``packed``) plus the names: three entries in an
+    uncompressed npz cost a part a fifth of the CPU of nineteen compressed ones (float64 holds
+    the phase codes and flags exactly; ``_unpack`` gives the arrays back as they were)."""
+    cols = [arrays[k].astype(float).reshape(-1, _WIDTH[k]) for k in _PACKED]
+    return {
+        "packed": np.concatenate(cols, axis=1),
+        "phase_names": arrays["phase_names"],
+        "vehicle_id": arrays["vehicle_id"],
+    }
+
+
+def _unpack(part: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    if "packed" not in part:
+        return part
+    table = part["packed"]
+    out: dict[str, np.ndarray] = {}
+    col = 0
+    for k in _PACKED:
+        w = _WIDTH[k]
+        block = table[:, col : col + w] if w == 3 else table[:, col]
+        out[k] = np.ascontiguousarray(block, dtype=_DTYPE.get(k, float))
+        col += w
+    out["phase_names"] = part["phase_names"]
+    out["vehicle_id"] = part["vehicle_id"]
+    return out
+
+
+def _save(path: Path, arrays: dict[str, np.ndarray], *, compress: bool = True) -> None:
     """Write atomically: a reader (or a kill) sees the whole file or none of it."""
     tmp = path.with_name(f".{path.name}.tmp")  # not matched by PART_GLOB
     with tmp.open("wb") as f:
-        np.savez_compressed(f, allow_pickle=False, **arrays)
+        (np.savez_compressed if compress else np.savez)(f, allow_pickle=False, **arrays)
     tmp.replace(path)
 
 
@@ -195,7 +233,7 @@ def load_samples(folder: Path) -> dict[str, np.ndarray] | None:
     loaded = []
     for part in parts:
         with np.load(part) as z:
-            loaded.append({k: z[k] for k in z.files})
+            loaded.append(_unpack({k: z[k] for k in z.files}))
     last = loaded[-1]  # phase names only grow: the last part's names every code
     out: dict[str, np.ndarray] = {}
     for k, v in last.items():

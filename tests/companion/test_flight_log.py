@@ -57,6 +57,24 @@ def test_samples_reach_the_disk_every_half_second_and_leave_memory(tmp_path: Pat
     assert s["escape_active"].sum() == 50
 
 
+def test_parts_give_back_the_arrays_a_merge_writes(tmp_path: Path) -> None:
+    """Parts are one packed float table (cheap to write in flight); read back they are the
+    arrays samples.npz holds, dtypes and NaN included."""
+    wall = FakeWall()
+    with VehicleLog(tmp_path / "a", "F1", wall=wall) as vlog:
+        fly(vlog, 40)
+        vlog.sample(200.0, "go", np.array([np.nan, 0.0, 1.0]), Z, setpoint(1), 2.5, 4)
+        vlog.write_part()
+        from_parts = load_samples(tmp_path / "a")
+    merged = load_samples(tmp_path / "a")
+    assert from_parts is not None and merged is not None
+    assert sorted(from_parts) == sorted(merged)
+    for k, v in merged.items():
+        assert from_parts[k].dtype == v.dtype, k
+        np.testing.assert_array_equal(from_parts[k], v, err_msg=k)
+    assert merged["phase"].dtype == np.int16 and merged["escape_active"].dtype == bool
+
+
 def test_a_stalled_vehicle_clock_still_writes_by_wall_time(tmp_path: Path) -> None:
     wall = FakeWall()
     with VehicleLog(tmp_path, "L", wall=wall) as vlog:
