@@ -1,12 +1,19 @@
 """Companion benchmarks: control-loop latency and CPU per vehicle; largest real-time swarm.
 
-    python benchmarks/bench_companion.py [--sizes 6,12,20] [--speedup 1]
+    python benchmarks/bench_companion.py [--sizes 20,30,40,50] [--graph nearest:2] [--mosquitto]
+        [--speedup 1] [--no-lockstep]
 
-For each swarm size N it builds an N-vehicle mission (the demo's gains, a V/line formation),
-runs `iapf run` at the given speed-up, and prints from the per-vehicle logs: telemetry-in ->
-setpoint-out latency (median, p99), control ticks, missed ticks (overruns), the companions'
-CPU use (from /proc, per vehicle, in % of one core), and whether the mission succeeded.
-A size "flies in real time" at --speedup 1 when it succeeds with < 1 % missed ticks.
+For each swarm size N it builds an N-vehicle mission (the demo's gains, a V formation, the
+``--graph``: complete, leader_star, radius:R or nearest:K), runs `iapf run` at the given
+speed-up, and prints from the per-vehicle logs: telemetry-in -> setpoint-out latency (median,
+p99), control ticks, missed ticks (overruns), the companions' CPU (over the whole process, and
+in flight: from the offboard phase to the end, in % of one core and in ms per control tick,
+followers and leader apart), the real-time factor in flight (simulated control time over wall
+time), and whether the mission succeeded. A size "flies in real time" at --speedup 1 when it
+succeeds with < 1 % missed ticks and, in lockstep, a real-time factor of at least 0.95.
+
+Baseline (README, 2026-12-14: complete graph, free-running clock, before lockstep): 20
+vehicles with mosquitto, 5-7 % of a core per companion.
 """
 
 from __future__ import annotations
@@ -29,7 +36,9 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def mission(n: int) -> dict[str, object]:
+def mission(n: int, graph: dict[str, object] | None = None) -> dict[str, object]:
+    """The N-vehicle bench mission: the demo's gains, a V behind the leader; ``graph`` the
+    mission's ``graph:`` (default the demo's complete graph)."""
     base = yaml.safe_load((ROOT / "missions" / "demo.yaml").read_text())
     vehicles = [{"id": "L", "start_m": [0.0, 0.0, 15.0]}]
     slots = []
@@ -41,6 +50,8 @@ def mission(n: int) -> dict[str, object]:
     base.update(name=f"bench{n}", vehicles=vehicles, target_m=[60.0, 0.0, 15.0])
     base["formation"] = {"heading": "start_to_target", "slots": slots}
     base["obstacles"] = {"balls": []}
+    if graph is not None:
+        base["graph"] = graph
     span = 6.0 * (n // 2 + 1)
     base["limits"]["geofence"] = {
         "min_m": [-span - 20, -span - 20, 2.0],
@@ -49,54 +60,151 @@ def mission(n: int) -> dict[str, object]:
     return base
 
 
-def run(n: int, speedup: float, broker: str | None) -> None:
+BASELINE = (
+    "baseline (README, complete graph, free-running): 20 vehicles, 5-7 % of a core per companion"
+)
+
+
+def graph_arg(text: str) -> dict[str, object] | None:
+    """``--graph``: complete (the demo's), leader_star, radius:R or nearest:K."""
+    kind, _, value = text.partition(":")
+    if kind == "complete":
+        return None
+    if kind == "leader_star":
+        return {"kind": kind}
+    if kind == "radius":
+        return {"kind": kind, "radius_m": float(value)}
+    if kind == "nearest":
+        return {"kind": kind, "k": int(value)}
+    raise argparse.ArgumentTypeError(
+        f"--graph {text!r}: complete, leader_star, radius:R or nearest:K"
+    )
+
+
+def flight_cpu(events: list[dict[str, object]]) -> tuple[float, float, int] | None:
+    """(CPU s, wall s, ticks) from the offboard phase to the end (None without both)."""
+    start = next((e for e in events if e["event"] == "phase" and e.get("phase") == "offboard"
+                  and "cpu_s" in e), None)  # fmt: skip
+    end = next((e for e in events if e["event"] == "end"), None)
+    if start is None or end is None:
+        return None
+    c = end["counters"]
+    assert isinstance(c, dict)
+    return (float(c["cpu_s"]) - float(start["cpu_s"]),  # type: ignore[arg-type]
+            float(c["wall_s"]) - float(start["wall_s"]),  # type: ignore[arg-type]
+            int(c["ticks"]) - int(start["ticks"]))  # type: ignore[call-overload]  # fmt: skip
+
+
+def run(
+    n: int,
+    speedup: float,
+    broker: str | None,
+    graph: dict[str, object] | None = None,
+    lockstep: bool = True,
+    rate_hz: float = 25.0,
+) -> bool:
     with tempfile.TemporaryDirectory() as tmp:
         mfile = Path(tmp) / f"bench{n}.yaml"
-        mfile.write_text(yaml.safe_dump(mission(n)))
+        mfile.write_text(yaml.safe_dump(mission(n, graph)))
         out = Path(tmp) / "run"
         t0 = time.perf_counter()
         proc = subprocess.run(
             [sys.executable, "-m", "companion", "run", str(mfile), "--speedup", f"{speedup:g}",
-             "--out", str(out), "--no-plots", *(["--broker", broker] if broker else [])],
+             "--out", str(out), "--no-plots", *(["--broker", broker] if broker else []),
+             *([] if lockstep else ["--no-lockstep"])],
             capture_output=True, text=True, cwd=ROOT,
         )  # fmt: skip
         wall = time.perf_counter() - t0
         lat, ticks, over, cpu_pct = [], 0, 0, []
-        for vdir in sorted((out / "vehicles").iterdir()):
-            with np.load(vdir / "samples.npz") as z:
-                lat.append(z["latency_ms"])
-            for line in (vdir / "events.jsonl").read_text().splitlines():
-                e = json.loads(line)
+        fol_pct, fol_ms, lead_pct, lead_ms, rt = [], [], [], [], []
+        vdirs = sorted((out / "vehicles").iterdir()) if (out / "vehicles").is_dir() else []
+        for vdir in vdirs:
+            if (vdir / "samples.npz").exists():
+                with np.load(vdir / "samples.npz") as z:
+                    lat.append(z["latency_ms"])
+            events = [json.loads(x) for x in (vdir / "events.jsonl").read_text().splitlines()]
+            for e in events:
                 if e["event"] == "end":
                     c = e["counters"]
                     ticks += c["ticks"]
                     over += c["overruns"]
                     cpu_pct.append(100.0 * c["cpu_s"] / max(c["wall_s"], 1e-9))
+            fl = flight_cpu(events)
+            if fl is not None and fl[1] > 0 and fl[2] > 0:
+                pct, ms = 100.0 * fl[0] / fl[1], 1000.0 * fl[0] / fl[2]
+                if vdir.name == "L":
+                    lead_pct.append(pct)
+                    lead_ms.append(ms)
+                else:
+                    fol_pct.append(pct)
+                    fol_ms.append(ms)
+                rt.append(fl[2] / rate_hz / fl[1])
         all_lat = np.concatenate(lat) if lat else np.zeros(1)
         sfile = out / "summary.json"
         summary = json.loads(sfile.read_text()) if sfile.exists() else {}
+        missed = 100.0 * over / max(ticks, 1)
+        rt_factor = float(np.median(rt)) if rt else 0.0
+        ok = (
+            proc.returncode == 0
+            and bool(summary.get("reached"))
+            and missed < 1.0
+            and (not lockstep or rt_factor >= 0.95)
+        )
+
+        def mean(x: list[float]) -> float:
+            return float(np.mean(x)) if x else float("nan")
+
         print(
-            f"N={n:3d} speedup={speedup:g} broker={'mosquitto' if broker else 'amqtt'}: exit={proc.returncode} reached={summary.get('reached')} "
+            f"N={n:3d} graph={graph_name(graph)} {'lockstep' if lockstep else 'free-running'} "
+            f"speedup={speedup:g} broker={'mosquitto' if broker else 'amqtt'}: "
+            f"exit={proc.returncode} reached={summary.get('reached')} "
             f"latency median={np.median(all_lat):.2f} ms p99={np.percentile(all_lat, 99):.2f} ms; "
-            f"ticks={ticks} missed={over} ({100.0 * over / max(ticks, 1):.1f} %); "
-            f"CPU per companion={np.mean(cpu_pct):.1f} % of a core (incl. start-up); "
-            f"wall={wall:.0f} s",
+            f"ticks={ticks} missed={over} ({missed:.1f} %); "
+            f"CPU per companion {mean(cpu_pct):.1f} % of a core (whole process); in flight: "
+            f"followers {mean(fol_pct):.1f} % ({mean(fol_ms):.2f} ms/tick), "
+            f"leader {mean(lead_pct):.1f} % ({mean(lead_ms):.2f} ms/tick); "
+            f"real-time factor {rt_factor:.2f}; wall={wall:.0f} s; "
+            f"{'REAL TIME' if ok else 'not real time'}",
             flush=True,
         )
+        return ok
+
+
+def graph_name(graph: dict[str, object] | None) -> str:
+    if graph is None:
+        return "complete"
+    extra = graph.get("radius_m", graph.get("k"))
+    return str(graph["kind"]) + ("" if extra is None else f":{extra}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", default="3,6,12,20")
+    ap.add_argument("--sizes", default="20,30,40,50")
+    ap.add_argument(
+        "--graph",
+        type=graph_arg,
+        default=graph_arg("nearest:2"),
+        help="complete, leader_star, radius:R or nearest:K (default nearest:2)",
+    )
+    ap.add_argument(
+        "--no-lockstep",
+        action="store_true",
+        help="free-running emulator clock (as the README baseline was measured)",
+    )
     ap.add_argument("--speedup", type=float, default=1.0)
     ap.add_argument(
         "--mosquitto", action="store_true", help="use a mosquitto on loopback, not embedded amqtt"
     )
     args = ap.parse_args()
+    print(BASELINE, flush=True)
+    largest = 0
     with contextlib.ExitStack() as stack:
         broker = stack.enter_context(mosquitto()) if args.mosquitto else None
         for n in (int(x) for x in args.sizes.split(",")):
-            run(n, args.speedup, broker)
+            if run(n, args.speedup, broker, args.graph, lockstep=not args.no_lockstep):
+                largest = max(largest, n)
+    print(f"largest real-time swarm with graph {graph_name(args.graph)}: {largest or 'none'} "
+          f"of {args.sizes} ({BASELINE})", flush=True)  # fmt: skip
 
 
 @contextlib.contextmanager

@@ -849,6 +849,9 @@ class Companion:
         self.vlog.event(
             t, "phase", phase=new.value, previous=prev.value, why=why, swarm_t_s=self._swarm_t(t),
             q_m=[round(float(x), 3) for x in q],
+            # what the flight so far cost (benchmarks/bench_companion.py: CPU per tick in flight)
+            cpu_s=round(time.process_time(), 4), wall_s=round(time.perf_counter() - self._t_wall0, 4),
+            ticks=self.ticks,
         )  # fmt: skip
         if new in (Phase.ASSEMBLE, Phase.GO):
             self.controller.reset_reference()
