@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import re
 from collections.abc import Callable, Iterable
 from types import TracebackType
 from typing import Any, Self
@@ -35,6 +36,11 @@ DROP_REASONS = (
 
 #: how often the vehicles to listen to beyond the graph are looked at again [s]
 NEAR_PERIOD_S = 0.25
+#: a near vehicle's (not a source's) states are taken this far apart at least, on their stamps
+#: [s]: the avoidance extrapolates them, and checking each signature is most of a state's cost.
+#: States at the usual 10 Hz all pass (0.1 s apart, with jitter); lockstep's 25 Hz every third
+NEAR_MIN_INTERVAL_S = 0.09
+_STAMP = re.compile(rb'"t":(-?[0-9.eE+-]+)[,}]')
 
 
 class _Client(aiomqtt.Client):
@@ -134,6 +140,7 @@ class SwarmBus:
             "stale": 0,
             "out_of_order": 0,
             "unexpected": 0,
+            "thinned": 0,
             "connects": 0,
             "disconnects": 0,
             **{f"dropped_{r}": 0 for r in DROP_REASONS},
@@ -363,6 +370,19 @@ class SwarmBus:
                 self._stale.discard(vid)
                 await client.unsubscribe(self._topics.state(vid))
 
+    def _thinned(self, vid: str, payload: bytes) -> bool:
+        """Whether this state of a near vehicle comes less than NEAR_MIN_INTERVAL_S after the
+        one taken (on its stamp, read before the signature is checked: a wrong stamp can only
+        make a state be skipped, as its sender could; what is taken is checked in full)."""
+        prev = self.neighbours.get(vid)
+        stamp = _STAMP.search(payload) if prev is not None else None
+        if prev is None or stamp is None:
+            return False
+        try:
+            return 0.0 <= float(stamp[1]) - prev.t_s < NEAR_MIN_INTERVAL_S
+        except ValueError:
+            return False
+
     def _deliver(self, topic: str, payload: bytes | bytearray) -> None:
         self._on_message(topic, payload)
 
@@ -410,9 +430,13 @@ class SwarmBus:
             log.debug("%s: dropped message on %s (%s): %s", self._id, topic, exc.reason, exc)
 
     def _on_state(self, topic: str, vid: str, payload: bytes) -> None:
-        if vid not in self._sources and vid not in self.near:
-            self.counters["unexpected"] += 1  # e.g. our own state, or a far vehicle's
-            return
+        if vid not in self._sources:
+            if vid not in self.near:
+                self.counters["unexpected"] += 1  # e.g. our own state, or a far vehicle's
+                return
+            if self._thinned(vid, payload):
+                self.counters["thinned"] += 1
+                return
         st = codec.state_from(self._load(topic, vid, payload, "state"))
         if st.vehicle_id != vid:
             raise MalformedMessage(f"state of {st.vehicle_id!r} on {topic}", reason="wrong_topic")

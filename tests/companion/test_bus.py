@@ -111,6 +111,32 @@ async def test_a_bus_takes_the_states_of_near_vehicles_whatever_the_graph(
         assert "F1" not in f2.neighbours, "F2 has no near radius: its graph only"
 
 
+def test_a_near_vehicles_states_are_thinned_to_about_ten_a_second() -> None:
+    """Beyond the sources, a state less than 0.09 s (its stamp) after the one taken is skipped
+    before its signature is checked (10 Hz passes, lockstep's 25 Hz every third); a source's
+    never is."""
+    from companion.swarm.codec import encode_state
+
+    bus = SwarmBus(parse_broker_url("mqtt://127.0.0.1:1883"), TOPICS, "F1", ["L"], near_m=30.0)
+    bus.near.add("F2")
+    bus.neighbours["F2"] = state("F2", 100.0)
+    bus.neighbours["L"] = state("L", 100.0)
+    for t, skipped in (
+        (100.04, True),
+        (100.08, True),
+        (100.1, False),
+        (100.12, False),
+        (99.0, False),
+    ):
+        assert bus._thinned("F2", encode_state(state("F2", t))) is skipped, t
+    bus._on_state(TOPICS.state("F2"), "F2", encode_state(state("F2", 100.04, seq=2)))
+    bus._on_state(TOPICS.state("L"), "L", encode_state(state("L", 100.04, seq=2)))
+    assert bus.counters["thinned"] == 1 and bus.neighbours["F2"].t_s == 100.0
+    assert bus.neighbours["L"].t_s == 100.04
+    bus._on_state(TOPICS.state("F2"), "F2", encode_state(state("F2", 100.12, seq=3)))
+    assert bus.neighbours["F2"].t_s == 100.12
+
+
 async def test_last_will_marks_a_killed_vehicle_offline(mosquitto: Mosquitto) -> None:
     script = textwrap.dedent(
         f"""
