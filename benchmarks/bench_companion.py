@@ -10,7 +10,8 @@ p99), control ticks, missed ticks (overruns), the companions' CPU (over the whol
 in flight: from the offboard phase to the end, in % of one core and in ms per control tick,
 followers and leader apart), the real-time factor in flight (simulated control time over wall
 time), and whether the mission succeeded. A size "flies in real time" at --speedup 1 when it
-succeeds with < 1 % missed ticks and, in lockstep, a real-time factor of at least 0.95.
+succeeds with < 1 % missed ticks and a real-time factor in flight (control ticks over the
+rate, per wall second, from offboard until go ends) of at least 0.95.
 
 Baseline (README, 2026-12-14: complete graph, free-running clock, before lockstep): 20
 vehicles with mosquitto, 5-7 % of a core per companion.
@@ -82,17 +83,25 @@ def graph_arg(text: str) -> dict[str, object] | None:
 
 
 def flight_cpu(events: list[dict[str, object]]) -> tuple[float, float, int] | None:
-    """(CPU s, wall s, ticks) from the offboard phase to the end (None without both)."""
-    start = next((e for e in events if e["event"] == "phase" and e.get("phase") == "offboard"
-                  and "cpu_s" in e), None)  # fmt: skip
-    end = next((e for e in events if e["event"] == "end"), None)
-    if start is None or end is None:
+    """(CPU s, wall s, ticks) in flight: from the offboard phase to the first phase after go
+    (arrived, hold, land, ...), else to the end; None without both ends."""
+    marks = [e for e in events if e["event"] == "phase" and "cpu_s" in e]
+    start = next((k for k, e in enumerate(marks) if e.get("phase") == "offboard"), None)
+    if start is None:
         return None
-    c = end["counters"]
-    assert isinstance(c, dict)
-    return (float(c["cpu_s"]) - float(start["cpu_s"]),  # type: ignore[arg-type]
-            float(c["wall_s"]) - float(start["wall_s"]),  # type: ignore[arg-type]
-            int(c["ticks"]) - int(start["ticks"]))  # type: ignore[call-overload]  # fmt: skip
+    went = any(e.get("phase") == "go" for e in marks[start:])
+    stop = next((e for e in marks[start + 1 :] if went and e.get("previous") == "go"), None)
+    if stop is None:
+        end = next((e for e in events if e["event"] == "end"), None)
+        if end is None:
+            return None
+        c = end["counters"]
+        assert isinstance(c, dict)
+        stop = {"cpu_s": c["cpu_s"], "wall_s": c["wall_s"], "ticks": c["ticks"]}
+    a = marks[start]
+    return (float(stop["cpu_s"]) - float(a["cpu_s"]),  # type: ignore[arg-type]
+            float(stop["wall_s"]) - float(a["wall_s"]),  # type: ignore[arg-type]
+            int(stop["ticks"]) - int(a["ticks"]))  # type: ignore[call-overload]  # fmt: skip
 
 
 def run(
@@ -102,8 +111,11 @@ def run(
     graph: dict[str, object] | None = None,
     lockstep: bool = True,
     rate_hz: float = 25.0,
+    keep: Path | None = None,
 ) -> bool:
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = scratch if keep is None else str(keep / f"n{n}")
+        Path(tmp).mkdir(parents=True, exist_ok=True)
         mfile = Path(tmp) / f"bench{n}.yaml"
         mfile.write_text(yaml.safe_dump(mission(n, graph)))
         out = Path(tmp) / "run"
@@ -148,7 +160,7 @@ def run(
             proc.returncode == 0
             and bool(summary.get("reached"))
             and missed < 1.0
-            and (not lockstep or rt_factor >= 0.95)
+            and rt_factor >= 0.95
         )
 
         def mean(x: list[float]) -> float:
@@ -195,13 +207,14 @@ def main() -> None:
     ap.add_argument(
         "--mosquitto", action="store_true", help="use a mosquitto on loopback, not embedded amqtt"
     )
+    ap.add_argument("--keep", type=Path, help="keep each run's folder under this one")
     args = ap.parse_args()
     print(BASELINE, flush=True)
     largest = 0
     with contextlib.ExitStack() as stack:
         broker = stack.enter_context(mosquitto()) if args.mosquitto else None
         for n in (int(x) for x in args.sizes.split(",")):
-            if run(n, args.speedup, broker, args.graph, lockstep=not args.no_lockstep):
+            if run(n, args.speedup, broker, args.graph, not args.no_lockstep, keep=args.keep):
                 largest = max(largest, n)
     print(f"largest real-time swarm with graph {graph_name(args.graph)}: {largest or 'none'} "
           f"of {args.sizes} ({BASELINE})", flush=True)  # fmt: skip
