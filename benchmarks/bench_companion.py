@@ -151,7 +151,9 @@ def run(
                     fol_pct.append(pct)
                     fol_ms.append(ms)
                 rt.append(fl[2] / rate_hz / fl[1])
-        all_lat = np.concatenate(lat) if lat else np.zeros(1)
+        all_lat = np.concatenate(lat) if lat else np.zeros(0)
+        if all_lat.size == 0:  # no control sample at all (a failed start-up)
+            all_lat = np.full(1, np.nan)
         sfile = out / "summary.json"
         summary = json.loads(sfile.read_text()) if sfile.exists() else {}
         missed = 100.0 * over / max(ticks, 1)
