@@ -17,6 +17,7 @@ from typing import Literal
 
 import numpy as np
 
+from companion.core.neighbourhood import listen_radius_m
 from companion.core.params import control_params
 from companion.errors import (
     CommandRejected,
@@ -378,7 +379,9 @@ class Companion:
             interrupted = False  # Ctrl-C / SIGTERM: the end event says so, not "no outcome"
             bus = SwarmBus(self.broker, topics, self.id, self.sources, auth=self.auth,
                            future_limit=self._future_limit, on_stamp=self._on_stamp,
-                           vehicles=self.ids, transport=self._bus_transport)  # fmt: skip
+                           vehicles=self.ids, transport=self._bus_transport,
+                           # and every vehicle near enough to avoid, whatever the graph
+                           near_m=listen_radius_m(self.params))  # fmt: skip
             try:
                 async with (
                     bus,
@@ -715,6 +718,9 @@ class Companion:
         self.vlog.event(
             t, "phase", phase=new.value, previous=prev.value, why=why, swarm_t_s=self._swarm_t(t),
             q_m=[round(float(x), 3) for x in q],
+            # what the flight so far cost (benchmarks/bench_companion.py: CPU per tick in flight)
+            cpu_s=round(time.process_time(), 4), wall_s=round(time.perf_counter() - self._t_wall0, 4),
+            ticks=self.ticks,
         )  # fmt: skip
         if new in (Phase.ASSEMBLE, Phase.GO):
             self.controller.reset_reference()

@@ -69,6 +69,11 @@ class _Client:
             if matches(topic, t):
                 self.inbox.put_nowait(Message(t, payload))
 
+    async def unsubscribe(self, topic: str) -> None:
+        self._check()
+        with contextlib.suppress(ValueError):
+            self.subscriptions.remove(topic)
+
     async def publish(self, topic: str, payload: bytes, qos: int = 0, retain: bool = False) -> None:
         self._check()
         self.broker.route(topic, bytes(payload), retain)
