@@ -659,7 +659,7 @@ class Companion:
             leader_lost=view.leader_lost,
             leader_success=leader_success,
             arrived=arrived,
-            preflight_error=view.preflight(q, now, st.armed, bus.neighbours)
+            preflight_error=view.preflight(q, now, st.armed, bus.neighbours, st.h_acc_m)
             if m.phase in (Phase.CONNECT, Phase.HEALTHY, Phase.GATE)
             else None,
             gate_open=gate_open,

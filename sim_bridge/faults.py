@@ -14,6 +14,8 @@ import numpy as np
 from .physics import F64
 
 EARTH_RADIUS_M = 6_371_000.0
+#: the horizontal accuracy a GPS receiver reports with a good fix, no faults [m] (GPS_RAW_INT h_acc)
+H_ACC_M = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,6 +116,11 @@ class Faults:
     def wind(self) -> F64:
         """(N, 3) NED wind at each vehicle [m/s]."""
         return np.asarray(self.mean_wind[None, :] + self.gust, dtype=float)
+
+    def h_acc_m(self) -> float:
+        """GPS_RAW_INT's h_acc [m]: a receiver's 0.5 m, grown by the noise and the drift given
+        (a receiver knows its own accuracy: its estimate covers the wander it reports)."""
+        return math.hypot(H_ACC_M, self.cfg.gps_noise_m, self.cfg.pos_drift_m)
 
     def gps_raw(self, i: int, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
         s = self.cfg.gps_noise_m

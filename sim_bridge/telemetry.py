@@ -269,7 +269,7 @@ def build_gps_raw_int(v: VehicleLink, s: Snapshot) -> mav.MAVLink_message:
         cog if gs > 0.2 else int(round(math.degrees(float(s.yaw[i])) % 360.0 * 100.0)) % 36000,
         12 if ready else 3,
         int(round((alt + v.geoid_sep_m) * 1000.0)) if ready else 0,
-        500 if ready else 0,
+        int(round(v.faults.h_acc_m() * 1000.0)) if ready else 0,
         800 if ready else 0,
         200 if ready else 0,
         0,

@@ -37,6 +37,11 @@ AIRBORNE_PHASES = frozenset(
 ) | {Phase.PAUSED.value, Phase.RTL.value}
 # a vehicle whose status shows one of these during the swarm's start-up has ended its mission
 ENDED_PHASES = frozenset({"failed", "hold", "land", "rtl", "done"})
+#: how many times the GPS's reported horizontal accuracy (1 sigma) the start check adds to
+#: tolerances.start_m: with the default 3 m and a 2 m wander reported as such, about 1 vehicle
+#: in 500 is refused falsely (Rayleigh), not 1 in 3 as with 3 m alone; a receiver good to
+#: 0.5 m widens it by 1 m only, so a vehicle booted on another's start is still refused
+START_H_ACC_FACTOR = 2.0
 #: the detail of a vehicle that ended its start-up because another did: every vehicle then
 #: names the one whose start-up failed first, whichever of the two statuses it saw first
 _CHAINED = re.compile(r"^refused to start: (\S+ ended its start-up \(.*\))$")
@@ -332,17 +337,29 @@ class SwarmView:
         return not waiting, ", ".join(waiting), None
 
     def preflight(
-        self, q: np.ndarray, now: float, armed: bool, neighbours: Mapping[str, StateMsg]
+        self,
+        q: np.ndarray,
+        now: float,
+        armed: bool,
+        neighbours: Mapping[str, StateMsg],
+        h_acc_m: float | None = None,
     ) -> str | None:
-        """Why this vehicle must not arm: too far from its start, or too close to another."""
+        """Why this vehicle must not arm: too far from its start, or too close to another.
+        The start check allows tolerances.start_m plus START_H_ACC_FACTOR times the GPS's own
+        horizontal accuracy (``h_acc_m``, GPS_RAW_INT h_acc) when it reports one: a receiver
+        that says it is good to 2 m cannot place a vehicle on its start to 3 m."""
         if armed:
             return None  # a pilot armed it (--no-arm): not ours to refuse
         start, tol = self.start_m, self.tol.start_m
+        slack = START_H_ACC_FACTOR * h_acc_m if h_acc_m is not None and h_acc_m > 0 else 0.0
         d = float(np.linalg.norm(q[:2] - start[:2]))
-        if d > tol:
+        if d > tol + slack:
+            allowed = f"{tol:g} m" if slack == 0.0 else (
+                f"{tol:g} m + {START_H_ACC_FACTOR:g} x the GPS's {h_acc_m:.1f} m accuracy"
+            )  # fmt: skip
             return (
                 f"{d:.1f} m from its start position ({start[0]:g}, {start[1]:g}) "
-                f"of the mission (tolerances.start_m {tol:g} m): not arming"
+                f"of the mission (tolerances.start_m {allowed}): not arming"
             )
         sep = self.mission.limits.min_separation_m
         for vid, st in neighbours.items():

@@ -101,6 +101,7 @@ class MavlinkLink:
         self._mode = ""
         self._landed_state = 0
         self._gps_ok = False
+        self._h_acc_m: float | None = None
         self._prearm_ok = False
         self._home: GeoPoint | None = None
         self._origin: GeoPoint | None = None
@@ -638,10 +639,11 @@ class MavlinkLink:
             mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: 10.0,  # the drag estimate (fly/drag.py)
             mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+            # its h_acc widens the start-position check (fly/swarm_view.py: preflight)
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
             # not used by the companion: off on this link (-1), to save both ends' CPU
             mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: -1.0,
             mavlink.MAVLINK_MSG_ID_VFR_HUD: -1.0,
-            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: -1.0,
         }
         for msg_id, hz in rates.items():
             interval_us = -1.0 if hz < 0 else 1e6 / hz
@@ -854,6 +856,15 @@ class MavlinkLink:
         self._origin_event.set()
         self._update_status()
 
+    def _on_gps_raw(self, msg: Any, rx: float) -> None:
+        # h_acc is a MAVLink 2 extension (0 from a sender without it, or without an estimate)
+        h_acc = getattr(msg, "h_acc", 0)
+        fixed = msg.fix_type >= mavlink.GPS_FIX_TYPE_3D_FIX
+        h_acc_m = h_acc / 1000.0 if fixed and 0 < h_acc < 0xFFFFFFFF else None
+        if h_acc_m != self._h_acc_m:
+            self._h_acc_m = h_acc_m
+            self._update_status()
+
     def _on_sys_status(self, msg: Any, rx: float) -> None:
         gps = mavlink.MAV_SYS_STATUS_SENSOR_GPS
         self._gps_ok = bool(msg.onboard_control_sensors_health & gps)
@@ -937,6 +948,7 @@ class MavlinkLink:
             gps_ok=self._gps_ok,
             prearm_ok=self._prearm_ok,
             home_set=self._home is not None,
+            h_acc_m=self._h_acc_m,
         )
 
 
@@ -949,6 +961,7 @@ _HANDLERS = {
     "GPS_GLOBAL_ORIGIN": MavlinkLink._on_origin,
     "HOME_POSITION": MavlinkLink._on_home,
     "SYS_STATUS": MavlinkLink._on_sys_status,
+    "GPS_RAW_INT": MavlinkLink._on_gps_raw,
     "EXTENDED_SYS_STATE": MavlinkLink._on_ext_state,
     "SYSTEM_TIME": MavlinkLink._on_system_time,
     "COMMAND_ACK": MavlinkLink._on_ack,

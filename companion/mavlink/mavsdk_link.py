@@ -165,6 +165,7 @@ class MavsdkLink:
         self._mode = ""
         self._landed = 0
         self._gps_ok = False
+        self._h_acc_m: float | None = None
         self._home_ok = False
         self._armable = False
         self._count = {"rx": 0, "bad_frames": 0, "tx": 0, "setpoints": 0, "step_answers": 0}
@@ -235,6 +236,7 @@ class MavsdkLink:
             self._sub_raw_attitude,
             self._sub_raw_origin,
             self._sub_raw_time,
+            self._sub_raw_gps,
             self._sub_armed,
             self._sub_mode,
             self._sub_health,
@@ -244,7 +246,7 @@ class MavsdkLink:
         ]
         for sub in subs:
             self._tasks.append(self._tg.create_task(sub()))
-        for msg_id, hz in ((32, self._hz), (30, 10.0), (242, 1.0), (2, 1.0)):
+        for msg_id, hz in ((32, self._hz), (30, 10.0), (242, 1.0), (2, 1.0), (24, 1.0)):
             with contextlib.suppress(CommandRejected, WaitTimeout):
                 await self._command(511, float(msg_id), 1e6 / hz)
         try:
@@ -321,6 +323,13 @@ class MavsdkLink:
             if f["time_unix_usec"] > 0:
                 self._unix_minus_boot = f["time_unix_usec"] / 1e6 - f["time_boot_ms"] / 1e3
 
+    async def _sub_raw_gps(self) -> None:
+        async for f in self._raw("GPS_RAW_INT"):
+            h_acc = f.get("h_acc", 0)  # a MAVLink 2 extension: 0 without an estimate
+            fixed = f.get("fix_type", 0) >= 3
+            ok = fixed and isinstance(h_acc, int) and 0 < h_acc < 0xFFFFFFFF
+            self._h_acc_m = h_acc / 1000.0 if ok else None
+
     async def _sub_armed(self) -> None:
         async for armed in self._telemetry.subscribe_armed():
             self._armed = bool(armed)
@@ -386,6 +395,7 @@ class MavsdkLink:
             gps_ok=self._gps_ok,
             prearm_ok=self._armable or self._armed,
             home_set=self._home_ok and self._home is not None,
+            h_acc_m=self._h_acc_m,
         )
 
     def kinematics(self) -> Kinematics | None:

@@ -62,3 +62,5 @@ class VehicleStatus:
     gps_ok: bool
     prearm_ok: bool
     home_set: bool
+    # the GPS's own horizontal accuracy estimate (GPS_RAW_INT h_acc) [m]; None when not reported
+    h_acc_m: float | None = None
