@@ -301,6 +301,30 @@ class PositionController:
         if vel_in is None:
             vel_in = np.where(np.isnan(ph.vel_sp), 0.0, ph.vel_sp)
         acc_in = ph.acc_sp
+        shaped = ~ph.direct_sp
+        if shaped.any():  # (PX4 offboard shapes nothing: every target is its setpoint below)
+            self._shape_targets(est_pos, est_vel, dt, jerk_xy, jerk_z, vel_in, acc_in, has_pos)
+        # Unshaped vehicles (PX4 offboard): the target is the setpoint itself.
+        raw_pos = np.where(has_pos, ph.pos_sp, est_pos)
+        unsel = ph.direct_sp
+        self.t_pos[unsel] = raw_pos[unsel]
+        self.t_vel[unsel] = vel_in[unsel]
+        self.t_acc[unsel] = acc_in[unsel]
+
+    def _shape_targets(
+        self,
+        est_pos: F64,
+        est_vel: F64,
+        dt: float,
+        jerk_xy: F64,
+        jerk_z: F64,
+        vel_in: F64,
+        acc_in: F64,
+        has_pos: Bool,
+    ) -> None:
+        """The kinematic targets of the shaped vehicles (``~direct_sp``), one step on."""
+        ph = self.phys
+        shaped = ~ph.direct_sp
         # Horizontal: a position target if x/y is given, else a velocity target.
         pos_xy = np.where(has_pos[:, :2], ph.pos_sp[:, :2], self.t_pos[:, :2])
         a_pos = shape_pos_vel_accel_xy(
@@ -349,7 +373,6 @@ class PositionController:
         )
         a_z = np.where(has_pos[:, 2], a_pz, a_vz)
         new_acc = np.column_stack([a_xy, a_z])
-        shaped = ~ph.direct_sp
         sel = shaped[:, None]
         self.t_acc = np.where(sel, new_acc, self.t_acc)
         # update_pos_vel_accel: integrate the target; its speed stays within the limits.
@@ -359,12 +382,6 @@ class PositionController:
         new_pos = self.t_pos + (self.t_vel + new_vel) * 0.5 * dt
         self.t_vel = np.where(sel, new_vel, self.t_vel)
         self.t_pos = np.where(sel, new_pos, self.t_pos)
-        # Unshaped vehicles (PX4 offboard): the target is the setpoint itself.
-        raw_pos = np.where(has_pos, ph.pos_sp, est_pos)
-        unsel = ph.direct_sp
-        self.t_pos[unsel] = raw_pos[unsel]
-        self.t_vel[unsel] = vel_in[unsel]
-        self.t_acc[unsel] = acc_in[unsel]
 
     def _attitude_lag(self, acc_cmd: F64, tau_xy: F64, tau_z: F64, dt: float) -> F64:
         k_xy = 1.0 - np.exp(-dt / np.maximum(tau_xy, 1e-3))
