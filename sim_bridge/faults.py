@@ -43,7 +43,11 @@ class FaultConfig:
 class Faults:
     """Draws the faults of N vehicles from ``rng``."""
 
+    #: the drift is an estimate's error, so it is smooth: a velocity error (Gauss-Markov,
+    #: DRIFT_VEL_TAU_S) that the position error integrates and forgets over DRIFT_TAU_S, as
+    #: an EKF's does; its 1-sigma speed is set so that the position's is pos_drift_m
     DRIFT_TAU_S = 30.0
+    DRIFT_VEL_TAU_S = 5.0
     GUST_TAU_S = 4.0
 
     def __init__(self, cfg: FaultConfig, n: int, rng: np.random.Generator) -> None:
@@ -51,6 +55,10 @@ class Faults:
         self.n = n
         self.rng = rng
         self.pos_error = np.zeros((n, 3))
+        self.vel_error = np.zeros((n, 3))  # the drift's rate: reported velocities carry it too
+        tp, tv = self.DRIFT_TAU_S, self.DRIFT_VEL_TAU_S
+        # stationary var(pos) = sigma_v^2 tv tp^2 / (tv + tp) for p' = v - p / tp
+        self._drift_vel_sigma = cfg.pos_drift_m * math.sqrt((tv + tp) / (tv * tp * tp))
         frm = math.radians(cfg.wind_dir_deg)
         # Wind blowing FROM direction frm moves air TOWARDS frm + 180 deg.
         self.mean_wind = np.array(
@@ -106,8 +114,11 @@ class Faults:
     def advance(self, dt: float) -> None:
         """Advance the slowly varying processes (estimator drift, gusts) by ``dt``."""
         if self.cfg.pos_drift_m > 0.0:
-            self.pos_error = _gauss_markov(
-                self.pos_error, self.cfg.pos_drift_m, self.DRIFT_TAU_S, dt, self.rng
+            self.vel_error = _gauss_markov(
+                self.vel_error, self._drift_vel_sigma, self.DRIFT_VEL_TAU_S, dt, self.rng
+            )
+            self.pos_error = (
+                self.pos_error + (self.vel_error - self.pos_error / self.DRIFT_TAU_S) * dt
             )
         if self.cfg.gust_m_s > 0.0:
             self.gust = _gauss_markov(self.gust, self.cfg.gust_m_s, self.GUST_TAU_S, dt, self.rng)

@@ -529,8 +529,9 @@ class Emulator:
             return snap
         ph = self.phys
         roll, pitch = ph.attitude()
-        pos = ph.pos + self.faults.pos_error if self.cfg.faults.pos_drift_m > 0 else ph.pos.copy()
-        vel = ph.vel.copy()
+        drift = self.cfg.faults.pos_drift_m > 0
+        pos = ph.pos + self.faults.pos_error if drift else ph.pos.copy()
+        vel = ph.vel + self.faults.vel_error if drift else ph.vel.copy()
         if self.estimator is not None:
             pos += ph.pos_err
             vel += ph.vel_err

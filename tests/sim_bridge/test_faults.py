@@ -133,3 +133,27 @@ def test_gps_noise_on_raw_gps_only_and_wind_is_held() -> None:
         att = recv(c, "ATTITUDE", 3)
         assert att.roll < -0.02  # leaning west, into the wind
         assert armed(recv(c, "HEARTBEAT", 3))
+
+
+def test_the_position_drift_is_smooth_and_as_large_as_asked() -> None:
+    """--pos-drift-m is an estimate's error: 2 m (1 sigma) over minutes, but never a jump
+    (an Ornstein-Uhlenbeck position jumps 7 cm per 50 Hz step: a 3.6 m/s jitter), and the
+    reported velocity carries its rate, so position and velocity agree."""
+    import numpy as np
+
+    from sim_bridge.faults import FaultConfig, Faults
+
+    f = Faults(FaultConfig(pos_drift_m=2.0), 8, np.random.default_rng(3))
+    dt, samples, steps = 0.02, [], []
+    for k in range(30_000):  # 10 simulated minutes
+        before = f.pos_error.copy()
+        f.advance(dt)
+        steps.append(float(np.abs(f.pos_error - before).max()))
+        if k > 7_500 and k % 50 == 0:
+            samples.append(f.pos_error.copy())
+        if k == 20_000:
+            rate = (f.pos_error - before) / dt
+            assert np.allclose(rate, f.vel_error - before / Faults.DRIFT_TAU_S, atol=1e-9)
+    sigma = float(np.std(np.array(samples)))
+    assert 1.5 <= sigma <= 2.5, sigma
+    assert max(steps) < 0.02, "at most 1 m/s of drift in any step"
