@@ -142,7 +142,6 @@ def build_summary(
     }
     summary.update(metrics)
     final = _final_arrival(trajectory, mission)
-    summary["strict_reached"] = bool(final is not None and final.strict)
     summary["obstructed_slots"] = [
         d["vehicle"] for d in obstructed_details(final, trajectory, mission) if d["goal"] == "slot"
     ]
@@ -153,6 +152,9 @@ def build_summary(
     summary.update(extra)
     summary.setdefault("reached", False)
     summary.setdefault("time_to_goal_s", None)
+    # strict: reached, and with no obstructed allowance (a run that never arrived is not a
+    # strict success because its last sample happened to be in place)
+    summary["strict_reached"] = bool(summary["reached"] and final is not None and final.strict)
     clean: dict[str, Any] = _jsonable(summary)
     return clean
 

@@ -243,3 +243,16 @@ def test_a_static_formation_within_the_tolerances_has_arrived_strictly() -> None
         a = arrival(p, q, np.zeros_like(q))
         assert a.arrived is ok and a.strict is ok
         assert not a.obstructed.any()
+
+
+def test_a_run_that_never_arrived_is_no_strict_success() -> None:
+    """strict_reached is the strict part of a success: a run that did not arrive (here cut
+    short by its producer) is not strict because its last sample happens to be in place (the
+    stack's 2 m drift run reported strict_reached true beside reached false)."""
+    m = make_mission()
+    r = simulate(m.with_escape("rotating"))
+    assert r.reached
+    done = build_summary(m, r.trajectory, wall_time_s=1.0, reached=True)
+    assert done["strict_reached"]
+    cut = build_summary(m, r.trajectory, wall_time_s=1.0, reached=False)
+    assert not cut["strict_reached"] and not cut["reached"]
