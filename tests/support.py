@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import shutil
+import sys
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 
 from companion.fly.supervisor import free_tcp_port, free_udp_base
 
-__all__ = ["free_tcp_port", "free_udp_port_range", "wait_until"]
+__all__ = ["free_tcp_port", "free_udp_port_range", "one_emulator", "wait_until"]
 
 
 #: Every wait's bound is a safety net, not a verdict: lockstep runs slow down on a busy machine
@@ -50,3 +52,24 @@ def mosquitto_binary() -> str | None:
     return shutil.which("mosquitto") or shutil.which(
         "mosquitto", path=os.pathsep.join(MOSQUITTO_DIRS)
     )
+
+
+@contextlib.asynccontextmanager
+async def one_emulator(*args: str) -> AsyncIterator[int]:
+    """``python -m sim_bridge --vehicles 1`` with ``args`` on a free port, once it says READY:
+    yields its MAVLink port; terminated on exit."""
+    base = free_udp_port_range(1)
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "sim_bridge", "--vehicles", "1", "--base-port", str(base), *args,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    try:
+        async with asyncio.timeout(30):
+            while (await proc.stdout.readline()).strip() != b"READY":
+                pass
+        yield base
+    finally:
+        if proc.returncode is None:
+            proc.terminate()
+        await proc.wait()

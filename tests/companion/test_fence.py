@@ -21,7 +21,7 @@ from companion.mavlink.url import parse_link_url
 from companion.mission.schema import Geofence, Origin
 from tests.companion.conftest import Mosquitto
 from tests.companion.test_link import SOLO
-from tests.support import free_udp_port_range, wait_until
+from tests.support import free_udp_port_range, one_emulator, wait_until
 
 BOX = Geofence(min_m=(-40.0, -40.0, 2.0), max_m=(40.0, 40.0, 20.0))
 ORIGIN = Origin(lat_deg=47.397742, lon_deg=8.545594, alt_m=488.0)
@@ -56,22 +56,11 @@ def test_each_vehicle_gets_the_cylinder_around_its_start_that_holds_the_box() ->
 
 @pytest.fixture(params=["px4", "ardupilot"])
 async def emulator(request: pytest.FixtureRequest) -> AsyncIterator[tuple[str, int]]:
-    base = free_udp_port_range(1)
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sim_bridge", "--vehicles", "1", "--base-port", str(base),
-        "--autopilot", request.param, "--fidelity", "ideal", "--boot-s", "1", "--speedup", "2",
-        "--log-level", "error",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
-    assert proc.stdout is not None
-    async with asyncio.timeout(30):
-        while (await proc.stdout.readline()).strip() != b"READY":
-            pass
-    try:
+    async with one_emulator(
+        "--autopilot", request.param, "--fidelity", "ideal", "--boot-s",
+        "1", "--speedup", "2", "--log-level", "error",
+    ) as base:  # fmt: skip
         yield request.param, base
-    finally:
-        proc.terminate()
-        await proc.wait()
 
 
 @pytest.mark.timeout(120)

@@ -4,9 +4,7 @@ to the start check: a vehicle whose receiver reports a 2 m wander is not refused
 
 from __future__ import annotations
 
-import asyncio
 import math
-import sys
 from collections.abc import AsyncIterator
 
 import numpy as np
@@ -17,29 +15,18 @@ from companion.fly.swarm_view import START_H_ACC_FACTOR, SwarmView
 from companion.mavlink.link import MavlinkLink
 from companion.mavlink.url import parse_link_url
 from tests.companion.test_swarm_view import MISSION
-from tests.support import free_udp_port_range, wait_until
+from tests.support import one_emulator, wait_until
 
 
 @pytest.fixture
 async def drifting(request: pytest.FixtureRequest) -> AsyncIterator[int]:
     """One emulated vehicle (autopilot ``request.param[0]``, pos drift ``request.param[1]`` m)."""
     autopilot, drift = request.param
-    base = free_udp_port_range(1)
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sim_bridge", "--vehicles", "1", "--base-port", str(base),
+    async with one_emulator(
         "--autopilot", autopilot, "--speedup", "5", "--lockstep", "--boot-s", "1",
         "--ekf-origin-s", "1", "--pos-drift-m", str(drift),
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
-    assert proc.stdout is not None
-    async with asyncio.timeout(30):
-        while (await proc.stdout.readline()).strip() != b"READY":
-            pass
-    try:
+    ) as base:  # fmt: skip
         yield base
-    finally:
-        proc.terminate()
-        await proc.wait()
 
 
 @pytest.mark.parametrize(

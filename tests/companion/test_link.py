@@ -14,27 +14,16 @@ from companion.fly.merge import read_events
 from companion.mavlink.link import MavlinkLink
 from companion.mavlink.url import parse_link_url
 from tests.companion.conftest import Mosquitto
-from tests.support import free_udp_port_range, wait_until
+from tests.support import free_udp_port_range, one_emulator, wait_until
 
 
 @pytest.fixture(params=["px4", "ardupilot"])
 async def emulator(request: pytest.FixtureRequest) -> AsyncIterator[tuple[str, int]]:
-    base = free_udp_port_range(1)
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sim_bridge", "--vehicles", "1", "--base-port", str(base),
-        "--autopilot", request.param, "--speedup", "5", "--lockstep", "--boot-s", "60",
-        "--ekf-origin-s", "2",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
-    assert proc.stdout is not None
-    async with asyncio.timeout(30):
-        while (await proc.stdout.readline()).strip() != b"READY":
-            pass
-    try:
+    async with one_emulator(
+        "--autopilot", request.param, "--speedup", "5",
+        "--lockstep", "--boot-s", "60", "--ekf-origin-s", "2",
+    ) as base:  # fmt: skip
         yield request.param, base
-    finally:
-        proc.terminate()
-        await proc.wait()
 
 
 async def test_refused_arm_and_mode_raise_with_the_result_code(emulator: tuple[str, int]) -> None:

@@ -6,7 +6,6 @@ succeed; a command the state never confirms still fails, naming what was awaited
 from __future__ import annotations
 
 import asyncio
-import sys
 from collections.abc import AsyncIterator
 
 import pytest
@@ -14,7 +13,7 @@ import pytest
 from companion.errors import WaitTimeout
 from companion.mavlink.link import MavlinkLink
 from companion.mavlink.url import parse_link_url
-from tests.support import free_udp_port_range, wait_until
+from tests.support import one_emulator, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 WITHHELD = "MAV_CMD_NAV_TAKEOFF,MAV_CMD_COMPONENT_ARM_DISARM,MAV_CMD_DO_SET_MODE"
@@ -22,22 +21,11 @@ WITHHELD = "MAV_CMD_NAV_TAKEOFF,MAV_CMD_COMPONENT_ARM_DISARM,MAV_CMD_DO_SET_MODE
 
 @pytest.fixture(params=["px4", "ardupilot"])
 async def no_acks(request: pytest.FixtureRequest) -> AsyncIterator[tuple[str, int]]:
-    base = free_udp_port_range(1)
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sim_bridge", "--vehicles", "1", "--base-port", str(base),
-        "--autopilot", request.param, "--speedup", "5", "--fidelity", "ideal",
-        "--drop-ack", WITHHELD,
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
-    assert proc.stdout is not None
-    async with asyncio.timeout(30):
-        while (await proc.stdout.readline()).strip() != b"READY":
-            pass
-    try:
+    async with one_emulator(
+        "--autopilot", request.param, "--speedup", "5",
+        "--fidelity", "ideal", "--drop-ack", WITHHELD,
+    ) as base:  # fmt: skip
         yield request.param, base
-    finally:
-        proc.terminate()
-        await proc.wait()
 
 
 async def ready_link(port: int) -> MavlinkLink:
