@@ -63,6 +63,7 @@ class Config:
     lockstep_wait_s: float = 2.0
     #: write the run's counters (clock, lockstep, traffic) as JSON here at exit (None: not)
     stats_out: Path | None = None
+    truth_out: Path | None = None
 
     @property
     def firmware(self) -> bool:
@@ -472,6 +473,14 @@ def parser() -> argparse.ArgumentParser:
         help="write the counters (simulated/wall time, lockstep waits and timeouts) as JSON",
     )
     p.add_argument(
+        "--truth-out",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write every vehicle's true position (10 Hz of simulated time, geodetic) as .npz at "
+        "exit: where the vehicles really were, beside the estimates they reported",
+    )
+    p.add_argument(
         "--log-level",
         default="info",
         choices=("debug", "info", "warning", "error"),
@@ -610,6 +619,7 @@ def from_args(ns: argparse.Namespace) -> Config:
         lockstep=ns.lockstep,
         lockstep_wait_s=ns.lockstep_wait_s,
         stats_out=ns.stats_out,
+        truth_out=ns.truth_out,
     )
 
 

@@ -21,6 +21,7 @@ import math
 import socket
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from struct import error as struct_error
 from types import TracebackType
 from typing import Any
@@ -43,7 +44,7 @@ from .firmware import (
 from .geo import Layout, layout, ned_to_geodetic
 from .lockstep import LEAVE_TS1, Lockstep
 from .params import ParamStore
-from .physics import Physics
+from .physics import F64, Physics
 from .protocol import PERSONALITIES, VehicleLink
 from .signing import VehicleSigning
 from .telemetry import Schedule, Snapshot
@@ -67,6 +68,8 @@ FREE_RUN_SPEEDUP = 20.0
 #: TIMESYNC's message id: inbound datagrams are peeked for lockstep answers by it.
 _TIMESYNC = mav.MAVLINK_MSG_ID_TIMESYNC
 _LOCAL_POSITION_COLUMN = tm.STREAM_COLUMN[mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
+#: --truth-out's rate of simulated time [Hz]
+TRUTH_HZ = 10.0
 
 
 @dataclass
@@ -220,6 +223,10 @@ class Emulator:
         self._dt = 1.0 / cfg.physics_hz
         self._ctrl_every = max(1, round(cfg.physics_hz / cfg.control_hz))
         self._steps = 0
+        # --truth-out: (t, lat, lon, alt) of every vehicle at TRUTH_HZ of simulated time
+        self._truth: list[tuple[float, F64, F64, F64]] = []
+        self._truth_every = max(1, round(cfg.control_hz / TRUTH_HZ))
+        self._ctrl_steps = 0
         self._tg: asyncio.TaskGroup | None = None
         self._entered = False
         self._closed = asyncio.Event()
@@ -289,6 +296,8 @@ class Emulator:
             self.log_summary()
             if self.cfg.stats_out is not None:
                 self.cfg.stats_out.write_text(json.dumps(self.stats_dict(), indent=2) + "\n")
+            if self.cfg.truth_out is not None:
+                self.write_truth(self.cfg.truth_out)
 
     def close(self) -> None:
         """Ask the emulator to stop; ``wait_closed`` returns and the tasks end."""
@@ -578,9 +587,26 @@ class Emulator:
             # Keep t_s an exact multiple of dt, whatever the rounding of the sums.
             ph.t_s = self._steps * dt
 
+    def write_truth(self, path: Path) -> None:
+        """The true positions recorded (--truth-out) as .npz: t_s (T,), lat_deg, lon_deg,
+        alt_m (T, N) in the vehicles' order (sysid - 1)."""
+        rows = self._truth
+        n = len(self.links)
+        np.savez(
+            path,
+            t_s=np.array([r[0] for r in rows], dtype=float),
+            lat_deg=np.array([r[1] for r in rows], dtype=float).reshape(len(rows), n),
+            lon_deg=np.array([r[2] for r in rows], dtype=float).reshape(len(rows), n),
+            alt_m=np.array([r[3] for r in rows], dtype=float).reshape(len(rows), n),
+        )
+
     def _control_step(self, ctrl_dt: float) -> None:
         """Autopilot state machines, their events, and the slow processes (50 Hz)."""
         ph, now = self.phys, self.phys.t_s
+        if self.cfg.truth_out is not None and self._ctrl_steps % self._truth_every == 0:
+            lat, lon, alt = ned_to_geodetic(self.layout, ph.pos)
+            self._truth.append((now, lat, lon, alt))
+        self._ctrl_steps += 1
         for link in self.links:
             veh = link.vehicle
             veh.update(now)

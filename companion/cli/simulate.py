@@ -51,11 +51,14 @@ def register(sub: Any) -> None:
 
 def succeeded(summary: dict[str, Any]) -> bool:
     """What exit status 0 means: target reached, formation in place, nothing hit (in the go
-    phase, and in every phase when the companions' logs say: ``collisions_all_phases``)."""
+    phase, and in every phase when the companions' logs say: ``collisions_all_phases``; and
+    in truth when the emulator recorded it: ``truth``)."""
+    truth = summary.get("truth") or {}
     return (
         bool(summary["reached"])
         and int(summary["collisions"]) == 0
         and int(summary.get("collisions_all_phases", 0)) == 0
+        and int(truth.get("collisions", 0)) == 0
     )
 
 

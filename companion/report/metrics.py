@@ -207,6 +207,24 @@ def _scan_pairs(q: FloatArray, min_separation_m: float) -> tuple[_ContactScan, I
 # ---------------------------------------------------------------- the metrics
 
 
+def true_safety(q: FloatArray, scene: Scene) -> dict[str, Any]:
+    """Separation and clearance of the true positions ``q`` (T, N, 3), mission ENU [m] (the
+    emulator's ``--truth-out``: the companions' samples are their autopilots' estimates, so
+    a drifting or noisy estimate can hide a contact from the summary's own keys): the
+    smallest vehicle-vehicle distance and obstacle clearance on segments, and the contacts
+    (separation below ``min_separation_m``, clearance below 0) counted as in compute_summary."""
+    pair_scan, pairs = _scan_pairs(q, scene.min_separation_m)
+    obstacle_scan = _scan_obstacles(q, scene)
+    min_sep = pair_scan.minimum + scene.min_separation_m if pairs.shape[0] else np.inf
+    return {
+        "min_separation_m": _nan_to_none(min_sep),
+        "min_clearance_m": _nan_to_none(obstacle_scan.minimum),
+        "collisions": obstacle_scan.events + pair_scan.events,
+        "collisions_obstacle": obstacle_scan.events,
+        "collisions_vehicle": pair_scan.events,
+    }
+
+
 def rising_edges(active: BoolArray) -> IntArray:
     """(T, N) flags -> (N,) number of off->on transitions (on at the first sample counts)."""
     if active.shape[0] == 0:
@@ -321,7 +339,7 @@ def compute_summary(
     out["final_distance_to_target_m"] = float(np.linalg.norm(q[-1, lead] - scene.target_m))
     out["final_leader_speed_m_s"] = float(np.linalg.norm(tr.v_m_s[-1, lead]))
 
-    # separation and clearance (on segments), contact events
+    # separation and clearance (on segments), contact events (as true_safety)
     pair_scan, pairs = _scan_pairs(q, scene.min_separation_m)
     obstacle_scan = _scan_obstacles(q, scene)
     min_sep = pair_scan.minimum + scene.min_separation_m if pairs.shape[0] else np.inf

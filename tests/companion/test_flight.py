@@ -153,6 +153,11 @@ async def test_demo_flies_end_to_end_px4_embedded_broker(tmp_path: Path) -> None
     for key in ("time_to_goal_s", "path_length_m", "min_separation_m", "min_clearance_m",
                 "max_tracking_error_m", "escape_activations", "sim_time_s", "wall_time_s"):  # fmt: skip
         assert key in s
+    # the emulator's true positions, boot to exit, beside the estimates the companions logged
+    truth = s["truth"]
+    assert truth["collisions"] == 0 and truth["samples"] > 300 and truth["from_s"] == 0.0
+    assert truth["min_separation_m"] == pytest.approx(s["min_separation_all_phases_m"], abs=1.0)
+    assert truth["min_clearance_m"] == pytest.approx(s["min_clearance_m"], abs=1.0)
     for vid in ("L", "F1", "F2"):
         end = end_event(out, vid)
         assert end["outcome"] == "success"
