@@ -12,6 +12,7 @@ from companion.cli.common import load_or_report
 
 RUN_RECORD = "run.json"  # = companion.fly.supervisor.RUN_RECORD (written by `iapf run`)
 MISSION_COPY = "mission.yaml"  # = companion.fly.supervisor.MISSION_COPY
+TRUTH = "truth.npz"  # = companion.fly.supervisor.TRUTH (the emulator's true positions)
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     from companion.cli.simulate import succeeded, summary_table
     from companion.fly.merge import companion_outcome, flight_stats, merge_logs
     from companion.fly.verdict import swarm_verdict
-    from companion.report.writer import write_report
+    from companion.report.writer import truth_summary, write_report
 
     run_dir: Path = args.run_dir
     if not run_dir.is_dir():
@@ -120,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         missing_vehicle_logs=missing,
         **flight_stats(mission, vdirs),
         **swarm_verdict(mission, vdirs, traj),
+        **truth_summary(mission, run_dir / TRUTH),
         **extra,
     )
     from rich.console import Console

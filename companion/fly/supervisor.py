@@ -29,7 +29,6 @@ from typing import IO, Any, Literal
 
 import aiomqtt
 import numpy as np
-import pymap3d
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
@@ -59,7 +58,8 @@ SimKind = Literal["emulator", "arducopter", "px4", "fleet"]
 RUN_RECORD = "run.json"  # in the run folder: how it was made, read back by `iapf report`
 MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was flown
 EMULATOR_STATS = "emulator_stats.json"  # in the run folder: the emulator's clock and lockstep
-TRUTH = "truth.npz"  # in the run folder: the emulator's true positions (sim_bridge --truth-out)
+# in the run folder: the emulator's true positions (sim_bridge --truth-out; report.writer reads it)
+TRUTH = "truth.npz"
 #: why the live view's keys send nothing to a signed swarm without the operator's key
 UNSIGNED_REFUSED = (
     "the swarm is signed and no operator key was given (--keys DIR or --operator-key FILE)"
@@ -803,30 +803,15 @@ class Supervisor:
         return {"emulator": stats}
 
     def _truth(self) -> dict[str, Any]:
-        """summary.json's ``truth``: separation and clearance of the emulator's true positions
-        over the whole run, boot to exit (the other keys are the autopilots' estimates)."""
-        path = self.opts.out_dir / TRUTH
-        if self.opts.sim != "emulator" or not path.exists():
+        if self.opts.sim != "emulator":
             return {}
-        from companion.report.metrics import true_safety
-        from companion.report.writer import scene_from_mission
+        from companion.report.writer import truth_summary
 
-        try:
-            with np.load(path) as z:
-                t, lat, lon, alt = z["t_s"], z["lat_deg"], z["lon_deg"], z["alt_m"]
-        except (OSError, ValueError, KeyError) as exc:
-            log.warning("%s: unreadable (%s)", path, exc)
-            return {}
-        if t.size == 0 or lat.shape[1] != len(self.mission.vehicles):
-            return {}
-        o = self.mission.origin
-        e, n, u = pymap3d.geodetic2enu(lat, lon, alt, o.lat_deg, o.lon_deg, o.alt_m)
-        q = np.stack([e, n, u], axis=-1)
-        truth = true_safety(q, scene_from_mission(self.mission))
-        truth.update(samples=int(t.size), from_s=float(t[0]), to_s=float(t[-1]))
-        if truth["collisions"]:
-            self.console.print(f"[red]truth: {truth['collisions']} contact(s) in true positions[/]")
-        return {"truth": truth}
+        truth = truth_summary(self.mission, self.opts.out_dir / TRUTH)
+        if truth and truth["truth"]["collisions"]:
+            n = truth["truth"]["collisions"]
+            self.console.print(f"[red]truth: {n} contact(s) in the true positions[/]")
+        return truth
 
     def _report(self, vdirs: dict[str, Path], rcs: dict[str, int | None], wall: float) -> int:
         from companion.cli.simulate import succeeded, summary_table

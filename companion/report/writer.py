@@ -3,18 +3,22 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pymap3d
 
 from companion.mission.schema import Mission
 from companion.report.datafile import save_csv, save_trajectory
-from companion.report.metrics import Scene, compute_summary
+from companion.report.metrics import Scene, compute_summary, true_safety
 from companion.report.plots import write_plots
 from companion.report.trajectory import BoolArray, Trajectory
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from companion.core.arrival import Arrival
@@ -115,6 +119,27 @@ def obstructed_details(
             }
         )
     return out
+
+
+def truth_summary(mission: Mission, path: Path) -> dict[str, Any]:
+    """summary.json's ``truth`` from a ``--truth-out`` file: separation, clearance and contacts
+    of the true positions over the whole run, boot to exit (every other key is computed on
+    the autopilots' estimates); {} without a readable file for this mission's vehicles."""
+    if not path.exists():
+        return {}
+    try:
+        with np.load(path) as z:
+            t, lat, lon, alt = z["t_s"], z["lat_deg"], z["lon_deg"], z["alt_m"]
+    except (OSError, ValueError, KeyError) as exc:
+        log.warning("%s: unreadable (%s)", path, exc)
+        return {}
+    if t.size == 0 or lat.ndim != 2 or lat.shape[1] != len(mission.vehicles):
+        return {}
+    o = mission.origin
+    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, o.lat_deg, o.lon_deg, o.alt_m)
+    truth = true_safety(np.stack([e, n, u], axis=-1), scene_from_mission(mission))
+    truth.update(samples=int(t.size), from_s=float(t[0]), to_s=float(t[-1]))
+    return {"truth": truth}
 
 
 def build_summary(

@@ -327,7 +327,7 @@ def summary(folder: Path) -> dict[str, Any]:
     return data
 
 
-SAME_KEYS = ("reached", "collisions", "min_separation_m", "final_distance_to_target_m",
+SAME_KEYS = ("reached", "collisions", "truth", "min_separation_m", "final_distance_to_target_m",
              "path_length_m", "time_to_goal_s", "escape_method")  # fmt: skip
 
 
