@@ -121,6 +121,10 @@ def obstructed_details(
     return out
 
 
+#: the height above the ground from which a vehicle's true position counts [m]
+TRUTH_AIRBORNE_M = 0.5
+
+
 def truth_summary(mission: Mission, path: Path) -> dict[str, Any]:
     """summary.json's ``truth`` from a ``--truth-out`` file: separation, clearance and contacts
     of the true positions over the whole run, boot to exit (every other key is computed on
@@ -137,7 +141,11 @@ def truth_summary(mission: Mission, path: Path) -> dict[str, Any]:
         return {}
     o = mission.origin
     e, n, u = pymap3d.geodetic2enu(lat, lon, alt, o.lat_deg, o.lon_deg, o.alt_m)
-    truth = true_safety(np.stack([e, n, u], axis=-1), scene_from_mission(mission))
+    q = np.stack([e, n, u], axis=-1)
+    # a vehicle on the ground (below TRUTH_AIRBORNE_M of the mission frame's ground) is no
+    # data, as an absent one: a ball reaching down to a start is not a contact before take-off
+    q[u < TRUTH_AIRBORNE_M] = np.nan
+    truth = true_safety(q, scene_from_mission(mission))
     truth.update(samples=int(t.size), from_s=float(t[0]), to_s=float(t[-1]))
     return {"truth": truth}
 
