@@ -303,7 +303,9 @@ class PositionController:
         acc_in = ph.acc_sp
         shaped = ~ph.direct_sp
         if shaped.any():  # (PX4 offboard shapes nothing: every target is its setpoint below)
-            self._shape_targets(est_pos, est_vel, dt, jerk_xy, jerk_z, vel_in, acc_in, has_pos)
+            self._shape_targets(
+                est_pos, est_vel, dt, jerk_xy, jerk_z, vel_in, acc_in, has_pos, shaped
+            )
         # Unshaped vehicles (PX4 offboard): the target is the setpoint itself.
         raw_pos = np.where(has_pos, ph.pos_sp, est_pos)
         unsel = ph.direct_sp
@@ -321,10 +323,10 @@ class PositionController:
         vel_in: F64,
         acc_in: F64,
         has_pos: Bool,
+        shaped: Bool,
     ) -> None:
-        """The kinematic targets of the shaped vehicles (``~direct_sp``), one step on."""
+        """The kinematic targets of the ``shaped`` vehicles (``~direct_sp``), one step on."""
         ph = self.phys
-        shaped = ~ph.direct_sp
         # Horizontal: a position target if x/y is given, else a velocity target.
         pos_xy = np.where(has_pos[:, :2], ph.pos_sp[:, :2], self.t_pos[:, :2])
         a_pos = shape_pos_vel_accel_xy(

@@ -6,35 +6,19 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
-import sys
 import tty
-from collections.abc import AsyncIterator, Callable
+from collections.abc import Callable
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.mavlink.link import MavlinkLink
 from companion.mavlink.url import parse_link_url
-from tests.support import free_tcp_port, free_udp_port_range
+from tests.support import free_tcp_port, one_emulator
 
 
-@contextlib.asynccontextmanager
-async def emulator_port() -> AsyncIterator[int]:
-    base = free_udp_port_range(1)
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sim_bridge", "--vehicles", "1", "--base-port", str(base),
-        "--speedup", "5", "--lockstep",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
-    assert proc.stdout is not None
-    try:
-        async with asyncio.timeout(30):
-            while (await proc.stdout.readline()).strip() != b"READY":
-                pass
-        yield base
-    finally:
-        proc.terminate()
-        await proc.wait()
+def emulator_port() -> contextlib.AbstractAsyncContextManager[int]:
+    return one_emulator("--speedup", "5", "--lockstep")
 
 
 class UdpSide(asyncio.DatagramProtocol):
