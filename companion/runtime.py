@@ -52,7 +52,7 @@ from companion.mission import Mission, load_mission
 from companion.mission.digest import mission_digest
 from companion.security.config import BrokerOptions, SecurityOptions, bus_auth
 from companion.swarm.bus import BusTransport, SwarmBus
-from companion.swarm.codec import StateMsg, StatusMsg
+from companion.swarm.codec import MAX_CLOCKS, MAX_DELAY_S, StateMsg, StatusMsg
 from companion.swarm.topics import Topics
 
 log = logging.getLogger(__name__)
@@ -243,6 +243,8 @@ class Companion:
         self._tick_slack_s = 0.25 / cfg.rate_hz
         self._last_pub = -1e18
         self._status_t = -1e18
+        self._clock_report: tuple[tuple[str, float], ...] = ()  # StatusMsg.clocks, 1 Hz
+        self._clock_statuses: dict[str, StatusMsg] = {}  # the statuses whose clocks we took
         self._seq = 0
         self._wall = clock
         self._t_wall0 = clock()
@@ -459,6 +461,10 @@ class Companion:
             out["mavlink"] = self.link.counters()
         if hasattr(self, "bus"):
             out["bus"] = dict(self.bus.counters)
+        # each neighbour's clock minus ours, as taken out of its stamps (fly/clocks.py)
+        out["clocks_s"] = {
+            vid: round(-self.clocks.correction(vid), 4) for vid in sorted(self.clocks.offsets())
+        }
         return out
 
     def _final_status(self, bus: SwarmBus, detail: str) -> None:
@@ -620,7 +626,7 @@ class Companion:
         statuses = bus.statuses
         swarm_ready = view.swarm_ready(statuses, now)
         leader_phase, leader_success = view.leader(bus, now)
-        followers_ready, followers_in_slot = view.followers(statuses)
+        followers_ready, followers_in_slot = view.followers(statuses, bus.neighbours, now)
         p = self.params
         going = m.phase is Phase.GO
         world = None
@@ -697,13 +703,17 @@ class Companion:
         if self._swarm_now is None:
             return
         if self.clocks.observe_offset(vid, t_msg_s, self._swarm_now):
-            off = self.clocks.offset(vid)
-            if abs(off) > self.clocks.resolvable_s:
-                log.warning(
-                    "%s: %s's clock is %+.2f s off ours; its states are moved onto our clock",
-                    self.id, vid, -off,
-                )  # fmt: skip
-            self.vlog.event(None, "clock_offset", vehicle=vid, offset_s=-off)
+            self._clock_noted(vid)
+
+    def _clock_noted(self, vid: str) -> None:
+        """Say that a neighbour's clock offset is now taken out of its stamps, or no longer."""
+        off = self.clocks.correction(vid)
+        if abs(off) > 0.5 * self.clocks.resolvable_s:
+            log.warning(
+                "%s: %s's clock is %+.2f s off ours; its states are moved onto our clock",
+                self.id, vid, -off,
+            )  # fmt: skip
+        self.vlog.event(None, "clock_offset", vehicle=vid, offset_s=-off)
 
     def _observe_clocks(self, t: float, now: float) -> None:
         # the receipts (liveness) once per tick; the offsets come with each state (_on_stamp),
@@ -712,6 +722,18 @@ class Companion:
         self._swarm_now = now if unix else None
         for vid, st in self.bus.neighbours.items():
             self.clocks.observe(vid, st.seq, st.t_s, now, offset=False)
+        # how old our own "now" (the newest telemetry) is: half of what a command on it takes
+        # to reach the vehicle (TIMESYNC: telemetry age + downlink + uplink), links alike
+        delay = self.link.command_delay_s()
+        self.clocks.own_delay_s = 0.0 if delay is None else 0.5 * delay
+        for vid, su in self.bus.statuses.items():
+            # what a neighbour measures of us, from each new status (fly/clocks.py: two-way)
+            if vid == self.id or self._clock_statuses.get(vid) is su or not su.clocks:
+                continue
+            self._clock_statuses[vid] = su
+            mine = next((off for who, off in su.clocks if who == self.id), None)
+            if mine is not None and self.clocks.observe_reverse(vid, mine, su.delay_s):
+                self._clock_noted(vid)
 
     def _on_phase(self, prev: Phase, new: Phase, t: float, q: np.ndarray, why: str) -> None:
         log.info("%s: phase %s -> %s %s", self.id, prev.value, new.value, why)
@@ -937,6 +959,7 @@ class Companion:
                 q_ref_m=None if q_ref is None else vec(q_ref),
                 v_ref_m_s=None if v_ref is None else vec(v_ref),
                 ref_ahead_s=ref_ahead,
+                in_slot=self.view.in_slot,
             )
         )
 
@@ -949,6 +972,8 @@ class Companion:
         m = self.machine
         if now - self._status_t >= 1.0:
             self._status_t = now
+            offsets = sorted(self.clocks.offsets().items())[:MAX_CLOCKS]
+            self._clock_report = tuple((vid, round(off, 4)) for vid, off in offsets)
         self.bus.set_status(
             StatusMsg(
                 self.id,
@@ -961,6 +986,8 @@ class Companion:
                 digest=self.digest,
                 # passed its own pre-arm checks (past the healthy phase, not failed)
                 healthy=m.phase not in (Phase.CONNECT, Phase.HEALTHY, Phase.FAILED),
+                clocks=self._clock_report,
+                delay_s=min(self.clocks.own_delay_s, MAX_DELAY_S),
             )
         )
 

@@ -166,6 +166,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     for name, metavar, what in FAULT_OPTIONS:
         f.add_argument(f"--{name.replace('_', '-')}", type=float, default=None, metavar=metavar,
                        dest=f"fault_{name}", help=what)  # fmt: skip
+    f.add_argument(
+        "--clock-offsets-s",
+        type=seconds_list,
+        default=None,
+        metavar="S0,S1,...",
+        dest="fault_clock_offsets_s",
+        help="seconds added to vehicle i's SYSTEM_TIME clock, in the mission's order (missing: "
+        "0): autopilots whose clocks disagree, as ArduCopter SITL instances do by up to 1 s",
+    )
     p.set_defaults(func=run)
 
 
@@ -190,6 +199,7 @@ def emulator_fault_args(args: argparse.Namespace, mission: Mission) -> tuple[str
     from companion.mission.schema import Faults
 
     given = {n: getattr(args, f"fault_{n}") for n, _, _ in FAULT_OPTIONS}
+    given["clock_offsets_s"] = getattr(args, "fault_clock_offsets_s", None)
     given = {n: v for n, v in given.items() if v is not None}
     try:
         faults = Faults.model_validate({**mission.sim.faults.model_dump(), **given})
@@ -212,7 +222,23 @@ def emulator_fault_args(args: argparse.Namespace, mission: Mission) -> tuple[str
             out += [opt, f"{value:g}"]
     if faults.wind_m_s:
         out += ["--wind", f"{faults.wind_m_s:g},{faults.wind_from_deg:g}"]
+    if faults.clock_offsets_s:
+        n = len(mission.vehicles)
+        if len(faults.clock_offsets_s) > n:
+            return f"--clock-offsets-s: {len(faults.clock_offsets_s)} values for {n} vehicles"
+        out += ["--clock-offsets-s", ",".join(f"{x:.9g}" for x in faults.clock_offsets_s)]
     return tuple(out)
+
+
+def seconds_list(text: str) -> list[float]:
+    """``S0,S1,...``: finite seconds."""
+    try:
+        vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected S0,S1,... in seconds (got {text!r})") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"expected finite seconds (got {text!r})")
+    return vals
 
 
 Autopilot = Literal["px4", "ardupilot"]

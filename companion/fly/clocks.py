@@ -8,9 +8,25 @@ percentile over a window is the offset plus the shortest usual delay. Not the mi
 receiver whose own telemetry is late for a moment sees messages "from the future", and one
 such moment must not become an offset. Not the median: a broker that delivers seconds late for
 part of the window would make that delay an offset, the neighbour's states would be taken as
-fresh, and nothing would extrapolate them over the delay. Below ``resolvable_s`` an offset
-cannot be told from delivery delay and is taken as delay (the raw age stays, as when clocks
-agree); beyond it the neighbour's times are moved onto ours for extrapolation.
+fresh, and nothing would extrapolate them over the delay.
+
+One direction alone cannot tell an offset from a delay: ``now - t_msg`` is the same for a clock
+0.4 s behind and for a broker 0.4 s late. Both directions can, as NTP does. Every status carries
+what its sender measures of the vehicles it hears (``StatusMsg.clocks``) and its own link's
+one-way delay; so for a neighbour j that hears us, with m_ij ours of it and m_ji its of us,
+
+    m_ij = (C_i - C_j) + (L_j - L_i) + d_ij        m_ji = (C_j - C_i) + (L_i - L_j) + d_ji
+
+(C a clock, L a link's telemetry delay: each vehicle's "now" is its newest telemetry, d the
+shortest usual bus delay), and with the bus alike both ways the clock difference is
+``(m_ij - m_ji) / 2 - (L_j - L_i)``, whatever its size. ArduCopter SITL instances launched in
+the same second are up to a second apart, by any fraction; emulators that slip under load drift
+apart smoothly. Without the reverse measurement (a neighbour that does not hear us, or before
+its first status) an offset beyond ``resolvable_s`` is taken out and one below it is taken as
+delay (the raw age stays, as when clocks agree), with hysteresis: once taken out it stays out
+until it falls below half of that, so an offset near the threshold does not move the
+neighbour's extrapolation by the whole offset back and forth (three emulators 0.43-0.55 s apart
+on a loaded machine came within 1.2 m of each other that way).
 
 A state stamped too far ahead is refused (``future_limit``), but a measured *delay* never
 tightens that bound: only a neighbour whose clock is measured ahead of ours (a negative
@@ -39,6 +55,11 @@ class _Track:
     samples: deque[tuple[float, float]] = field(default_factory=deque)  # (now, now - t_msg)
     ordered: list[float] = field(default_factory=list)  # the samples' now - t_msg, sorted
     offset_s: float = 0.0
+    # what the neighbour measures of us (its offset of our stamps) and its link's delay, from
+    # its newest status; None before one said
+    reverse_s: float | None = None
+    their_delay_s: float = 0.0
+    taken_out: bool = False  # |correction| beyond resolvable_s (hysteresis: module docstring)
 
 
 def quantile_sorted(ordered: list[float], q: float) -> float:
@@ -61,6 +82,7 @@ class ClockOffsets:
     window_s: float = 10.0
     resolvable_s: float = 0.5
     quantile: float = 0.1  # of now - t_msg over the window (module docstring)
+    own_delay_s: float = 0.0  # how old our telemetry is (half TIMESYNC's delay), set by the owner
     _tracks: dict[str, _Track] = field(default_factory=dict)
 
     def observe(
@@ -89,9 +111,26 @@ class ClockOffsets:
         while tr.samples and tr.samples[0][0] < now_s - self.window_s:
             _, old = tr.samples.popleft()
             del tr.ordered[bisect.bisect_left(tr.ordered, old)]
-        was = abs(tr.offset_s) > self.resolvable_s
         tr.offset_s = quantile_sorted(tr.ordered, self.quantile)
-        return was != (abs(tr.offset_s) > self.resolvable_s)
+        return self._note(tr)
+
+    def observe_reverse(self, vehicle_id: str, their_offset_s: float, their_delay_s: float) -> bool:
+        """What this neighbour measures of our stamps and its link's delay (its status); True
+        as ``observe``."""
+        tr = self._tracks.setdefault(vehicle_id, _Track())
+        tr.reverse_s, tr.their_delay_s = their_offset_s, their_delay_s
+        return self._note(tr)
+
+    def _note(self, tr: _Track) -> bool:
+        """Update whether the offset is taken out (hysteresis); True when that changed."""
+        was = tr.taken_out
+        size = abs(self._two_way(tr)) if tr.reverse_s is not None else abs(tr.offset_s)
+        tr.taken_out = size > (0.5 * self.resolvable_s if was else self.resolvable_s)
+        return was != tr.taken_out
+
+    def _two_way(self, tr: _Track) -> float:
+        assert tr.reverse_s is not None
+        return 0.5 * (tr.offset_s - tr.reverse_s) - (tr.their_delay_s - self.own_delay_s)
 
     def offset(self, vehicle_id: str) -> float:
         """Measured offset (our clock minus theirs, plus the shortest usual delay) [s]; 0 when
@@ -106,9 +145,14 @@ class ClockOffsets:
         return now_s + max(0.0, -self.offset(vehicle_id)) + slack_s
 
     def correction(self, vehicle_id: str) -> float:
-        """What to add to this neighbour's timestamps to put them on our clock [s]."""
-        off = self.offset(vehicle_id)
-        return off if abs(off) > self.resolvable_s else 0.0
+        """What to add to this neighbour's timestamps to put them on our clock [s]: the two-way
+        clock difference when it measures us, else the one-way offset when it is taken out."""
+        tr = self._tracks.get(vehicle_id)
+        if tr is None or not tr.samples:
+            return 0.0
+        if tr.reverse_s is not None:
+            return self._two_way(tr)
+        return tr.offset_s if tr.taken_out else 0.0
 
     def receipt_age(self, vehicle_id: str, now_s: float) -> float:
         """Our time since this neighbour's newest message was first seen [s] (inf: never)."""

@@ -42,6 +42,8 @@ ENDED_PHASES = frozenset({"failed", "hold", "land", "rtl", "done"})
 #: in 500 is refused falsely (Rayleigh), not 1 in 3 as with 3 m alone; a receiver good to
 #: 0.5 m widens it by 1 m only, so a vehicle booted on another's start is still refused
 START_H_ACC_FACTOR = 2.0
+#: a follower's in-slot flag is taken from its state when that is at most this old (our clock)
+FLAG_STATE_AGE_S = 1.0
 #: the detail of a vehicle that ended its start-up because another did: every vehicle then
 #: names the one whose start-up failed first, whichever of the two statuses it saw first
 _CHAINED = re.compile(r"^refused to start: (\S+ ended its start-up \(.*\))$")
@@ -201,14 +203,29 @@ class SwarmView:
     def leader_lost(self) -> bool:
         return self.lead_id in self.lost
 
-    def followers(self, statuses: Mapping[str, StatusMsg]) -> tuple[bool, bool]:
-        """(every follower not lost is ready, every follower not lost is in its slot)."""
-        followers = [
-            vid for vid in self.ids if vid not in (self.id, self.lead_id) and vid not in self.lost
-        ]
-        fstat = [statuses.get(vid) for vid in followers]
-        ready = all(f is not None and f.online and f.phase in ("ready", "go") for f in fstat)
-        in_slot = all(f is not None and f.online and f.in_slot for f in fstat)
+    def followers(
+        self,
+        statuses: Mapping[str, StatusMsg],
+        neighbours: Mapping[str, StateMsg] | None = None,
+        now: float = 0.0,
+    ) -> tuple[bool, bool]:
+        """(every follower not lost is ready, every follower not lost is in its slot).
+
+        A follower's in-slot flag is its newest state's when that came in within
+        ``FLAG_STATE_AGE_S`` (the states travel every tick and, in lockstep, in step with
+        ours), else its status's; an offline status is never in its slot."""
+        neighbours = neighbours or {}
+        ready = in_slot = True
+        for vid in self.ids:
+            if vid in (self.id, self.lead_id) or vid in self.lost:
+                continue
+            f = statuses.get(vid)
+            if f is None or not f.online:
+                return False, False
+            ready = ready and f.phase in ("ready", "go")
+            st = neighbours.get(vid)
+            fresh = st is not None and self.age(vid, now) <= FLAG_STATE_AGE_S
+            in_slot = in_slot and (st.in_slot if fresh and st is not None else f.in_slot)
         return ready, in_slot
 
     # -- this vehicle's place -----------------------------------------------------------

@@ -296,6 +296,11 @@ class Faults(_Model):
     wind_m_s: Annotated[float, Strict(), Field(ge=0.0, le=50.0)] = 0.0
     wind_from_deg: Annotated[float, Strict(), Field(ge=0.0, le=360.0)] = 270.0
     gust_m_s: Annotated[float, Strict(), Field(ge=0.0, le=50.0)] = 0.0  # 1 sigma
+    # added to vehicle i's SYSTEM_TIME clock, in the order of `vehicles` (missing: 0) [s]
+    clock_offsets_s: Annotated[
+        list[Annotated[float, Strict(), Field(ge=-86_400.0, le=86_400.0)]],
+        Field(max_length=10_000),
+    ] = []
 
 
 class Sim(_Model):

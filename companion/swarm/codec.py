@@ -56,6 +56,10 @@ class StateMsg:
     # reference that far ahead of its measurement (the command delay), and receivers that
     # extrapolated it from t_s would couple the formation through a prediction of that length
     ref_ahead_s: float = 0.0
+    # the sender's in-slot flag (StatusMsg.in_slot) judged at t_s: in lockstep the states are
+    # the messages a step waits for, so a leader judges arrival on its followers' flags of the
+    # same step, not on statuses that a loaded machine delivers later in simulated time
+    in_slot: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,6 +81,17 @@ class StatusMsg:
     # where the sender was (mission ENU [m], its newest state's position when the status was
     # sent; None before it had one): whom to listen to beyond the graph (core.neighbourhood)
     q_m: Vec3 | None = None
+    # what the sender measures of the clocks it hears: (vehicle, the 10th percentile of its
+    # now - t_msg) [s], and its own link's one-way delay [s]; a receiver that finds itself in
+    # it tells its clock offset from delay both ways (fly/clocks.py)
+    clocks: tuple[tuple[str, float], ...] = ()
+    delay_s: float = 0.0
+
+
+MAX_CLOCKS = 128  # vehicles a status reports clocks of
+MAX_CLOCK_S = 1.0e6  # |offset| a status may report [s] (about 11 days)
+MAX_DELAY_S = 10.0  # link delay a status may report [s]
+MAX_REF_AHEAD_S = 5.0  # a state's ref_ahead_s [s]
 
 
 @dataclass(frozen=True, slots=True)
@@ -128,6 +143,7 @@ def state_body(m: StateMsg) -> dict[str, Any]:
         "qr": _vec(m.q_ref_m),
         "vr": _vec(m.v_ref_m_s),
         "ra": round(m.ref_ahead_s, 4),
+        "in_slot": m.in_slot,
     }
 
 
@@ -144,6 +160,9 @@ def status_body(m: StatusMsg) -> dict[str, Any]:
     body["healthy"] = m.healthy
     if m.q_m is not None:
         body["q"] = _vec(m.q_m)
+    if m.clocks:
+        body["clk"] = {vid: round(off, 4) for vid, off in m.clocks}
+        body["dly"] = round(m.delay_s, 4)
     return body
 
 
@@ -280,20 +299,9 @@ def state_from(obj: dict[str, Any]) -> StateMsg:
         a_m_s2=_vec3(obj, "a", optional=True),
         q_ref_m=_vec3(obj, "qr", optional=True),
         v_ref_m_s=_vec3(obj, "vr", optional=True),
-        ref_ahead_s=_ref_ahead(obj),
+        ref_ahead_s=_bounded(obj, "ra", 0.0, MAX_REF_AHEAD_S),
+        in_slot=_bool(obj, "in_slot") if "in_slot" in obj else False,
     )
-
-
-MAX_REF_AHEAD_S = 5.0
-
-
-def _ref_ahead(obj: dict[str, Any]) -> float:
-    ra = _num(obj, "ra", optional=True)
-    if ra is None:
-        return 0.0
-    if not 0.0 <= ra <= MAX_REF_AHEAD_S:
-        raise MalformedMessage(f"ra: expected 0..{MAX_REF_AHEAD_S:g} s (got {ra!r})")
-    return ra
 
 
 def decode_status(payload: bytes) -> StatusMsg:
@@ -316,7 +324,39 @@ def status_from(obj: dict[str, Any]) -> StatusMsg:
         digest=_digest(obj),
         healthy=_bool(obj, "healthy") if "healthy" in obj else False,
         q_m=_vec3(obj, "q", optional=True),
+        clocks=_clocks(obj),
+        delay_s=_bounded(obj, "dly", 0.0, MAX_DELAY_S),
     )
+
+
+def _clocks(obj: dict[str, Any]) -> tuple[tuple[str, float], ...]:
+    """A status's clock report (absent: an older sender, or nothing heard yet)."""
+    clk = obj.get("clk")
+    if clk is None:
+        return ()
+    if not isinstance(clk, dict) or len(clk) > MAX_CLOCKS:
+        raise MalformedMessage(
+            f"clk: expected an object of at most {MAX_CLOCKS} vehicles (got {_short(clk)})"
+        )
+    out = []
+    for vid, off in clk.items():
+        if len(vid) > 64 or not _finite(off) or abs(off) > MAX_CLOCK_S:
+            raise MalformedMessage(
+                f"clk: expected vehicle ids to offsets within {MAX_CLOCK_S:g} s "
+                f"(got {_short(vid)}: {_short(off)})"
+            )
+        out.append((vid, float(off)))
+    return tuple(out)
+
+
+def _bounded(obj: dict[str, Any], key: str, lo: float, hi: float) -> float:
+    """An optional number within [lo, hi] [s] (absent: lo)."""
+    x = _num(obj, key, optional=True)
+    if x is None:
+        return lo
+    if not lo <= x <= hi:
+        raise MalformedMessage(f"{key}: expected {lo:g}..{hi:g} s (got {x!r})")
+    return x
 
 
 _DIGEST = re.compile(r"[0-9a-f]{16}")

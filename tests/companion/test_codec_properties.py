@@ -39,7 +39,8 @@ values = (
     | st.dictionaries(st.text(max_size=4), scalars, max_size=3)
 )
 FIELDS = ("id", "seq", "t", "q", "v", "phase", "healthy", "esc", "axis", "a", "qr", "vr",
-          "online", "detail", "in_slot", "obstructed", "cmd", "from")  # fmt: skip
+          "online", "detail", "in_slot", "obstructed", "cmd", "from", "ra", "clk",
+          "dly")  # fmt: skip
 messages = st.fixed_dictionaries(
     {
         "ver": st.sampled_from([1, 1, 1, 2, "1", None]),
@@ -52,7 +53,8 @@ VALID = [
         codec.StateMsg("L", 3, 1.5, (1.0, 2.0, 3.0), (0.0, 0.1, 0.0), "go", True, True,
                        (0.0, 0.0, 1.0), (0.1, 0.0, 0.0), (1.0, 2.0, 3.0), (0.0, 0.1, 0.0))
     ),
-    codec.encode_status(codec.StatusMsg("F1", True, "go", 2.0, "ok", in_slot=True)),
+    codec.encode_status(codec.StatusMsg("F1", True, "go", 2.0, "ok", in_slot=True,
+                                        clocks=(("L", 0.41), ("F2", -0.02)), delay_s=0.25)),
     codec.encode_command(codec.CommandMsg("land", "operator", 3.0)),
 ]  # fmt: skip
 
@@ -142,3 +144,20 @@ def test_state_round_trips(q: tuple[float, float, float], t: float, seq: int, ph
     back = codec.decode_state(codec.encode_state(m))
     assert back.t_s == t and back.seq == seq and back.phase == phase
     assert all(abs(a - b) <= 5e-5 for a, b in zip(back.q_m, q, strict=True))
+
+
+def test_a_status_carries_the_clocks_its_sender_measures() -> None:
+    m = codec.StatusMsg("F1", True, "go", 2.0, clocks=(("L", 0.4123), ("F2", -1.5)), delay_s=0.25)
+    back = codec.decode_status(codec.encode_status(m))
+    assert back.clocks == m.clocks and back.delay_s == 0.25
+    assert (
+        codec.decode_status(codec.encode_status(codec.StatusMsg("F1", True, "go", 2.0))).clocks
+        == ()
+    )
+    body = codec.status_body(m)
+    for clk, dly, field in (
+        ({"L": 1e7}, 0.0, "clk"), ({"L": "x"}, 0.0, "clk"), ([1, 2], 0.0, "clk"),
+        ({f"V{k}": 0.0 for k in range(codec.MAX_CLOCKS + 1)}, 0.0, "clk"), ({}, -1.0, "dly"),
+    ):  # fmt: skip
+        with pytest.raises(MalformedMessage, match=f"^{field}: expected"):
+            codec.decode_status(codec.dumps({**body, "clk": clk, "dly": dly}))

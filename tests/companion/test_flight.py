@@ -170,9 +170,12 @@ async def test_ardupilot_through_mosquitto_with_garbage_on_the_links(
 ) -> None:
     out = tmp_path / "run"
     gcs = free_udp_port_range(1)
+    # clocks that disagree by less than 0.5 s, as ArduCopter SITL instances launched in one
+    # second do: one direction cannot tell that from delay, both directions can
     proc = await start_run(
-        out, "--broker", mosquitto.url, "--autopilot", "ardupilot", "--gcs-port", str(gcs)
-    )
+        out, "--broker", mosquitto.url, "--autopilot", "ardupilot", "--gcs-port", str(gcs),
+        "--clock-offsets-s", "0,0.3,-0.15",
+    )  # fmt: skip
     watch = Watch(mosquitto.url)
     async with asyncio.TaskGroup() as tg:
         w = tg.create_task(watch.run())
@@ -189,9 +192,12 @@ async def test_ardupilot_through_mosquitto_with_garbage_on_the_links(
         rc, text = await finish(proc)
         w.cancel()
     assert rc == 0, text
-    assert summary(out)["reached"] is True
+    assert summary(out)["reached"] is True and summary(out)["collisions"] == 0
     for vid in ("F1", "F2"):
         assert end_event(out, vid)["counters"]["bus"]["malformed"] >= 1, vid
+    clocks = {v: end_event(out, v)["counters"]["clocks_s"] for v in ("L", "F1", "F2")}
+    for me, them, diff in (("L", "F1", 0.3), ("F1", "F2", -0.45), ("F2", "L", 0.15)):
+        assert clocks[me][them] == pytest.approx(diff, abs=0.05), (me, clocks)
     # the garbage came from another address than each autopilot's: dropped before decoding
     bad = sum(
         end_event(out, v)["counters"]["mavlink"]["foreign_address"] for v in ("L", "F1", "F2")

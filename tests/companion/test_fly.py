@@ -7,9 +7,11 @@ import asyncio
 import json
 import subprocess
 import sys
+import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from pymavlink import mavutil
@@ -24,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "missions" / "demo.yaml"
 IDS = ("L", "F1", "F2")
 PERSONALITY = {"L": "px4", "F1": "px4", "F2": "px4"}  # see the note in write_fleet
+CLOCKS_S = {"L": 0.0, "F1": 0.3, "F2": -0.15}  # each autopilot's clock ahead of UNIX time [s]
 
 
 def iapf(*args: str) -> subprocess.CompletedProcess[str]:
@@ -41,6 +44,8 @@ async def vehicles(tmp_path: Path) -> AsyncIterator[dict[str, int]]:
 
     MAVLink 2 signing as a field crew might have it: L's autopilot is provisioned with
     keys/L.key, F1's is not (keys/F1.key is for its companion to provision), F2 flies unsigned.
+    Their clocks disagree by less than half a second (``CLOCKS_S``), as separately launched
+    ArduCopter SITL instances' do, and each process's drifts as the machine's load slows it.
     """
     doc = yaml.safe_load(DEMO.read_text())
     keys = tmp_path / "keys"
@@ -62,6 +67,7 @@ async def vehicles(tmp_path: Path) -> AsyncIterator[dict[str, int]]:
                 "--autopilot", PERSONALITY[vid], "--base-port", str(base),
                 "--fidelity", "ideal", "--seed", str(len(procs)),
                 *(["--signing-key", str(keys / "L.key")] if vid == "L" else []),
+                "--clock-offsets-s", ",".join(["0"] * i + [str(CLOCKS_S[vid])]),
                 stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, cwd=ROOT,
             )  # fmt: skip
             procs.append(proc)
@@ -104,6 +110,7 @@ async def test_iapf_fly_flies_a_fleet_of_separately_started_autopilots(
     out = tmp_path / "run"
     gcs_port = free_udp_port_range(1)
     heartbeats: set[int] = set()
+    clocks: dict[int, list[float]] = {}  # per sysid: its SYSTEM_TIME minus ours, as it came
     codec = MavCodec(255, 190)
 
     class Gcs(asyncio.DatagramProtocol):  # a ground station listening like QGroundControl
@@ -111,6 +118,9 @@ async def test_iapf_fly_flies_a_fleet_of_separately_started_autopilots(
             for m in codec.decode(data):
                 if m.get_type() == "HEARTBEAT":
                     heartbeats.add(m.get_srcSystem())
+                elif m.get_type() == "SYSTEM_TIME" and m.time_unix_usec > 0:
+                    ahead = m.time_unix_usec / 1e6 - time.time()
+                    clocks.setdefault(m.get_srcSystem(), []).append(ahead)
 
     loop = asyncio.get_running_loop()
     gcs, _ = await loop.create_datagram_endpoint(Gcs, local_addr=("127.0.0.1", gcs_port))
@@ -132,7 +142,8 @@ async def test_iapf_fly_flies_a_fleet_of_separately_started_autopilots(
     assert "swarm broker: mqtt://127.0.0.1:" in said and "success" in said
     summary = json.loads((out / "summary.json").read_text())
     assert summary["producer"] == "iapf fly" and summary["reached"] is True
-    assert summary["stop_reason"] == "success"
+    assert summary["stop_reason"] == "success" and summary["collisions"] == 0
+    assert summary["min_separation_all_phases_m"] > 4.0, "the clocks' difference was taken out"
     record = json.loads((out / "run.json").read_text())
     assert record["sim"] == "fleet" and record["fleet_autopilots"]["F1"] == "ardupilot"
     assert "emulator.log" not in {p.name for p in out.iterdir()}, "it started no vehicle"
@@ -157,6 +168,14 @@ async def test_iapf_fly_flies_a_fleet_of_separately_started_autopilots(
         else:
             assert not any(signed), vid
     assert record["fleet_signing_keys"].keys() == {"L", "F1"}
+    # each companion measured its neighbours' clocks as they were (set apart, and drifting
+    # apart as the load slows each emulator process), over its last 10 s
+    truth = {vid: float(np.median(clocks[i][-10:])) for i, vid in enumerate(IDS, start=1)}
+    for vid in IDS:
+        end = [e for e in read_events(out / "vehicles" / vid) if e["event"] == "end"][-1]
+        measured = end["counters"]["clocks_s"]
+        for other, diff in measured.items():
+            assert diff == pytest.approx(truth[other] - truth[vid], abs=0.1), (vid, other, truth)
     assert record["mavlink_signing"] == ["F1", "L"]
 
 

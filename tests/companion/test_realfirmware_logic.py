@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from companion.core.params import control_params, with_extra_balls
 from companion.fly.clocks import ClockOffsets
@@ -114,6 +115,62 @@ def test_states_late_for_a_while_do_not_push_the_fresh_ones_into_the_future() ->
         t = 200.0 + 0.1 * k
         clocks.observe("F1", k, t + 3.0, t)
     assert abs(clocks.future_limit("F1", 210.0, slack_s=2.0) - 215.0) < 1e-9
+
+
+def exchange(
+    clock_j_s: float,
+    *,
+    link_i_s: float = 0.0,
+    link_j_s: float = 0.0,
+    bus_s: tuple[float, float] = (0.02, 0.06),
+    seconds: float = 10.0,
+) -> tuple[ClockOffsets, ClockOffsets]:
+    """Vehicles i and j stamping states at 10 Hz for ``seconds`` (j's clock ``clock_j_s``
+    ahead of i's; each one's "now" its own telemetry, ``link_*_s`` old; the bus taking
+    ``bus_s`` (alternately)), then each one's status to the other: (i's clocks, j's)."""
+    ci, cj = ClockOffsets(own_delay_s=link_i_s), ClockOffsets(own_delay_s=link_j_s)
+    for k in range(int(seconds * 10)):
+        true = 1000.0 + 0.1 * k
+        bus = bus_s[k % 2]
+        # j's sample at true time `true`, seen by i (i's now: its telemetry of the moment)
+        ci.observe("j", k, true + clock_j_s, true + link_j_s + bus - link_i_s)
+        cj.observe("i", k, true, true + link_i_s + bus - link_j_s + clock_j_s)
+    ci.observe_reverse("j", cj.offset("i"), link_j_s)
+    cj.observe_reverse("i", ci.offset("j"), link_i_s)
+    return ci, cj
+
+
+def test_both_directions_tell_a_clock_offset_from_a_delay_of_any_size() -> None:
+    # 0.4 s apart (ArduCopter SITL instances launched 0.4 s apart in one second): one
+    # direction cannot tell it from delay; with the other vehicle's measurement of us, it can
+    one_way, _ = exchange(-0.4)
+    one_way._tracks["j"].reverse_s = None
+    assert one_way.correction("j") == 0.0, "one way: taken as delay"
+    ci, cj = exchange(-0.4)
+    assert abs(ci.correction("j") - 0.4) < 0.01 and abs(cj.correction("i") + 0.4) < 0.01
+    # a broker 0.4 s late both ways is delay: the raw age stays, the states are extrapolated
+    ci, _ = exchange(0.0, bus_s=(0.4, 0.45))
+    assert abs(ci.correction("j")) < 0.03 and ci.offset("j") > 0.39
+    # j on a 250 ms link: its states are older by that, which is no clock offset
+    ci, cj = exchange(0.0, link_j_s=0.25)
+    assert abs(ci.correction("j")) < 0.01 and abs(cj.correction("i")) < 0.01
+    ci, _ = exchange(1.3, link_j_s=0.25, link_i_s=0.1)
+    assert abs(ci.correction("j") + 1.3) < 0.01
+
+
+def test_a_one_way_offset_near_the_threshold_is_taken_out_with_hysteresis() -> None:
+    # three emulators on a loaded machine drifted 0.43-0.55 s apart: an offset that crosses
+    # 0.5 s back and forth must not move the neighbour's extrapolation by 0.5 s each time
+    clocks = ClockOffsets(window_s=1.0)
+    said = []
+    now = 0.0
+    # (the offset for 2 s, whether it is taken out after): out beyond 0.5 s, in below 0.25 s
+    for offset, out in ((0.3, False), (0.55, True), (0.43, True), (0.3, True), (0.2, False)):
+        for _ in range(20):
+            now += 0.1
+            said.append(clocks.observe_offset("F2", now - offset, now))
+        assert clocks.correction("F2") == pytest.approx(offset if out else 0.0), offset
+    assert said.count(True) == 2, "taken out once (0.55 s), back once (0.2 s)"
 
 
 def test_the_reference_keeps_within_the_autopilot_accelerations() -> None:

@@ -44,6 +44,20 @@ def test_the_command_line_overrides_the_mission(tmp_path: Path) -> None:
     )  # fmt: skip
 
 
+def test_clock_offsets_pass_by_vehicle_order(tmp_path: Path) -> None:
+    assert faults_of([], {"clock_offsets_s": [0.0, 0.3]}, tmp_path) == (
+        "--clock-offsets-s", "0,0.3",
+    )  # fmt: skip
+    assert faults_of(["--clock-offsets-s", "0,0.25,-1.5"], None, tmp_path) == (
+        "--clock-offsets-s", "0,0.25,-1.5",
+    )  # fmt: skip
+    assert faults_of(["--clock-offsets-s", "0,0,0,1"], None, tmp_path) == (
+        "--clock-offsets-s: 4 values for 3 vehicles"
+    )
+    with pytest.raises(SystemExit):  # argparse's usage error, exit 2
+        build_parser().parse_args(["run", str(DEMO), "--clock-offsets-s", "0,x"])
+
+
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [

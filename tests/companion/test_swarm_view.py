@@ -3,6 +3,7 @@ every time a parameter (no bus, no clock)."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -90,6 +91,23 @@ def test_arrival_holds_for_the_settle_time_and_only_in_go() -> None:
     assert not v.arrived(11.0 + settle, True, followers_in_slot=True), "the clock starts over"
     assert v.arrived(11.0 + 2 * settle, True, followers_in_slot=True)
     assert not v.arrived(12.0 + 2 * settle, False, followers_in_slot=True)
+
+
+def test_a_followers_in_slot_flag_is_its_fresh_states_and_else_its_statuses() -> None:
+    v, bus = view("L"), Bus()
+    bus.statuses["F1"] = StatusMsg("F1", True, "go", 100.0, in_slot=False)
+    bus.statuses["F2"] = StatusMsg("F2", True, "go", 100.0, in_slot=True)
+    assert v.followers(bus.statuses, bus.neighbours, 100.0) == (True, False), "statuses only"
+    # F1's state of this step says in slot before its status does (lockstep: in step)
+    bus.neighbours["F1"] = dataclasses.replace(state("F1", "go"), in_slot=True)
+    v.clocks.observe("F1", 1, 100.0, 100.0, offset=False)
+    assert v.followers(bus.statuses, bus.neighbours, 100.1) == (True, True)
+    bus.neighbours["F2"] = dataclasses.replace(state("F2", "go"), in_slot=False)
+    v.clocks.observe("F2", 1, 100.0, 100.0, offset=False)
+    assert v.followers(bus.statuses, bus.neighbours, 100.1) == (True, False), "F2 left its slot"
+    assert v.followers(bus.statuses, bus.neighbours, 101.5) == (True, False), "stale: statuses"
+    bus.statuses["F1"] = StatusMsg("F1", False, "go", None, "lost")
+    assert v.followers(bus.statuses, bus.neighbours, 100.1) == (False, False), "offline"
 
 
 def test_a_silent_airborne_neighbour_is_a_ball_where_its_autopilot_takes_it() -> None:
