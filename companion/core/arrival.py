@@ -149,18 +149,25 @@ def _balance(p: ControlParams, g: FloatArray, d: FloatArray, lead: BoolArray) ->
 
 
 def _held_off(
-    p: ControlParams, q: FloatArray, goal: FloatArray, tol_m: FloatArray, lead_rows: BoolArray
+    p: ControlParams,
+    q: FloatArray,
+    goal: FloatArray,
+    tol_m: FloatArray,
+    lead_rows: BoolArray,
+    near_m: FloatArray | None = None,
 ) -> tuple[BoolArray, FloatArray, FloatArray, BoolArray]:
     """For K vehicles at q (K, 3) pulled to goal (K, 3): ``reachable_points`` (blocked, p*,
-    goal clearance) and whether each is no farther from its goal than p* is (within its
-    tolerance): as near as the obstacle lets it be (where it sits beside p* a neighbour or a
-    second ball holds it; on the far side of a ball it is farther than that)."""
+    goal clearance) and whether each is no farther from its goal than p* is (within
+    ``near_m``, default its tolerance): as near as the obstacle lets it be (where it sits
+    beside p* a neighbour or a second ball holds it; on the far side of a ball it is farther
+    than that). Whether a goal is blocked is geometry: always on the tolerance itself."""
     blocked, reach, clear = reachable_points(p, goal, tol_m, lead_rows, q)
     on = np.zeros(q.shape[0], dtype=bool)
     if blocked.any():
+        near = tol_m if near_m is None else near_m
         g = goal[blocked]
         allowed = np.linalg.norm(reach[blocked] - g, axis=1)
-        on[blocked] = np.linalg.norm(q[blocked] - g, axis=1) <= allowed + tol_m[blocked]
+        on[blocked] = np.linalg.norm(q[blocked] - g, axis=1) <= allowed + near[blocked]
     return blocked, reach, clear, on
 
 
@@ -173,9 +180,18 @@ def held_off(p: ControlParams, q: FloatArray, goal: FloatArray, rows: IntArray) 
 
 
 def arrival(
-    p: ControlParams, q: FloatArray, v: FloatArray, present: BoolArray | None = None
+    p: ControlParams,
+    q: FloatArray,
+    v: FloatArray,
+    present: BoolArray | None = None,
+    held: BoolArray | None = None,
 ) -> Arrival:
-    """The arrival verdict at one state (q, v (N, 3); ``present`` (N,), default all)."""
+    """The arrival verdict at one state (q, v (N, 3); ``present`` (N,), default all).
+
+    ``held`` (N,): the vehicles in place at the previous verdict; for them every tolerance
+    (distance, allowance, speed) is ``p.leave_factor`` times as wide (hysteresis: a vehicle
+    whose estimate wanders about as far as its tolerance is not in and out at every sample).
+    """
     pres = p.all_present if present is None else np.asarray(present, dtype=bool)
     n, lead = p.n, p.leader
     nan = np.full(n, np.nan)
@@ -188,9 +204,13 @@ def arrival(
     goal[lead] = p.target_m
     tol = np.full(n, p.slot_tolerance_m)
     tol[lead] = p.goal_radius_m
+    near, speed = tol, np.full(n, p.goal_speed_m_s)
+    if held is not None:
+        widen = np.where(np.asarray(held, dtype=bool), p.leave_factor, 1.0)
+        near, speed = tol * widen, speed * widen
     resid = np.where(pres, np.linalg.norm(qz - goal, axis=1), np.nan)
-    slow = np.einsum("ik,ik->i", vz, vz) <= p.goal_speed_m_s**2
-    strict = pres & slow & (resid <= tol)
+    slow = np.einsum("ik,ik->i", vz, vz) <= speed**2
+    strict = pres & slow & (resid <= near)
     blocked = np.zeros(n, dtype=bool)
     obstructed = np.zeros(n, dtype=bool)
     allowed = np.zeros(n)
@@ -198,7 +218,9 @@ def arrival(
     clear = np.full(n, np.inf)
     rest = np.flatnonzero(pres & slow & ~strict)
     if rest.size and p.m:
-        b, r, c, on = _held_off(p, qz[rest], goal[rest], tol[rest], p.leader_mask[rest])
+        b, r, c, on = _held_off(
+            p, qz[rest], goal[rest], tol[rest], p.leader_mask[rest], near[rest]
+        )
         blocked[rest], reach[rest], clear[rest] = b, r, c
         hit = rest[b]
         allowed[hit] = np.linalg.norm(reach[hit] - goal[hit], axis=1)

@@ -26,9 +26,9 @@ from typing import Literal
 
 import numpy as np
 
+from companion.core.arrival import arrival
 from companion.core.control import (
     advance,
-    arrived,
     control_step,
     energy_series,
     tracking_error_series,
@@ -283,8 +283,10 @@ def simulate(
     next_sample = 0.0
     arrived_since: float | None = None
     # arrival is only looked at with the leader within d* of the target (cheap gate)
-    goal_r2 = max(p.goal_radius_m, p.d_star_m) ** 2
+    goal_r2 = max(p.leave_factor * p.goal_radius_m, p.d_star_m) ** 2
     slow2 = p.goal_speed_m_s**2  # arrival needs every vehicle at rest: test that first (cheap)
+    # the vehicles in place at the last verdict (their tolerances are leave_factor as wide)
+    held = np.zeros(p.n, dtype=bool)
     best = float(np.linalg.norm(q[lead] - target))
     best_t = 0.0
     progress_min = mission.escape.progress_min_m
@@ -306,11 +308,15 @@ def simulate(
             break
         d = q[lead] - target
         dist2 = float(d @ d)
-        if (
-            dist2 <= goal_r2
-            and float(np.einsum("ik,ik->i", v, v).max()) <= slow2
-            and arrived(p, q, v)
-        ):
+        gate = dist2 <= goal_r2 and float(np.einsum("ik,ik->i", v, v).max()) <= slow2 * (
+            p.leave_factor**2 if held.any() else 1.0
+        )
+        if gate:
+            verdict = arrival(p, q, v, held=held)
+            held = verdict.in_place
+        else:
+            held[:] = False
+        if gate and verdict.arrived:
             if arrived_since is None:
                 arrived_since = t
             if t - arrived_since >= mission.tolerances.settle_s - eps:

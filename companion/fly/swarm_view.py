@@ -124,6 +124,7 @@ class SwarmView:
         self.offline_since: dict[str, tuple[float, float]] = {}  # (vehicle t, wall s)
         self.in_slot = False
         self.obstructed = False  # follower: settled off an obstructed slot (published)
+        self._judged_on_world = False  # in_slot is the arrival rule's (go), not assembly's
         self.arrived_since: float | None = None
         self.best_dist = float("inf")
         self.best_t = 0.0
@@ -254,12 +255,18 @@ class SwarmView:
                 slot_tolerance_m=ARRIVAL_MARGIN * params.slot_tolerance_m,
             )
             if world.present[self.leader_index]:
-                verdict = arrival(pa, world.q_m, world.v_m_s, world.present)
+                # this vehicle's own hysteresis (tolerances.leave_factor), as every vehicle's in
+                # the simulator: in place at the last verdict, it is held to wider tolerances
+                held = np.zeros(len(self.ids), dtype=bool)
+                held[self.index] = self.in_slot and self._judged_on_world
+                verdict = arrival(pa, world.q_m, world.v_m_s, world.present, held=held)
                 self.in_slot = bool(verdict.in_place[self.index])
                 self.obstructed = bool(verdict.obstructed[self.index])
             else:
                 self.in_slot = self.obstructed = False
+            self._judged_on_world = True
             return
+        self._judged_on_world = False
         # assembly is tighter: the ideal model starts exactly in place and at rest, and
         # plain APF's trap in front of a ball on the start-target line is a knife edge
         tol, slow = self.tol.assemble_m, self.tol.assemble_speed_m_s

@@ -56,15 +56,18 @@ def scene_from_mission(mission: Mission) -> Scene:
 
 
 def arrived_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
-    """The core's arrived test (companion.core.control.arrived) on every sample."""
-    from companion.core.control import arrived
+    """The core's arrival verdict (companion.core.arrival) on every sample, in order: each
+    vehicle in place at one sample held to ``tolerances.leave_factor`` at the next."""
+    from companion.core.arrival import arrival
     from companion.core.params import control_params
 
     p = control_params(mission)
-    return np.array(
-        [arrived(p, trajectory.q_m[k], trajectory.v_m_s[k]) for k in range(trajectory.n_samples)],
-        dtype=bool,
-    )
+    out = np.zeros(trajectory.n_samples, dtype=bool)
+    held = np.zeros(p.n, dtype=bool)
+    for k in range(trajectory.n_samples):
+        a = arrival(p, trajectory.q_m[k], trajectory.v_m_s[k], held=held)
+        held, out[k] = a.in_place, a.arrived
+    return out
 
 
 def _final_arrival(trajectory: Trajectory, mission: Mission) -> Arrival | None:

@@ -71,6 +71,26 @@ def test_a_follower_off_a_free_slot_is_not_in_it() -> None:
     assert in_slot[2] and not in_slot[0]
 
 
+def test_a_vehicle_in_place_is_held_to_wider_tolerances_until_it_leaves_them() -> None:
+    m = make_mission(obstacles={"balls": [{"center_m": [50.0, 40.0, 30.0], "radius_m": 4.0}]})
+    p = control_params(m)
+    assert p.leave_factor == m.tolerances.leave_factor == 1.5
+    q = np.array([p.target_m, p.target_m + p.offsets_m[1], p.target_m + p.offsets_m[2]])
+    v = np.zeros_like(q)
+    q[1] += [0.0, 0.6, 0.0]  # 1.2 slot tolerances off
+    v[0] = [0.6, 0.0, 0.0]  # the leader at 1.2 goal speeds
+    held = np.ones(3, dtype=bool)
+    assert not arrival(p, q, v).in_place[:2].any(), "not in place: not yet in"
+    a = arrival(p, q, v, held=held)
+    assert a.arrived and a.in_place.all(), "in place before: still in"
+    assert not arrival(p, q, v, held=np.array([True, False, True])).in_place[1]
+    q[1] += [0.0, 0.2, 0.0]  # 1.6 tolerances off: it left
+    assert not arrival(p, q, v, held=held).in_place[1]
+    one = control_params(m.model_copy(update={"tolerances": m.tolerances.model_copy(
+        update={"leave_factor": 1.0})}))  # fmt: skip
+    assert not arrival(one, q, v, held=held).in_place[:2].any(), "1: no hysteresis"
+
+
 # F1 stuck behind a ball between it and its slot: the follower detector fires unless the
 # leader has arrived.
 BEHIND = {"balls": [{"center_m": [85.0, -5.0, 30.0], "radius_m": 3.0}]}
