@@ -243,6 +243,7 @@ class Companion:
         self._tick_slack_s = 0.25 / cfg.rate_hz
         self._last_pub = -1e18
         self._status_t = -1e18
+        self._ground_z: float | None = None  # its estimate's height while disarmed (mission)
         self._clock_report: tuple[tuple[str, float], ...] = ()  # StatusMsg.clocks, 1 Hz
         self._clock_statuses: dict[str, StatusMsg] = {}  # the statuses whose clocks we took
         self._seq = 0
@@ -612,8 +613,15 @@ class Companion:
             return Observation(t_s=t), np.zeros(3), np.zeros(3)
         q = self._frame.position_to_mission(kin.pos_ned_m)
         v = self._frame.vector_to_mission(kin.vel_ned_m_s)
-        home = link.home() if hasattr(link, "home") else None
-        ground_z = geodetic_to_mission(home, self._origin)[2] if home is not None else 0.0
+        if not st.armed:
+            # where it stands on its own estimate, which the take-off climbs from (PX4: the
+            # position estimate plus the height; ArduCopter: home, set at arming from it);
+            # home before arming may be another estimate (a drifting EKF moved it since)
+            self._ground_z = float(q[2])
+        ground_z = self._ground_z
+        if ground_z is None:
+            home = link.home() if hasattr(link, "home") else None
+            ground_z = geodetic_to_mission(home, self._origin)[2] if home is not None else 0.0
         self._alt_rel = float(self.start_m[2] - ground_z)
         now = self._swarm_t(t)
         self._observe_clocks(t, now)

@@ -130,7 +130,9 @@ class Physics:
 
     def step(self, dt: float) -> None:
         """Advance every vehicle by ``dt`` seconds (semi-implicit Euler), ideal velocity loop."""
-        pos, vel = self.pos, self.vel
+        # the loops close on the estimate (the truth plus pos_err / vel_err), as an
+        # autopilot's do; the truth is what moves
+        pos, vel = self.pos + self.pos_err, self.vel + self.vel_err
         has_pos = ~np.isnan(self.pos_sp)
         has_vel = ~np.isnan(self.vel_sp)
         loop = has_pos | has_vel

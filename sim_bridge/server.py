@@ -538,12 +538,10 @@ class Emulator:
             return snap
         ph = self.phys
         roll, pitch = ph.attitude()
-        drift = self.cfg.faults.pos_drift_m > 0
-        pos = ph.pos + self.faults.pos_error if drift else ph.pos.copy()
-        vel = ph.vel + self.faults.vel_error if drift else ph.vel.copy()
-        if self.estimator is not None:
-            pos += ph.pos_err
-            vel += ph.vel_err
+        # the estimate (what the autopilot reports and flies on): the truth plus the
+        # estimator's error and the fault option's drift (_control_step adds them up)
+        pos = ph.pos + ph.pos_err
+        vel = ph.vel + ph.vel_err
         snap = Snapshot(
             ph.t_s,
             self._unix_epoch_s,
@@ -619,10 +617,19 @@ class Emulator:
         self.faults.advance(ctrl_dt)
         if self.cfg.faults.any_wind:
             ph.wind[:] = self.faults.wind()
+        drift = self.cfg.faults.pos_drift_m > 0
         if self.estimator is not None:
             self.estimator.advance(ctrl_dt)
             ph.pos_err[:] = self.estimator.pos_err
             ph.vel_err[:] = self.estimator.vel_err
+        elif drift:
+            ph.pos_err[:] = 0.0
+            ph.vel_err[:] = 0.0
+        if drift:
+            # an estimate's drift is the estimate's: the autopilot flies on it, so the vehicle
+            # holds its reported position and the truth wanders (as on PX4, whose EKF drifts)
+            ph.pos_err += self.faults.pos_error
+            ph.vel_err += self.faults.vel_error
 
     def emit_telemetry(self) -> None:
         rows, cols = self.schedule.due(self.phys.t_s)

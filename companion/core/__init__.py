@@ -6,7 +6,8 @@ Public API:
     advance(params, q, v, u, dt_s) -> (q, v)          semi-implicit Euler with velocity limits
     goals(params, q, present=None) -> (N, 3)         target (leader) / slots (followers)
     arrival(params, q, v, present=None) -> Arrival   the one arrival rule (companion.core.arrival)
-    arrived(params, q, v, present=None) -> bool      its verdict
+    arrived(params, q, v, present=None) -> bool      its verdict at one sample
+    SettleWindow(params, settle_s, rows=None).add(t, arrival, v) -> (K,)   in place over time
     leader_arrived(params, q, v, present=None) -> bool   its leader half
     slot_status(params, q, v, present=None) -> (in_slot (N,), obstructed (N,))   its follower half
     tracking_errors(params, q) -> (N,)
@@ -20,7 +21,7 @@ NaN) and injects the leader's latched axis heard on the bus with
 ``escape.with_leader_axis(leader, axis, active)`` before each call.
 """
 
-from companion.core.arrival import Arrival, arrival
+from companion.core.arrival import Arrival, SettleWindow, arrival
 from companion.core.control import (
     advance,
     arrived,
@@ -38,6 +39,7 @@ from companion.core.types import ControlOutput, ControlParams, EscapeParams, Esc
 
 __all__ = [
     "Arrival",
+    "SettleWindow",
     "ControlOutput",
     "ControlParams",
     "EscapeParams",

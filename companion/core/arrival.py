@@ -17,10 +17,20 @@ test keeps the escape from firing for it (``held_off``). So the allowance is bou
 threshold, and does not depend on how long the vehicle has waited. Every vehicle must also be
 slower than ``goal_speed_m_s``. With the leader's GNRON factor the target is never obstructed
 for the leader (sigma(0) = 0): the leader must be at the target.
+
+Arrival is judged over time by ``SettleWindow``: each vehicle is in place when, over the last
+``tolerances.settle_s``, its mean distance beyond its allowance (``Arrival.excess_m``) is at
+most zero and its mean speed at most ``goal_speed_m_s``; the swarm has arrived at the first
+moment every vehicle is. A mean, not every sample: an estimate that wanders about as far as the
+tolerance (a drifting EKF, gusts) is in place on average, and a streak of every sample would
+restart at each crossing and never end (six vehicles with a 2 m drift were each within 0.5 m
+two thirds of the time, and never all of them for 2 s). The time to goal is when the first
+such window began (as the streak's start was).
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +57,8 @@ class Arrival:
     reachable_m:  (N, 3) p* for blocked goals (NaN otherwise) [m]
     goal_clearance_m: (N,) obstacle clearance of the goal (minus vehicle radius; inf if no
                   ball within P_o) [m]
+    excess_m:     (N,) how far beyond its allowance it is: ||q - g|| - tolerance - allowed_m
+                  (<= 0: near enough, whatever its speed; NaN when absent) [m]
     """
 
     arrived: bool
@@ -58,6 +70,7 @@ class Arrival:
     allowed_m: FloatArray
     reachable_m: FloatArray
     goal_clearance_m: FloatArray
+    excess_m: FloatArray
 
 
 def _rep(
@@ -149,25 +162,18 @@ def _balance(p: ControlParams, g: FloatArray, d: FloatArray, lead: BoolArray) ->
 
 
 def _held_off(
-    p: ControlParams,
-    q: FloatArray,
-    goal: FloatArray,
-    tol_m: FloatArray,
-    lead_rows: BoolArray,
-    near_m: FloatArray | None = None,
+    p: ControlParams, q: FloatArray, goal: FloatArray, tol_m: FloatArray, lead_rows: BoolArray
 ) -> tuple[BoolArray, FloatArray, FloatArray, BoolArray]:
     """For K vehicles at q (K, 3) pulled to goal (K, 3): ``reachable_points`` (blocked, p*,
-    goal clearance) and whether each is no farther from its goal than p* is (within
-    ``near_m``, default its tolerance): as near as the obstacle lets it be (where it sits
-    beside p* a neighbour or a second ball holds it; on the far side of a ball it is farther
-    than that). Whether a goal is blocked is geometry: always on the tolerance itself."""
+    goal clearance) and whether each is no farther from its goal than p* is (within its
+    tolerance): as near as the obstacle lets it be (where it sits beside p* a neighbour or a
+    second ball holds it; on the far side of a ball it is farther than that)."""
     blocked, reach, clear = reachable_points(p, goal, tol_m, lead_rows, q)
     on = np.zeros(q.shape[0], dtype=bool)
     if blocked.any():
-        near = tol_m if near_m is None else near_m
         g = goal[blocked]
         allowed = np.linalg.norm(reach[blocked] - g, axis=1)
-        on[blocked] = np.linalg.norm(q[blocked] - g, axis=1) <= allowed + near[blocked]
+        on[blocked] = np.linalg.norm(q[blocked] - g, axis=1) <= allowed + tol_m[blocked]
     return blocked, reach, clear, on
 
 
@@ -180,51 +186,40 @@ def held_off(p: ControlParams, q: FloatArray, goal: FloatArray, rows: IntArray) 
 
 
 def arrival(
-    p: ControlParams,
-    q: FloatArray,
-    v: FloatArray,
-    present: BoolArray | None = None,
-    held: BoolArray | None = None,
+    p: ControlParams, q: FloatArray, v: FloatArray, present: BoolArray | None = None
 ) -> Arrival:
-    """The arrival verdict at one state (q, v (N, 3); ``present`` (N,), default all).
-
-    ``held`` (N,): the vehicles in place at the previous verdict; for them every tolerance
-    (distance, allowance, speed) is ``p.leave_factor`` times as wide (hysteresis: a vehicle
-    whose estimate wanders about as far as its tolerance is not in and out at every sample).
-    """
+    """The arrival verdict at one state (q, v (N, 3); ``present`` (N,), default all)."""
     pres = p.all_present if present is None else np.asarray(present, dtype=bool)
     n, lead = p.n, p.leader
     nan = np.full(n, np.nan)
     if not pres[lead]:
         no = np.zeros(n, dtype=bool)
-        return Arrival(False, False, no, no, no, nan, np.zeros(n), np.full((n, 3), np.nan), nan)
+        return Arrival(
+            False, False, no, no, no, nan, np.zeros(n), np.full((n, 3), np.nan), nan, nan
+        )
     qz = np.where(pres[:, None], q, 0.0)
     vz = np.where(pres[:, None], v, 0.0)
     goal = qz[lead][None, :] + p.offsets_m
     goal[lead] = p.target_m
     tol = np.full(n, p.slot_tolerance_m)
     tol[lead] = p.goal_radius_m
-    near, speed = tol, np.full(n, p.goal_speed_m_s)
-    if held is not None:
-        widen = np.where(np.asarray(held, dtype=bool), p.leave_factor, 1.0)
-        near, speed = tol * widen, speed * widen
     resid = np.where(pres, np.linalg.norm(qz - goal, axis=1), np.nan)
-    slow = np.einsum("ik,ik->i", vz, vz) <= speed**2
-    strict = pres & slow & (resid <= near)
+    slow = np.einsum("ik,ik->i", vz, vz) <= p.goal_speed_m_s**2
+    strict = pres & slow & (resid <= tol)
     blocked = np.zeros(n, dtype=bool)
     obstructed = np.zeros(n, dtype=bool)
     allowed = np.zeros(n)
     reach = np.full((n, 3), np.nan)
     clear = np.full(n, np.inf)
-    rest = np.flatnonzero(pres & slow & ~strict)
+    # the geometry of every goal the vehicle is not within (moving or not: SettleWindow
+    # averages the excess over time, so a vehicle that is not slow at this sample counts too)
+    rest = np.flatnonzero(pres & (resid > tol))
     if rest.size and p.m:
-        b, r, c, on = _held_off(
-            p, qz[rest], goal[rest], tol[rest], p.leader_mask[rest], near[rest]
-        )
+        b, r, c, on = _held_off(p, qz[rest], goal[rest], tol[rest], p.leader_mask[rest])
         blocked[rest], reach[rest], clear[rest] = b, r, c
         hit = rest[b]
         allowed[hit] = np.linalg.norm(reach[hit] - goal[hit], axis=1)
-        obstructed[rest[on]] = True
+        obstructed[rest[on & slow[rest]]] = True
     in_place = strict | obstructed
     everyone = bool(np.all(in_place[pres]))
     return Arrival(
@@ -237,4 +232,55 @@ def arrival(
         allowed_m=allowed,
         reachable_m=reach,
         goal_clearance_m=clear,
+        excess_m=resid - tol - allowed,
     )
+
+
+class SettleWindow:
+    """Each vehicle's arrival over the last ``settle_s`` (module docstring): ``add`` one verdict
+    per sample (samples evenly spaced in time: control ticks, simulator steps, log samples),
+    get who is in place over the window. ``rows`` limits it to some vehicles (a companion
+    judges only itself). A vehicle absent at any sample of the window is not in place."""
+
+    def __init__(self, p: ControlParams, settle_s: float, rows: IntArray | None = None) -> None:
+        self.rows = np.arange(p.n) if rows is None else np.asarray(rows)
+        self.settle_s = float(settle_s)
+        self.goal_speed_m_s = p.goal_speed_m_s
+        self._samples: deque[tuple[float, FloatArray, FloatArray, FloatArray, BoolArray]]
+        self._samples = deque()
+        k = self.rows.size
+        self._sums = np.zeros((3, k))  # excess, excess over the bare tolerance, speed
+        self._present = np.zeros(k, dtype=np.int64)
+        self.obstructed = np.zeros(k, dtype=bool)  # in place only thanks to an allowance
+
+    def reset(self) -> None:
+        self._samples.clear()
+        self._sums[:] = 0.0
+        self._present[:] = 0
+        self.obstructed[:] = False
+
+    def add(self, t: float, a: Arrival, v: FloatArray) -> BoolArray:
+        """Take the verdict ``a`` at time ``t`` with the velocities ``v`` (N, 3); (K,) in place
+        over the window, False until the window spans ``settle_s``."""
+        rows = self.rows
+        pres = np.isfinite(a.residual_m[rows])
+        bare = np.where(pres, a.excess_m[rows] + a.allowed_m[rows], 0.0)
+        x = np.where(pres, a.excess_m[rows], 0.0)
+        speed = np.where(pres, np.linalg.norm(np.nan_to_num(v[rows]), axis=1), 0.0)
+        self._samples.append((t, x, bare, speed, pres))
+        self._sums += (x, bare, speed)
+        self._present += pres
+        eps = 1e-9
+        # keep the newest sample at or before t - settle_s as the oldest: the window spans it
+        while len(self._samples) > 1 and self._samples[1][0] <= t - self.settle_s + eps:
+            _, ox, ob, osp, op = self._samples.popleft()
+            self._sums -= (ox, ob, osp)
+            self._present -= op
+        n = len(self._samples)
+        full = self._samples[0][0] <= t - self.settle_s + eps
+        mean = self._sums / n
+        in_place: BoolArray = (
+            full & (self._present == n) & (mean[0] <= eps) & (mean[2] <= self.goal_speed_m_s)
+        )
+        self.obstructed = in_place & (mean[1] > eps)
+        return in_place

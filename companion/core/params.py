@@ -135,7 +135,6 @@ def control_params(
         trigger_min_m=_frozen(tol),
         all_present=everyone,
         leader_mask=lead_mask,
-        leave_factor=tol_.leave_factor,
     )
 
 

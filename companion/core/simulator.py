@@ -10,7 +10,8 @@ start at the leader's go, as the stack's merged logs do; the assembly is summed 
 
 Semi-implicit Euler at ``sim.dt_s``, split into substeps where the system is stiff (close to an
 obstacle: ~3 k_r / rho^4; close to a neighbour), the control law re-evaluated every substep.
-Stops when the swarm has arrived and stayed so for ``tolerances.settle_s``, at ``sim.t_max_s``, or
+Stops when the swarm has arrived (every vehicle in place on average over ``tolerances.settle_s``:
+companion.core.arrival.SettleWindow), at ``sim.t_max_s``, or
 "stalled": when the leader has made no progress for ``sim.stall_stop_s`` and no escape is left to
 try, or when the swarm as a whole (leader distance to the target plus the mean follower slot
 error) has made none for ``sim.give_up_s`` (an escape that circles one cluster for ever).
@@ -26,7 +27,7 @@ from typing import Literal
 
 import numpy as np
 
-from companion.core.arrival import arrival
+from companion.core.arrival import SettleWindow, arrival
 from companion.core.control import (
     advance,
     control_step,
@@ -282,11 +283,10 @@ def simulate(
     period = 1.0 / sim.sample_hz
     next_sample = 0.0
     arrived_since: float | None = None
-    # arrival is only looked at with the leader within d* of the target (cheap gate)
-    goal_r2 = max(p.leave_factor * p.goal_radius_m, p.d_star_m) ** 2
-    slow2 = p.goal_speed_m_s**2  # arrival needs every vehicle at rest: test that first (cheap)
-    # the vehicles in place at the last verdict (their tolerances are leave_factor as wide)
-    held = np.zeros(p.n, dtype=bool)
+    # arrival is only looked at with the leader within d* of the target (cheap gate), over
+    # the last settle_s (companion.core.arrival.SettleWindow)
+    goal_r2 = max(p.goal_radius_m, p.d_star_m) ** 2
+    window = SettleWindow(p, mission.tolerances.settle_s)
     best = float(np.linalg.norm(q[lead] - target))
     best_t = 0.0
     progress_min = mission.escape.progress_min_m
@@ -308,22 +308,16 @@ def simulate(
             break
         d = q[lead] - target
         dist2 = float(d @ d)
-        gate = dist2 <= goal_r2 and float(np.einsum("ik,ik->i", v, v).max()) <= slow2 * (
-            p.leave_factor**2 if held.any() else 1.0
-        )
-        if gate:
-            verdict = arrival(p, q, v, held=held)
-            held = verdict.in_place
-        else:
-            held[:] = False
-        if gate and verdict.arrived:
-            if arrived_since is None:
-                arrived_since = t
-            if t - arrived_since >= mission.tolerances.settle_s - eps:
+        in_place_now = False
+        if dist2 <= goal_r2:
+            now = arrival(p, q, v)
+            in_place_now = now.arrived
+            if window.add(t, now, v).all():
+                arrived_since = t - mission.tolerances.settle_s  # when that window began
                 stop = "arrived"
                 break
         else:
-            arrived_since = None
+            window.reset()
         dist = math.sqrt(dist2)
         if dist < best - progress_min:
             best, best_t = dist, t
@@ -338,7 +332,7 @@ def simulate(
         res = _residual(p, q)
         if res < best_swarm - progress_min:
             best_swarm, best_swarm_t = res, t
-        if t - best_swarm_t >= sim.give_up_s and arrived_since is None:
+        if t - best_swarm_t >= sim.give_up_s and not in_place_now:
             stop = "stalled"
             break
         if t >= sim.t_max_s - eps:

@@ -116,9 +116,6 @@ class ControlParams:
     trigger_min_m: FloatArray  # (N,) no escape trigger closer to the goal than this [m]
     all_present: BoolArray  # (N,) all True
     leader_mask: BoolArray  # (N,) True for the leader only
-    # a vehicle in place stays in place until it is this many times its tolerance (distance
-    # and speed) away (tolerances.leave_factor; companion.core.arrival)
-    leave_factor: float = 1.0
 
     @property
     def m(self) -> int:

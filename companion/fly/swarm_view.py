@@ -18,7 +18,7 @@ from typing import Protocol
 
 import numpy as np
 
-from companion.core import arrival
+from companion.core import SettleWindow, arrival
 from companion.core.types import ControlParams
 from companion.fly.clocks import ClockOffsets
 from companion.fly.control import Balls, World
@@ -124,7 +124,7 @@ class SwarmView:
         self.offline_since: dict[str, tuple[float, float]] = {}  # (vehicle t, wall s)
         self.in_slot = False
         self.obstructed = False  # follower: settled off an obstructed slot (published)
-        self._judged_on_world = False  # in_slot is the arrival rule's (go), not assembly's
+        self._window: SettleWindow | None = None  # in go: this vehicle's arrival over time
         self.arrived_since: float | None = None
         self.best_dist = float("inf")
         self.best_t = 0.0
@@ -254,19 +254,18 @@ class SwarmView:
                 goal_radius_m=ARRIVAL_MARGIN * params.goal_radius_m,
                 slot_tolerance_m=ARRIVAL_MARGIN * params.slot_tolerance_m,
             )
+            if self._window is None:
+                self._window = SettleWindow(pa, self.tol.settle_s, rows=np.array([self.index]))
             if world.present[self.leader_index]:
-                # this vehicle's own hysteresis (tolerances.leave_factor), as every vehicle's in
-                # the simulator: in place at the last verdict, it is held to wider tolerances
-                held = np.zeros(len(self.ids), dtype=bool)
-                held[self.index] = self.in_slot and self._judged_on_world
-                verdict = arrival(pa, world.q_m, world.v_m_s, world.present, held=held)
-                self.in_slot = bool(verdict.in_place[self.index])
-                self.obstructed = bool(verdict.obstructed[self.index])
+                # over the last settle_s, as the simulator judges every vehicle (SettleWindow)
+                verdict = arrival(pa, world.q_m, world.v_m_s, world.present)
+                self.in_slot = bool(self._window.add(now, verdict, world.v_m_s)[0])
+                self.obstructed = bool(self._window.obstructed[0])
             else:
+                self._window.reset()
                 self.in_slot = self.obstructed = False
-            self._judged_on_world = True
             return
-        self._judged_on_world = False
+        self._window = None  # a new go starts a new window
         # assembly is tighter: the ideal model starts exactly in place and at rest, and
         # plain APF's trap in front of a ball on the start-target line is a knife edge
         tol, slow = self.tol.assemble_m, self.tol.assemble_speed_m_s
@@ -280,15 +279,16 @@ class SwarmView:
         self.obstructed = False
 
     def arrived(self, t: float, going: bool, followers_in_slot: bool) -> bool:
-        """Leader: in place with every follower in its slot for tolerances.settle_s while
-        ``going`` (the report's rule): touching the goal radius for one instant is not
-        arriving."""
-        in_place = self.is_leader and self.in_slot and followers_in_slot
-        if not in_place or not going:
-            self.arrived_since = None
-        elif self.arrived_since is None:
-            self.arrived_since = t
-        return self.arrived_since is not None and t - self.arrived_since >= self.tol.settle_s
+        """Leader: in place with every follower in its slot while ``going`` (the report's
+        rule); each one's flag is already its arrival over the last tolerances.settle_s
+        (``judge_slot``), so touching the goal radius for one instant is not arriving.
+        ``arrived_since``: when the window that arrived began."""
+        if self.is_leader and going and self.in_slot and followers_in_slot:
+            if self.arrived_since is None:
+                self.arrived_since = t - self.tol.settle_s
+            return True
+        self.arrived_since = None
+        return False
 
     def start_go(self, t: float) -> None:
         """The leader's progress to the target is measured from here."""

@@ -17,7 +17,7 @@ from typing import Any
 from companion.fly.log import load_samples
 from companion.fly.merge import go_time, phase_time
 from companion.mission import Mission
-from companion.report.metrics import arrival_index
+from companion.report.metrics import first_arrival
 from companion.report.trajectory import Trajectory
 
 
@@ -34,13 +34,9 @@ def swarm_verdict(
     t_arrived = None if lead is None or t_go is None else phase_time(lead, "arrived")
     settle = float(mission.tolerances.settle_s)
     ttg = None if t_arrived is None or t_go is None else max(0.0, t_arrived - settle - t_go)
-    mask = arrived_on_samples(trajectory, mission)
-    k = arrival_index(trajectory.t_s, mask, settle)
+    on_logs = first_arrival(trajectory.t_s, arrived_on_samples(trajectory, mission), settle)
     return {
         "reached": t_arrived is not None,
         "time_to_goal_s": ttg,
-        "arrival_on_logs": {
-            "reached": k is not None,
-            "time_to_goal_s": None if k is None else float(trajectory.t_s[k] - trajectory.t_s[0]),
-        },
+        "arrival_on_logs": {"reached": on_logs is not None, "time_to_goal_s": on_logs},
     }

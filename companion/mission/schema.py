@@ -278,10 +278,6 @@ class Tolerances(_Model):
     # a follower held off an obstructed slot counts as in it once its net force is below this
     settled_force_m_s2: PosNum = 0.3
     settle_s: NonNegNum = 2.0  # arrived only once the test has held this long (vehicle time)
-    # a vehicle in place stays in place until it is this many times its tolerance (distance,
-    # and goal_speed_m_s) away: estimates that wander about as far as the tolerance (a
-    # drifting EKF, gusts) do not restart settle_s at every crossing (a Schmitt trigger)
-    leave_factor: Annotated[float, Strict(), Field(ge=1.0, le=10.0)] = 1.5
     takeoff_m: PosNum = 1.0  # takeoff done within this of the start altitude
     assemble_m: PosNum = 1.0  # before "go": leader this close to its start, followers to slots
     assemble_speed_m_s: PosNum = 0.5  # ... and at most this fast

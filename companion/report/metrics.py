@@ -248,21 +248,13 @@ def path_length_m(points: FloatArray) -> float:
     return float(np.nansum(np.linalg.norm(np.diff(points, axis=0), axis=-1)))
 
 
-def arrival_index(t_s: FloatArray, mask: BoolArray, hold_s: float = 0.0) -> int | None:
-    """Start of the first streak of ``mask`` that lasts ``hold_s`` or runs to the end; else None.
-
-    A streak from sample a to sample b (all true) lasts t[b] - t[a]. A streak still going at the
-    last sample counts whatever its length: the run ended arrived (the simulator stops so).
-    """
-    if mask.size == 0:
+def first_arrival(t_s: FloatArray, mask: BoolArray, window_s: float) -> float | None:
+    """When the first window of ``mask`` (each sample's verdict over the ``window_s`` ending
+    there) began, from the first sample [s]; None when no sample arrived."""
+    hits = np.flatnonzero(mask)
+    if hits.size == 0:
         return None
-    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    starts = np.flatnonzero(edges == 1)
-    ends = np.flatnonzero(edges == -1) - 1
-    for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
-        if b == mask.size - 1 or float(t_s[b] - t_s[a]) >= hold_s - 1e-9:
-            return int(a)
-    return None
+    return max(0.0, float(t_s[hits[0]] - window_s - t_s[0]))
 
 
 def _shortest_m(start: FloatArray, scene: Scene) -> float | None:
@@ -302,12 +294,13 @@ def compute_summary(
     scene: Scene,
     *,
     arrived: BoolArray | None = None,
-    hold_s: float = 0.0,
+    window_s: float = 0.0,
 ) -> dict[str, Any]:
-    """The summary metrics; ``arrived`` (T,) is the mission's arrived test on every sample.
+    """The summary metrics; ``arrived`` (T,) is the mission's arrival at every sample, judged
+    over the ``window_s`` that ends there (companion.core.arrival.SettleWindow).
 
-    ``reached``: arrived for at least ``hold_s`` (or until the end of the run) at some point, so a
-    flight that lands after arriving still counts; ``time_to_goal_s`` is when that began.
+    ``reached``: arrived at some sample, so a flight that lands after arriving still counts;
+    ``time_to_goal_s`` is when the first such window began.
 
     Without ``arrived`` the keys ``reached`` and ``time_to_goal_s`` are left out (the caller
     supplies them). See docs/simulate.md for every key's definition and unit.
@@ -321,9 +314,9 @@ def compute_summary(
     out: dict[str, Any] = {}
 
     if arrived is not None:
-        k = arrival_index(t, np.asarray(arrived, dtype=bool), hold_s)
+        k = first_arrival(t, np.asarray(arrived, dtype=bool), window_s)
         out["reached"] = k is not None
-        out["time_to_goal_s"] = None if k is None else float(t[k] - t[0])
+        out["time_to_goal_s"] = k
 
     # leader path
     length = path_length_m(q[:, lead])

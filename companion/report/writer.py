@@ -56,17 +56,18 @@ def scene_from_mission(mission: Mission) -> Scene:
 
 
 def arrived_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
-    """The core's arrival verdict (companion.core.arrival) on every sample, in order: each
-    vehicle in place at one sample held to ``tolerances.leave_factor`` at the next."""
-    from companion.core.arrival import arrival
+    """The core's arrival (companion.core.arrival) at every sample: every vehicle in place
+    over the ``tolerances.settle_s`` that ends there (SettleWindow), as the simulator and the
+    leader's companion judge it."""
+    from companion.core.arrival import SettleWindow, arrival
     from companion.core.params import control_params
 
     p = control_params(mission)
+    window = SettleWindow(p, mission.tolerances.settle_s)
     out = np.zeros(trajectory.n_samples, dtype=bool)
-    held = np.zeros(p.n, dtype=bool)
     for k in range(trajectory.n_samples):
-        a = arrival(p, trajectory.q_m[k], trajectory.v_m_s[k], held=held)
-        held, out[k] = a.in_place, a.arrived
+        q, v = trajectory.q_m[k], trajectory.v_m_s[k]
+        out[k] = bool(window.add(float(trajectory.t_s[k]), arrival(p, q, v), v).all())
     return out
 
 
@@ -170,7 +171,7 @@ def build_summary(
     mask = None
     if "reached" not in extra and arrived is not None:
         mask = arrived(trajectory, mission)
-    metrics = compute_summary(trajectory, scene, arrived=mask, hold_s=mission.tolerances.settle_s)
+    metrics = compute_summary(trajectory, scene, arrived=mask, window_s=mission.tolerances.settle_s)
     summary: dict[str, Any] = {
         "summary_version": SUMMARY_VERSION,
         "mission": mission.name,

@@ -81,16 +81,17 @@ def test_the_leader_phase_is_its_fresh_state_and_its_outcome_the_status() -> Non
     assert v.leader(bus, 101.7)[1]
 
 
-def test_arrival_holds_for_the_settle_time_and_only_in_go() -> None:
+def test_arrival_is_every_flag_at_once_and_only_in_go() -> None:
+    # each flag is already its vehicle's arrival over the last settle_s (SettleWindow)
     v = view("L")
     settle = MISSION.tolerances.settle_s
     v.in_slot = True
-    assert not v.arrived(10.0, True, followers_in_slot=True)
-    assert not v.arrived(10.0 + settle / 2, True, followers_in_slot=True)
-    assert not v.arrived(10.0 + settle, True, followers_in_slot=False), "a follower left"
-    assert not v.arrived(11.0 + settle, True, followers_in_slot=True), "the clock starts over"
-    assert v.arrived(11.0 + 2 * settle, True, followers_in_slot=True)
-    assert not v.arrived(12.0 + 2 * settle, False, followers_in_slot=True)
+    assert not v.arrived(10.0, True, followers_in_slot=False), "a follower is not in"
+    assert v.arrived(10.5, True, followers_in_slot=True)
+    assert v.arrived_since == 10.5 - settle, "the window that arrived began settle_s before"
+    assert not v.arrived(11.0, False, followers_in_slot=True), "only in go"
+    v.in_slot = False
+    assert not v.arrived(11.5, True, followers_in_slot=True)
 
 
 def test_a_followers_in_slot_flag_is_its_fresh_states_and_else_its_statuses() -> None:

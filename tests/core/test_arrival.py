@@ -8,7 +8,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from companion.core import EscapeState, arrival, control_params, control_step, slot_status
+from companion.core import (
+    EscapeState,
+    SettleWindow,
+    arrival,
+    control_params,
+    control_step,
+    slot_status,
+)
 from companion.core.simulator import SimResult, simulate
 from companion.core.types import ControlParams
 from companion.report.writer import build_summary
@@ -71,24 +78,42 @@ def test_a_follower_off_a_free_slot_is_not_in_it() -> None:
     assert in_slot[2] and not in_slot[0]
 
 
-def test_a_vehicle_in_place_is_held_to_wider_tolerances_until_it_leaves_them() -> None:
+def test_arrival_is_judged_on_the_mean_over_the_settle_window() -> None:
     m = make_mission(obstacles={"balls": [{"center_m": [50.0, 40.0, 30.0], "radius_m": 4.0}]})
     p = control_params(m)
-    assert p.leave_factor == m.tolerances.leave_factor == 1.5
-    q = np.array([p.target_m, p.target_m + p.offsets_m[1], p.target_m + p.offsets_m[2]])
-    v = np.zeros_like(q)
-    q[1] += [0.0, 0.6, 0.0]  # 1.2 slot tolerances off
-    v[0] = [0.6, 0.0, 0.0]  # the leader at 1.2 goal speeds
-    held = np.ones(3, dtype=bool)
-    assert not arrival(p, q, v).in_place[:2].any(), "not in place: not yet in"
-    a = arrival(p, q, v, held=held)
-    assert a.arrived and a.in_place.all(), "in place before: still in"
-    assert not arrival(p, q, v, held=np.array([True, False, True])).in_place[1]
-    q[1] += [0.0, 0.2, 0.0]  # 1.6 tolerances off: it left
-    assert not arrival(p, q, v, held=held).in_place[1]
-    one = control_params(m.model_copy(update={"tolerances": m.tolerances.model_copy(
-        update={"leave_factor": 1.0})}))  # fmt: skip
-    assert not arrival(one, q, v, held=held).in_place[:2].any(), "1: no hysteresis"
+    settle = m.tolerances.settle_s
+    window = SettleWindow(p, settle)
+    slots = np.array([p.target_m, p.target_m + p.offsets_m[1], p.target_m + p.offsets_m[2]])
+    v = np.zeros_like(slots)
+    seen, instant = [], []
+    for k in range(int(4 * settle / 0.05)):
+        t = 0.05 * k
+        q = slots.copy()
+        # F1 wanders 0.3 / 0.6 m off its slot (as a drifting estimate does): in and out of
+        # the 0.5 m tolerance at every other sample, 0.45 m on average
+        q[1] += [0.0, 0.3 if k % 2 else 0.6, 0.0]
+        a = arrival(p, q, v)
+        instant.append(bool(a.arrived))
+        seen.append(window.add(t, a, v).all())
+    assert instant.count(True) == len(instant) // 2, "the instant test flaps"
+    first = seen.index(True)
+    assert 0.05 * first == pytest.approx(settle), "in once the window spans settle_s"
+    assert all(seen[first:])
+    # 0.55 m on average is not in place; nor is one missing sample, nor a mean speed too high
+    for k in range(int(2 * settle / 0.05)):
+        q = slots.copy()
+        q[1] += [0.0, 0.5 if k % 2 else 0.6, 0.0]
+        last = window.add(10.0 + 0.05 * k, arrival(p, q, v), v)
+    assert not last[1] and last[0] and last[2]
+    window.reset()
+    gone = np.array([True, True, False])
+    n = int(2 * settle / 0.05)
+    for k in range(n):
+        present = gone if k == n - 5 else np.ones(3, dtype=bool)  # within the last settle_s
+        moving = v.copy()
+        moving[0] = [0.6, 0.0, 0.0]  # faster than goal_speed_m_s throughout
+        last = window.add(20.0 + 0.05 * k, arrival(p, slots, moving, present), moving)
+    assert not last[2] and not last[0] and last[1]
 
 
 # F1 stuck behind a ball between it and its slot: the follower detector fires unless the

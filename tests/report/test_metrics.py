@@ -8,8 +8,8 @@ import pytest
 from companion.report.metrics import (
     Scene,
     active_duration_s,
-    arrival_index,
     compute_summary,
+    first_arrival,
     path_length_m,
     rising_edges,
     segment_point_distance,
@@ -160,25 +160,22 @@ def test_escape_activations_count_rising_edges_and_durations() -> None:
     assert s["escape_duration_leader_s"] == pytest.approx(1.5)
 
 
-def test_reached_means_arrived_long_enough_or_until_the_end() -> None:
+def test_reached_is_the_first_window_that_arrived_and_the_time_its_start() -> None:
     t = np.arange(8, dtype=float)
-    mask = np.array([0, 1, 0, 1, 1, 1, 0, 0], dtype=bool)
-    assert arrival_index(t, mask, hold_s=0.0) == 1  # any arrival counts
-    assert arrival_index(t, mask, hold_s=2.0) == 3  # t 3..5 lasts 2 s
-    assert arrival_index(t, mask, hold_s=3.0) is None
-    ends_arrived = np.array([0, 0, 0, 0, 0, 0, 1, 1], dtype=bool)
-    assert arrival_index(t, ends_arrived, hold_s=30.0) == 6  # still arrived at the end
-    assert arrival_index(t, np.zeros(8, dtype=bool)) is None
+    mask = np.array([0, 0, 0, 1, 1, 0, 0, 0], dtype=bool)  # each sample: over the 2 s before
+    assert first_arrival(t, mask, window_s=2.0) == 1.0  # the window ending at t=3 began at 1
+    assert first_arrival(t, mask, window_s=5.0) == 0.0, "never before the first sample"
+    assert first_arrival(t, np.zeros(8, dtype=bool), window_s=2.0) is None
 
-    # a flight that arrives at t=50 s, holds 9 s, then lands away from the target
+    # a flight that arrives at t=50 s (over the 2 s before), then lands away from the target
     tr = detour_swarm(61)
     arrived = np.zeros(61, dtype=bool)
     arrived[50:60] = True
     target = np.array([200.0, 0.0, 20.0])
-    s = compute_summary(tr, _scene(target_m=target), arrived=arrived, hold_s=2.0)
+    s = compute_summary(tr, _scene(target_m=target), arrived=arrived, window_s=2.0)
     assert s["reached"] is True
-    assert s["time_to_goal_s"] == pytest.approx(50.0)
-    s = compute_summary(tr, _scene(target_m=target), arrived=arrived, hold_s=10.0)
+    assert s["time_to_goal_s"] == pytest.approx(48.0)
+    s = compute_summary(tr, _scene(target_m=target), arrived=np.zeros(61, dtype=bool))
     assert s["reached"] is False
     assert s["time_to_goal_s"] is None
 

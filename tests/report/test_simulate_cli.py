@@ -98,7 +98,7 @@ def test_report_folder_holds_data_and_plots(runs: dict[str, tuple[int, Path, str
     assert s["sim_time_s"] == pytest.approx(float(tr.t_s[-1] - tr.t_s[0]))
     # the summary's leader path is the npz's leader polyline
     legs = np.linalg.norm(np.diff(tr.q_m[:, tr.leader], axis=0), axis=-1)
-    assert s["path_length_m"] == pytest.approx(float(legs.sum()))
+    assert s["path_length_m"] == pytest.approx(float(legs.sum()), rel=1e-5)  # 6 digits kept
     assert (d / "trajectory.csv").read_text().startswith("t_s,vehicle,is_leader,x_m,y_m,z_m")
     for name in ("trajectories_3d.png", "tracking_errors.png", "top_view.png", "escape.png"):
         w, h = png_size(d / name)

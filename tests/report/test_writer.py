@@ -59,8 +59,9 @@ def test_write_report_files_and_verdict(tmp_path: Path) -> None:
     tr = straight_flight()
     s = write_report(tmp_path, mission, tr, wall_time_s=0.5)
     assert s["reached"] is True  # arrived from t = 40 s (speed 0 after), held 20 s
-    # at t = 40 s the (central-difference) speed is still 0.625 m/s > 0.5: arrived from 41 s
-    assert s["time_to_goal_s"] == pytest.approx(41.0)
+    # at t = 40 s the (central-difference) speed is still 0.625 m/s: the first 2 s window
+    # whose mean speed is within 0.5 m/s is 40-42 s, and the time to goal is when it began
+    assert s["time_to_goal_s"] == pytest.approx(40.0)
     assert s["collisions"] == 0
     assert s["min_clearance_m"] == pytest.approx(20.0 - 5.0 - 0.5)
     assert s["realtime_factor"] == pytest.approx(120.0)
