@@ -71,7 +71,7 @@ class Timeouts:
     land_s: float = 120.0
     rtl_s: float = 600.0  # return, descent and landing
     paused_s: float = 600.0  # a pause longer than this ends the mission in the hold
-    arrived_linger_s: float = 1.0  # leader: publish "arrived" this long before hold/land
+    arrived_linger_s: float = 1.0  # stay "arrived" (in place) this long before hold/land
     offboard_stream_s: float = 1.2  # setpoints streamed before asking for OFFBOARD (PX4 wants ~1 s)
 
 
@@ -320,8 +320,11 @@ class PhaseMachine:
             elif age > t.go_s:
                 return self._fail(obs, "target not reached in time", True)
         elif p is Phase.ARRIVED:
-            if self.is_leader and age < t.arrived_linger_s:
-                return None  # let the followers hear "arrived" before the leader moves on
+            if age < t.arrived_linger_s:
+                # the leader: let the followers hear "arrived" before it moves on; everyone:
+                # hold the place a moment longer, so a verdict on the logs or the bus (the
+                # same settle window on samples a message apart) sees the arrival too
+                return None
             if self.on_arrival == "land":
                 self._to(Phase.LAND, obs.t_s)
                 return self._act("land")

@@ -66,7 +66,8 @@ def test_follower_follows_the_leader_phases_and_lands_on_arrival() -> None:
     assert m.phase is Phase.GO
     m.update(flying(40.0, leader_phase="go", leader_success=True))
     assert m.phase is Phase.ARRIVED
-    assert m.update(flying(40.1)) == "land"
+    assert m.update(flying(40.5)) is None, "in place a moment longer (arrived_linger_s)"
+    assert m.update(flying(41.1)) == "land"
     m.update(flying(45.0, action_done="land", landed=False))
     assert m.phase is Phase.LAND
     m.update(flying(50.0, landed=True, armed=False))
