@@ -160,4 +160,6 @@ class ClockOffsets:
         return float("inf") if tr is None else now_s - tr.seen_s
 
     def offsets(self) -> dict[str, float]:
-        return {vid: tr.offset_s for vid, tr in self._tracks.items()}
+        """Each measured neighbour's offset (one with offset samples only: a receipt alone,
+        before our clock is on UNIX time, measures nothing, and a status must not say it does)."""
+        return {vid: tr.offset_s for vid, tr in self._tracks.items() if tr.samples}

@@ -69,6 +69,7 @@ def test_receipts_count_even_before_offsets_can_be_measured() -> None:
     clocks.observe("F1", 1, 5.0, 7.0, offset=False)  # our clock not on UNIX time yet
     assert clocks.receipt_age("F1", 7.5) == 0.5
     assert clocks.offset("F1") == 0.0
+    assert clocks.offsets() == {}, "nothing measured: a status must not report 0 s"
 
 
 def test_an_offset_below_the_resolution_is_taken_as_delay() -> None:
