@@ -26,6 +26,20 @@ def phase_time(samples: dict[str, np.ndarray], phase: str) -> float | None:
     return float(samples["t_s"][idx[0]]) if idx.size else None
 
 
+def phase_end(samples: dict[str, np.ndarray], phase: str) -> float | None:
+    """Swarm-clock time of the last sample of the first stretch in ``phase``."""
+    names = [str(x) for x in samples["phase_names"]]
+    if phase not in names:
+        return None
+    inside = samples["phase"] == names.index(phase)
+    idx = np.flatnonzero(inside)
+    if idx.size == 0:
+        return None
+    after = np.flatnonzero(~inside[idx[0] :])
+    last = idx[0] + (after[0] - 1 if after.size else inside.size - 1 - idx[0])
+    return float(samples["t_s"][last])
+
+
 def go_time(samples: dict[str, np.ndarray]) -> float | None:
     """Swarm-clock time of the first sample in the go phase."""
     return phase_time(samples, "go")
@@ -38,9 +52,11 @@ LOG_GAP_S = 1.0
 def merge_logs(
     mission: Mission, vehicle_dirs: dict[str, Path], *, sample_hz: float = 20.0
 ) -> Trajectory | None:
-    """The swarm trajectory from the leader's go phase to its arrival (the mission; what the
-    vehicles do in their autopilots' hold afterwards is not part of it: PX4's estimate
-    wanders about 0.5 m there), or to its last sample, on a ``sample_hz`` grid of the swarm
+    """The swarm trajectory from the leader's go phase to the end of its arrived phase (the
+    mission, and the moment every vehicle stays in place after it, so the settle window on
+    the logs sees the arrival the companions declared; what the vehicles do in their
+    autopilots' hold afterwards is not part of it: PX4's estimate wanders about 0.5 m there),
+    or to its last sample, on a ``sample_hz`` grid of the swarm
     clock; each vehicle's log is interpolated onto that grid (held at its start). A log that
     ends more than LOG_GAP_S before the grid does (its companion died) is NaN from there on: a
     vehicle nobody knows the position of is not counted as standing at its last sample (that
@@ -55,7 +71,7 @@ def merge_logs(
     t0 = go_time(lead_log)
     if t0 is None:
         return None
-    arrived = phase_time(lead_log, "arrived")
+    arrived = phase_end(lead_log, "arrived")
     t_end = float(lead_log["t_s"][-1]) if arrived is None else arrived
     grid = np.arange(t0, t_end + 1e-9, 1.0 / sample_hz)
     if grid.size < 2:
