@@ -141,3 +141,17 @@ def test_the_merged_swarm_forgets_a_vehicle_whose_log_ended(tmp_path: Path) -> N
     assert known[t_abs <= last].all()
     assert not known[t_abs > last + LOG_GAP_S].any()
     assert np.isfinite(traj.q_m[:, mission.leader_index]).all()
+
+
+def test_the_arrived_phase_ends_at_its_last_sample() -> None:
+    from companion.fly.merge import phase_end, phase_time
+
+    names = np.array(["go", "arrived", "hold"])
+    samples = {
+        "phase_names": names,
+        "phase": np.array([0, 0, 1, 1, 1, 2, 2]),
+        "t_s": np.arange(7, dtype=float),
+    }
+    assert phase_time(samples, "arrived") == 2.0 and phase_end(samples, "arrived") == 4.0
+    assert phase_end(samples, "hold") == 6.0, "a stretch that runs to the end"
+    assert phase_end(samples, "land") is None
