@@ -123,6 +123,8 @@ class ClockOffsets:
 
     def _note(self, tr: _Track) -> bool:
         """Update whether the offset is taken out (hysteresis); True when that changed."""
+        if not tr.samples:
+            return False  # nothing measured this way yet: nothing to take out
         was = tr.taken_out
         size = abs(self._two_way(tr)) if tr.reverse_s is not None else abs(tr.offset_s)
         tr.taken_out = size > (0.5 * self.resolvable_s if was else self.resolvable_s)
