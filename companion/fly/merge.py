@@ -17,23 +17,24 @@ from companion.report.trajectory import Trajectory
 FloatArray = np.ndarray
 
 
+def _in_phase(samples: dict[str, np.ndarray], phase: str) -> np.ndarray | None:
+    """Per sample, whether it is in ``phase``; None when the log never names it."""
+    names = [str(x) for x in samples["phase_names"]]
+    return samples["phase"] == names.index(phase) if phase in names else None
+
+
 def phase_time(samples: dict[str, np.ndarray], phase: str) -> float | None:
     """Swarm-clock time of the first sample in ``phase``."""
-    names = [str(x) for x in samples["phase_names"]]
-    if phase not in names:
-        return None
-    idx = np.flatnonzero(samples["phase"] == names.index(phase))
+    inside = _in_phase(samples, phase)
+    idx = np.flatnonzero(inside) if inside is not None else np.empty(0, dtype=int)
     return float(samples["t_s"][idx[0]]) if idx.size else None
 
 
 def phase_end(samples: dict[str, np.ndarray], phase: str) -> float | None:
     """Swarm-clock time of the last sample of the first stretch in ``phase``."""
-    names = [str(x) for x in samples["phase_names"]]
-    if phase not in names:
-        return None
-    inside = samples["phase"] == names.index(phase)
-    idx = np.flatnonzero(inside)
-    if idx.size == 0:
+    inside = _in_phase(samples, phase)
+    idx = np.flatnonzero(inside) if inside is not None else np.empty(0, dtype=int)
+    if inside is None or idx.size == 0:
         return None
     after = np.flatnonzero(~inside[idx[0] :])
     last = idx[0] + (after[0] - 1 if after.size else inside.size - 1 - idx[0])
