@@ -58,6 +58,7 @@ from companion.swarm.topics import Topics
 log = logging.getLogger(__name__)
 
 MAX_AHEAD_S = 1.0  # a longer command delay is not predicted over (the governor slows down)
+STOPPED_S = 0.5  # slow this long [vehicle s]: a stop under the law hands over to the autopilot
 
 LinkKind = Literal["pymavlink", "mavsdk"]
 TLOG = "mavlink.tlog"  # in --log: both directions of the autopilot link (companion.mavlink.tlog)
@@ -244,6 +245,7 @@ class Companion:
         self._last_pub = -1e18
         self._status_t = -1e18
         self._ground_z: float | None = None  # its estimate's height while disarmed (mission)
+        self._slow_since: float | None = None  # vehicle time since when it is slow (stopped)
         self._clock_report: tuple[tuple[str, float], ...] = ()  # StatusMsg.clocks, 1 Hz
         self._clock_statuses: dict[str, StatusMsg] = {}  # the statuses whose clocks we took
         self._seq = 0
@@ -529,11 +531,15 @@ class Companion:
                     self.link.answer_step(kin.time_boot_s)
                 continue
             obs, q, v = self._observe(kin)
-            prev, seen = m.phase, len(m.history)
+            prev, seen, stopping = m.phase, len(m.history), m.stopping
             action = m.update(obs)
             for _, phase, why in m.history[seen:]:  # one update may pass several (the gate)
                 self._on_phase(prev, phase, obs.t_s, q, why)
                 prev = phase
+            if stopping is not None and m.stopping is None and action is not None:
+                # stopped under the law (or stop_s ran out): the autopilot takes over
+                self.vlog.event(obs.t_s, "stopped", then=action, stopped=obs.stopped,
+                                speed_m_s=round(float(np.linalg.norm(v)), 3))  # fmt: skip
             if action is not None:
                 self._start_action(tg, action)
             if self.cfg.lockstep and obs.connected:
@@ -651,6 +657,12 @@ class Companion:
             )
             stalled = view.stalled(p, t, q, escape_left)
         cmd = commands[-1].command if commands else None
+        # stopped: within the arrival speed for STOPPED_S (a hold or land then hands over)
+        slow = float(np.linalg.norm(v)) <= self.tol.goal_speed_m_s
+        if not slow:
+            self._slow_since = None
+        elif self._slow_since is None:
+            self._slow_since = t
         if commands:
             self.vlog.event(t, "command", command=cmd, sender=commands[-1].sender)
         gate_open, gate_waiting, start_refused = (
@@ -681,7 +693,9 @@ class Companion:
             start_refused=start_refused,
             stalled=stalled,
             landed=st.landed_state == 1 or not st.armed,
+            stopped=self._slow_since is not None and t - self._slow_since >= STOPPED_S,
             command=cmd,
+            command_to_all=not commands or commands[-1].vehicle is None,
             action_done=self._action_done,
             action_failed=self._action_failed,
         )
@@ -756,6 +770,8 @@ class Companion:
             self.controller.reset_reference()
         if new in (Phase.ARRIVED, Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL):
             self.controller.hold_point = None  # hold here until the autopilot mode is in
+            self.controller.begin_stop()
+            self._slow_since = None
         if new is Phase.OFFBOARD:
             # hold at the mission start point (straight above the takeoff spot), or where a
             # resumed vehicle is paused
@@ -829,6 +845,8 @@ class Companion:
 
     def _mode(self) -> Mode | None:
         ph = self.machine.phase
+        if self.machine.stopping is not None:
+            return "stop"  # a hold or land: stop under the law before the autopilot takes over
         if ph in (Phase.OFFBOARD, Phase.WAIT_SWARM):
             return "hold_point"
         if ph in (Phase.ASSEMBLE, Phase.READY):

@@ -14,7 +14,9 @@ from companion.core.forces import limit_velocity, saturate
 from companion.core.params import with_extra_balls
 from companion.core.types import BoolArray, ControlParams, EscapeState, FloatArray
 
-Mode = Literal["hold_point", "assemble", "go"]
+# stop: the formation law with the leader's target moved to where it can stop (a swarm hold or
+# land before the autopilot takes over), so everyone stops while still avoiding the others
+Mode = Literal["hold_point", "assemble", "go", "stop"]
 DELAY_OK_S = 0.4  # command delay up to which the position correction keeps its full gain
 # the governor: above this command delay the reference's speed and acceleration limits fall
 # as GOVERNOR_DELAY_S / delay (not below GOVERNOR_MIN), so what the vehicle does in the time
@@ -148,6 +150,8 @@ class Controller:
         self._t_prev: float | None = None
         self.hold_point: FloatArray | None = None  # None: hold where the vehicle is
         self._brake_point: FloatArray | None = None
+        self.stop_point: FloatArray | None = None  # mode stop: None = where it can stop from here
+        self._stop_params: ControlParams | None = None
         self.resyncs = 0
         self.governor = 1.0  # the last tick's speed/acceleration factor (1: not limited)
         self._balls_key: tuple[int, bytes, bytes] | None = None
@@ -177,6 +181,21 @@ class Controller:
                     return qk + w * (q1 - qk), vk + w * (v1 - vk)
                 return qk + (t - tk) * vk, vk
         return None
+
+    def begin_stop(self) -> None:
+        """A stop starts (mode stop): its point is taken afresh at the next tick."""
+        self.stop_point = None
+        self._stop_params = None
+
+    def _stopping_params(self, q_i: FloatArray, v_i: FloatArray) -> ControlParams:
+        """The leader's law with its target where it comes to rest braking at half its
+        acceleration limit from here (fixed at the first stop tick)."""
+        if self.stop_point is None or self._stop_params is None:
+            if self.stop_point is None:
+                a = 0.5 * self.p.a_max_m_s2
+                self.stop_point = q_i + v_i * float(np.linalg.norm(v_i)) / (2.0 * a)
+            self._stop_params = dataclasses.replace(self.p, target_m=self.stop_point.copy())
+        return self._stop_params
 
     def _with_balls(self, params: ControlParams, balls: Balls | None) -> ControlParams:
         """``params`` with the extra balls (cached: they change about once a second)."""
@@ -267,16 +286,19 @@ class Controller:
             f_a, f_r, f_f, f_e, goal = u, zero, zero, zero, point
             esc_active, axis, clearance = False, None, float("inf")
         else:
-            params = self._with_balls(
-                self._assemble_params if mode == "assemble" else p, extra_balls
-            )
+            base = p
+            if mode == "assemble":
+                base = self._assemble_params
+            elif mode == "stop" and self.is_leader:
+                base = self._stopping_params(q_i, v_i)
+            params = self._with_balls(base, extra_balls)
             esc = self.escape
             if leader_axis is not None and not self.is_leader:
                 esc = esc.with_leader_axis(p.leader, leader_axis[0], leader_axis[1])
             qs, vs = world.q_m.copy(), world.v_m_s.copy()
             qs[i], vs[i] = q_r, v_r
             out = control_step(params, qs, vs, world.t_s, esc, world.present)
-            if mode == "go":
+            if mode in ("go", "stop"):
                 self.escape = out.escape
             u = out.u[i]
             f_a, f_r, f_f, f_e = (
@@ -286,7 +308,7 @@ class Controller:
                 out.f_escape[i],
             )
             goal = out.goal_m[i]
-            esc_active = bool(out.escape.active[i]) and mode == "go"
+            esc_active = bool(out.escape.active[i]) and mode in ("go", "stop")
             axis = out.escape.axis[i].copy() if esc_active else None
             clearance = float(out.clearance_m[i])
         # semi-implicit Euler of the reference: its acceleration is u within the autopilot's

@@ -7,7 +7,10 @@ never in silence. Start-up is all or nothing: nobody arms before the gate opens 
 of the mission online on the bus, healthy, flying the same mission), and once one vehicle
 fails its start-up the others do not arm, or land if they are already in the air; swarm commands abort, land and rtl end the mission the same way. The swarm
 command hold pauses a flying vehicle in the autopilot's hold (phase paused) until resume takes
-it back (offboard again, then the phase it left) or land / rtl / abort end it.
+it back (offboard again, then the phase it left) or land / rtl / abort end it. A vehicle flying
+the formation law when hold, land or abort comes first stops under that law (its neighbours and
+the obstacles still pushing it off) and only then hands over to the autopilot: each autopilot
+brakes on its own from its own speed, so vehicles that were closing would go on closing.
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ Action = Literal["arm_takeoff", "enter_offboard", "hold", "land", "rtl"]
 SwarmCommand = Literal["abort", "hold", "land", "rtl", "resume"]  # = swarm.codec.Command
 # where the swarm command hold pauses (and resume returns); elsewhere it ends the mission
 PAUSABLE_PHASES = FLYING_PHASES
+# where the companion flies the formation law (not a hold point): a hold or land stops first
+LAW_PHASES = frozenset({Phase.ASSEMBLE, Phase.READY, Phase.GO})
 # start-up: a vehicle of the mission failing in these ends the others' start-up too
 STARTUP_PHASES = frozenset(
     {Phase.HEALTHY, Phase.GATE, Phase.TAKEOFF, Phase.OFFBOARD, Phase.WAIT_SWARM}
@@ -73,6 +78,7 @@ class Timeouts:
     paused_s: float = 600.0  # a pause longer than this ends the mission in the hold
     arrived_linger_s: float = 1.0  # stay "arrived" (in place) this long before hold/land
     offboard_stream_s: float = 1.2  # setpoints streamed before asking for OFFBOARD (PX4 wants ~1 s)
+    stop_s: float = 10.0  # stopping under the law before a hold / land: at most this long
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,6 +101,7 @@ class Observation:
     stalled: bool = False  # leader: no progress to the target for sim.stall_stop_s
     arrived: bool = False  # leader: the core's arrived test holds
     landed: bool = False
+    stopped: bool = False  # slow (within the arrival speed) for a moment: safe to hand over
     preflight_error: str | None = None  # why this vehicle must not arm (far from its start...)
     gate_open: bool = False  # bus up; every vehicle of the mission online, healthy, same mission
     gate_waiting: str = ""  # what the closed gate waits for ("F2 offline"), for the timeout
@@ -102,6 +109,7 @@ class Observation:
     # start-up): nobody arms, whoever is in the air lands
     start_refused: str | None = None
     command: SwarmCommand | None = None
+    command_to_all: bool = True  # the command is for every vehicle (not this one alone)
     action_done: Action | None = None
     action_failed: tuple[Action, str] | None = None
 
@@ -123,6 +131,8 @@ class PhaseMachine:
     success: bool = False
     pending: Action | None = None
     resume_to: Phase | None = None  # paused: the phase a resume returns to (after offboard)
+    # stopping under the formation law (the runtime's "stop" mode) before this action starts
+    stopping: Action | None = None
     history: list[tuple[float, Phase, str]] = field(default_factory=list)
 
     def _to(self, phase: Phase, t_s: float, why: str = "") -> None:
@@ -133,6 +143,12 @@ class PhaseMachine:
     def _act(self, action: Action) -> Action:
         self.pending = action
         return action
+
+    def _stop_then(self, action: Action) -> Action | None:
+        """Stop under the law first; ``action`` starts once stopped (or after stop_s): none
+        to start now."""
+        self.stopping = action
+        return None
 
     def _fail(
         self, obs: Observation, why: str, airborne: bool, then: Literal["hold", "land"] = "hold"
@@ -167,17 +183,32 @@ class PhaseMachine:
         if cmd == "resume":
             if p is not Phase.PAUSED or self.pending is not None:
                 return False, None
+            self.stopping = None  # still stopping: it never left offboard, goes straight back
             self._to(Phase.OFFBOARD, obs.t_s, "swarm command resume")
             return True, None  # the OFFBOARD phase streams, then asks for the mode
         if p is Phase.PAUSED and cmd == "hold":
             return False, None
         if p is Phase.RTL and cmd != "land":
             return False, None
+        # under the law (not holding a point): stop first, then the autopilot's action. A
+        # follower told alone hands over at once: the others fly on, its slot with them, and
+        # they avoid it under the law
+        under_law = self.stopping is not None or (
+            p in LAW_PHASES
+            and self.pending is None
+            and flying_ok(obs)
+            and (obs.command_to_all or self.is_leader)
+        )
         if cmd == "hold" and p in PAUSABLE_PHASES:
             self.resume_to = Phase.WAIT_SWARM if p is Phase.OFFBOARD else p
             self._to(Phase.PAUSED, obs.t_s, "swarm command hold")
-            return True, self._act("hold")
+            return True, self._stop_then("hold") if under_law else self._act("hold")
         self.resume_to = None
+        if cmd in ("land", "abort") and under_law:
+            self.outcome, self.success = f"swarm command {cmd}", False
+            self._to(Phase.LAND, obs.t_s, f"swarm command {cmd}")
+            return True, self._stop_then("land")
+        self.stopping = None
         airborne = obs.armed and p not in (Phase.CONNECT, Phase.HEALTHY, Phase.GATE)
         if cmd == "rtl" and airborne:
             self.outcome, self.success = "swarm command rtl", False
@@ -210,6 +241,13 @@ class PhaseMachine:
         if self.finished:
             return None
         age = obs.t_s - self.since_s
+        if self.stopping is not None and self.phase in (Phase.PAUSED, Phase.LAND):
+            if obs.stopped or age > self.timeouts.stop_s or not flying_ok(obs):
+                action, self.stopping = self.stopping, None
+                self.since_s = obs.t_s  # the phase's own deadline runs from the handover
+                return self._act(action)
+            if obs.command is None:
+                return None
         flying = self.phase in FLYING_PHASES
         if obs.command is not None and self.phase not in (Phase.HOLD, Phase.LAND):
             handled, started = self._on_command(obs, obs.command)

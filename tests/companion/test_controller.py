@@ -140,3 +140,27 @@ def test_a_late_link_is_flown_ahead_of_the_measurement_without_resyncs() -> None
     fly_delayed(blind, q2, ahead_s=0.0, delay_s=0.6)
     assert told.resyncs == 0
     assert blind.resyncs > told.resyncs
+
+
+def test_stop_brings_a_closing_formation_to_rest_apart() -> None:
+    """A swarm hold in go (mode stop): the leader's target moves to where it can stop, the
+    followers keep the formation law, so a follower catching up fast stops short of the
+    leader instead of braking on its own into it (each vehicle here tracks its setpoint)."""
+    m, p, q, _ = setup(0)
+    cs = [Controller(p, i, start_m=q[i], geofence=None) for i in range(p.n)]
+    slots = q[p.leader] + p.offsets_m
+    q = slots.copy()
+    q[1] += np.array([-3.0, 0.0, 0.0])  # F1 3 m behind its slot, catching up
+    v = np.array([[2.4, 0.0, 0.0], [4.7, 0.6, 0.0], [2.4, 0.0, 0.0]])
+    present = np.ones(p.n, dtype=bool)
+    stop = q[0] + v[0] * np.linalg.norm(v[0]) / p.a_max_m_s2
+    dt, gaps = 0.04, []
+    for k in range(250):  # 10 s
+        sps = [c.step(world(k * dt, q, v, present), "stop") for c in cs]
+        v = np.array([sp.vel_m_s for sp in sps])
+        q = q + v * dt
+        gaps.append(min(np.linalg.norm(q[i] - q[j]) for i in range(3) for j in range(i)))
+    assert min(gaps) >= m.limits.min_separation_m, min(gaps)
+    assert np.linalg.norm(v, axis=1).max() < m.tolerances.goal_speed_m_s, "all at rest"
+    assert cs[0].stop_point is not None and np.allclose(cs[0].stop_point, stop)
+    assert np.linalg.norm(q[0] - stop) < 2.0, "the leader stops where it could"

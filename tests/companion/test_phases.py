@@ -156,8 +156,10 @@ def leader_in_go() -> PhaseMachine:
 
 def test_swarm_hold_pauses_and_resume_returns_to_the_phase_it_left() -> None:
     m = leader_in_go()
-    assert m.update(flying(10.0, command="hold")) == "hold"
+    assert m.update(flying(10.0, command="hold")) is None, "stops under the law first"
     assert m.phase is Phase.PAUSED and not m.finished and m.outcome is None
+    assert m.stopping == "hold"
+    assert m.update(flying(10.2, stopped=True)) == "hold", "stopped: the autopilot takes over"
     m.update(flying(10.5, offboard_mode=False, action_done="hold"))
     assert m.update(flying(11.0, offboard_mode=False, command="hold")) is None, "already paused"
     assert m.phase is Phase.PAUSED
@@ -177,14 +179,59 @@ def test_resume_without_a_pause_is_ignored_and_land_ends_a_pause() -> None:
     assert m.update(flying(10.0, command="resume")) is None
     assert m.phase is Phase.GO
     m.update(flying(11.0, command="hold"))
+    assert m.update(flying(11.2, stopped=True)) == "hold"
     m.update(flying(11.5, offboard_mode=False, action_done="hold"))
     assert m.update(flying(12.0, offboard_mode=False, command="land")) == "land"
     assert m.phase is Phase.LAND and m.outcome == "swarm command land"
 
 
+def test_a_swarm_hold_or_land_under_the_law_stops_first_then_hands_over() -> None:
+    """Each autopilot brakes on its own from its own speed: vehicles that were closing would
+    go on closing. So a vehicle flying the law stops under it first (mode stop), and the
+    autopilot's hold or landing starts once it is slow, or after stop_s whatever it does."""
+    m = leader_in_go()
+    assert m.update(flying(10.0, command="hold")) is None
+    assert m.update(flying(12.0)) is None and m.stopping == "hold", "still moving"
+    assert m.update(flying(10.0 + m.timeouts.stop_s + 0.1)) == "hold", "stop_s is a bound"
+    assert m.stopping is None and m.pending == "hold"
+
+    m = leader_in_go()
+    assert m.update(flying(10.0, command="hold")) is None
+    assert m.update(flying(10.5, command="resume")) is None, "resumed while stopping"
+    assert m.phase is Phase.OFFBOARD and m.stopping is None
+    m.update(flying(10.6))
+    assert m.phase is Phase.GO, "it never left offboard: straight back to the mission"
+
+    m = leader_in_go()
+    assert m.update(flying(10.0, command="land")) is None
+    assert m.phase is Phase.LAND and m.outcome == "swarm command land"
+    assert m.update(flying(11.0, command="hold")) is None, "a landing is not paused"
+    assert m.update(flying(11.5, stopped=True)) == "land"
+    m.update(flying(40.0, armed=False, offboard_mode=False, landed=True, action_done="land"))
+    assert m.phase is Phase.DONE and not m.success
+
+    m = leader_in_go()
+    assert m.update(flying(10.0, command="hold")) is None
+    assert m.update(flying(10.5, command="land")) is None, "a land while stopping: still stops"
+    assert m.phase is Phase.LAND and m.stopping == "land"
+    assert m.update(flying(10.6, offboard_mode=False)) == "land", "out of offboard: at once"
+
+    m = PhaseMachine(is_leader=False, on_arrival="hold")
+    drive_to_wait_swarm(m)
+    m.update(flying(7.0, swarm_ready=True))
+    m.update(flying(8.0, leader_phase="go"))
+    out = m.update(flying(9.0, leader_phase="go", command="land", command_to_all=False))
+    assert out == "land", "a follower told alone: the others fly on and avoid it"
+
+    m = PhaseMachine(is_leader=True, on_arrival="hold")
+    drive_to_wait_swarm(m)  # holding its start point, not flying the law: at once
+    assert m.update(flying(7.0, command="hold")) == "hold" and m.stopping is None
+
+
 def test_a_pause_that_lasts_too_long_ends_in_the_hold() -> None:
     m = leader_in_go()
     m.update(flying(10.0, command="hold"))
+    m.update(flying(10.2, stopped=True))
     m.update(flying(10.5, offboard_mode=False, action_done="hold"))
     m.update(flying(10.5 + m.timeouts.paused_s + 1.0, offboard_mode=False))
     assert m.phase is Phase.DONE and not m.success

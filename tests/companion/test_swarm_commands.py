@@ -108,6 +108,8 @@ async def test_iapf_swarm_hold_pauses_and_resume_finishes_the_mission(tmp_path: 
         await wait_until(lambda: watch.phase("L") == "go", 60.0, "leader in go")
         assert (await swarm(out, "hold", "--broker", url))[0] == 0
         await wait_until(lambda: all(watch.phase(v) == "paused" for v in ids), 20.0, "paused")
+        # each stops under the law, then its autopilot holds (the logs are written as it goes)
+        await wait_until(lambda: all(holding(out, v) for v in ids), 30.0, "autopilots holding")
         assert (await swarm(out, "resume", "--broker", url))[0] == 0
         rc, text = await finish(proc)
         w.cancel()
@@ -116,6 +118,17 @@ async def test_iapf_swarm_hold_pauses_and_resume_finishes_the_mission(tmp_path: 
         p = phases(out, vid)
         assert p[p.index("paused") :][:3] == ["paused", "offboard", "go"], (vid, p)
         assert end_event(out, vid)["outcome"] == "success"
+        stop = next(e for e in read_events(out / "vehicles" / vid) if e["event"] == "stopped")
+        assert stop["stopped"] and stop["then"] == "hold", stop  # slow when handed over
+
+
+def holding(out: Path, vid: str) -> bool:
+    """``vid`` paused and its autopilot's hold is in (its events so far)."""
+    events = read_events(out / "vehicles" / vid)
+    k = next((i for i, e in enumerate(events) if e.get("phase") == "paused"), None)
+    return k is not None and any(
+        e["event"] == "action_done" and e.get("action") == "hold" for e in events[k:]
+    )
 
 
 @pytest.mark.timeout(240)  # three processes flying at --speedup 8 on a shared machine
