@@ -490,9 +490,10 @@ class Companion:
         """Leave the vehicle in the autopilot's own hold (or land) when we stop mid-flight."""
         st = self.link.status() if hasattr(self, "link") else None
         ended = (Phase.DONE, Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL)
-        if st is None or not st.armed or self.machine.phase in ended:
+        stopping = self.machine.stopping  # a hold or land not yet handed over: hand it now
+        if st is None or not st.armed or (self.machine.phase in ended and stopping is None):
             return
-        action = self.cfg.stop_action
+        action = self.cfg.stop_action if stopping is None else stopping
         self.vlog.event(None, "safe_stop", why=why, action=action)
         try:
             async with asyncio.timeout(5.0):

@@ -1,12 +1,14 @@
 """Whole companions flown in-process: the real runtime over the shipped fakes (companion.testing:
 FakeVehicleLink, InMemoryBus, VirtualClock), no sockets, no broker, no wall clock. Each test
 is a mission from start-up on, in virtual time: a phase sequence, a lost leader, a take-off
-whose ACK is lost, a refused command, a hold that supersedes a running action, a NaN sample,
-a killed follower."""
+whose ACK is lost, a refused command, a hold that supersedes a running action, a hold in
+flight that stops under the law before the autopilot takes over (and one interrupted while
+stopping), a NaN sample, a killed follower."""
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 from collections.abc import Callable, Coroutine
 from pathlib import Path
@@ -280,3 +282,63 @@ def test_a_killed_follower_is_lost_and_the_others_arrive_without_it(tmp_path: Pa
     assert retained is not None and retained.detail == "lost", "the will, not a final status"
     lead = mission_position(m, sw, "L")
     assert np.linalg.norm(lead - np.array(m.target_m)) < 1.5, lead
+
+
+def test_a_swarm_hold_in_flight_stops_under_the_law_then_the_autopilots_hold(
+    tmp_path: Path,
+) -> None:
+    """hold in go: every vehicle keeps streaming (mode stop) until it is slow, and only then
+    asks for AUTO.LOITER; resume takes them on to the target."""
+    m = tiny(tmp_path, three=True)
+    clock = VirtualClock()
+    sw = swarm(m, clock, log_dir=tmp_path / "logs")
+    speeds: dict[str, float] = {}
+
+    async def hold_then_resume() -> None:
+        lead = sw.companions["L"]
+        await wait_until(lambda: lead.machine.phase.value == "go", 60.0, "go")
+        await wait_until(
+            lambda: float(np.linalg.norm(sw.links["L"].vehicle.vel_ned_m_s)) > 2.0, 20.0, "fast"
+        )
+        sw.bus.command("tiny", "hold")
+        for vid, link in sw.links.items():
+            await wait_until(lambda link=link: bool(link.seen("mode")[1:]), 20.0, f"{vid} hold")
+            speeds[vid] = float(np.linalg.norm(link.vehicle.vel_ned_m_s))
+        sw.bus.command("tiny", "resume")
+
+    assert fly(clock, sw, hold_then_resume) == {"L": 0, "F1": 0, "F2": 0}
+    for vid, link in sw.links.items():
+        modes = [c.arg for c in link.seen("mode")]
+        assert modes[:2] == ["OFFBOARD", "AUTO.LOITER"], (vid, modes)
+        assert speeds[vid] <= m.tolerances.goal_speed_m_s + 0.1, (vid, speeds)
+        stop = next(e for e in read_events(tmp_path / "logs" / vid) if e["event"] == "stopped")
+        assert stop["stopped"] and stop["then"] == "hold", stop
+        assert sw.phases(vid)[-6:] == ["paused", "offboard", "go", "arrived", "hold", "done"]
+
+
+def test_interrupted_while_stopping_for_a_hold_the_autopilot_still_holds(tmp_path: Path) -> None:
+    """Ctrl-C (the companion's task cancelled) during the stop under the law: the hold that was
+    not yet handed over is handed now, not left to the autopilot's offboard-loss failsafe."""
+    m = tiny(tmp_path)
+    clock = VirtualClock()
+    sw = swarm(m, clock)
+
+    async def main() -> dict[str, int]:
+        run = asyncio.create_task(sw.run())
+        lead = sw.companions["L"]
+        await wait_until(lambda: lead.machine.phase.value == "go", 60.0, "go")
+        await wait_until(
+            lambda: float(np.linalg.norm(sw.links["L"].vehicle.vel_ned_m_s)) > 2.0, 20.0, "fast"
+        )
+        sw.bus.command("tiny", "hold")
+        await wait_until(lambda: lead.machine.stopping == "hold", 5.0, "stopping")
+        for vid, c in sw.companions.items():
+            assert c.machine.stopping == "hold" and not sw.links[vid].seen("mode")[1:], vid
+        run.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await run
+        return {vid: len(link.seen("mode")) for vid, link in sw.links.items()}
+
+    clock.run(main())
+    for vid, link in sw.links.items():
+        assert [c.arg for c in link.seen("mode")][:2] == ["OFFBOARD", "AUTO.LOITER"], vid
