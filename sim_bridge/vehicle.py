@@ -25,6 +25,9 @@ log = logging.getLogger(__name__)
 STREAM_GAP_S = 0.5
 #: Takeoff / goto counts as reached within this distance [m].
 REACHED_M = 0.15
+#: PX4's hold point leads the braking distance by this much travel time (its navigator's
+#: jerk delay, 0.6 MPC_JERK_AUTO / MPC_JERK_AUTO) [s].
+PX4_HOLD_BRAKE_DELAY_S = 0.6
 
 
 class Flavour(Enum):
@@ -520,9 +523,20 @@ class Vehicle:
             self._target[2] = here[2]
 
     def _stopping_offset(self) -> F64:
-        """Distance to come to rest from the current (estimated) velocity [m] (NED)."""
+        """Distance to come to rest from the current (estimated) velocity [m] (NED).
+
+        PX4's hold (navigator Loiter) projects its point ahead along the course by the
+        braking distance of its jerk-limited trajectory, v (v / (2 MPC_ACC_HOR) + 0.6 s),
+        at the current altitude, so it does not overshoot and come back; the other modes
+        (and ArduCopter's) stop at v^2 / (2 a) on each axis."""
         ph, i = self.phys, self.i
         v = ph.vel[i] + ph.vel_err[i]
+        if self.flavour is Flavour.PX4 and self.mode is Mode.HOLD:
+            vxy = np.array([v[0], v[1], 0.0])
+            speed = float(np.linalg.norm(vxy))
+            a = max(float(self.params["MPC_ACC_HOR"]), 0.5)
+            hold: F64 = vxy * (speed / (2.0 * a) + PX4_HOLD_BRAKE_DELAY_S)
+            return hold
         axy = max(float(ph.a_xy_max[i]), 0.5)
         az = max(float(min(ph.a_up_max[i], ph.a_dn_max[i])), 0.5)
         out: F64 = np.array([v[0] * abs(v[0]), v[1] * abs(v[1]), v[2] * abs(v[2])])

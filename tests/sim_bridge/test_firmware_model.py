@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mav
 
 from sim_bridge import replay
 from sim_bridge.firmware import ARDU_ESTIMATOR, PX4_ESTIMATOR, Estimator, sqrt_controller
@@ -208,3 +209,26 @@ def test_brake_and_px4_hold_stop_at_the_stopping_point_and_hold() -> None:
     emu.advance(emu.now_s + 10.0)
     assert abs(veh.pos[0] - x_stop) < 0.2
     assert veh.height_m() > 9.0  # BRAKE holds the altitude (no throttle following)
+
+
+def test_px4_hold_from_cruise_holds_at_its_projected_braking_point() -> None:
+    """PX4's hold point leads the braking distance of its jerk-limited path (v (v / 2a +
+    0.6 s) along the course, navigator Loiter), so it does not stop short and fly back."""
+    emu = replay._emulator("px4", "firmware", seed=4)
+    replay.take_off(emu)
+    veh = emu.links[0].vehicle
+    north = np.array([4.0, 0.0, 0.0])
+    replay._setpoint(emu, north, np.zeros(3))
+    emu.advance(emu.now_s + 0.05)
+    replay._setpoint(emu, north, np.zeros(3))
+    assert replay._command(emu, mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == 0  # OFFBOARD
+    for _ in range(150):
+        replay._setpoint(emu, north, np.zeros(3))
+        emu.advance(emu.now_s + 0.04)
+    x0, v = veh.pos[0], float(emu.phys.vel[0][0] + emu.phys.vel_err[0][0])
+    z0 = veh.pos[2]
+    assert replay._command(emu, mav.MAV_CMD_DO_SET_MODE, 1, 4, 3) == 0  # AUTO.LOITER
+    emu.advance(emu.now_s + 15.0)
+    projected = v * (v / (2.0 * veh.params["MPC_ACC_HOR"]) + 0.6)
+    assert abs((veh.pos[0] - x0) - projected) < 0.4, (veh.pos[0] - x0, projected)
+    assert abs(veh.pos[2] - z0) < 0.5, "at the altitude it had"
