@@ -291,6 +291,11 @@ class Controller:
                 base = self._assemble_params
             elif mode == "stop" and self.is_leader:
                 base = self._stopping_params(q_i, v_i)
+            elif mode == "stop" and leader_present:
+                # the target where the leader is: the formation fades as at an arrival, every
+                # follower holds its slot (with full spacing pulls on a standing leader the
+                # followers hunted about their slots at 1 m/s on the PX4 emulator)
+                base = dataclasses.replace(p, target_m=world.q_m[p.leader].copy())
             params = self._with_balls(base, extra_balls)
             esc = self.escape
             if leader_axis is not None and not self.is_leader:
