@@ -204,3 +204,16 @@ def setpoint_local(
     conn.mav.set_position_target_local_ned_send(
         t_ms, target, 1, frame, type_mask, *pos, *vel, *acc, 0.0, 0.0
     )
+
+
+def answer_step(conn: Any, t_ms: int) -> None:
+    """Answer the lockstep step at ``t_ms`` (docs/emulator.md, Lockstep): a TIMESYNC request
+    stamped with the step's time, after this step's setpoint. A client that answers every
+    position it reads is never outrun by the emulator, however late it runs on a busy
+    machine, so what it measures does not depend on the load."""
+    conn.mav.timesync_send(0, int(t_ms) * 1_000_000)
+
+
+def leave_lockstep(conn: Any) -> None:
+    """Stop answering steps: the emulator stops waiting for this client at once."""
+    conn.mav.timesync_send(0, -1)

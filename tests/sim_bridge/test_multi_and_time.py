@@ -11,6 +11,7 @@ import pymap3d
 import pytest
 
 from tests.sim_bridge.mavclient import (
+    answer_step,
     armed,
     command,
     connect,
@@ -139,6 +140,7 @@ def _fly(speedup: float) -> tuple[float, float, float]:
             t = (lp.time_boot_ms - t0) / 1000.0
             if offboard_at is None:
                 setpoint_local(c, lp.time_boot_ms, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+                answer_step(c, lp.time_boot_ms)
                 if t >= 1.2 and px4_mode(c, 6) == 0:  # (a lagging client may need a retry)
                     offboard_at = _newest(c).time_boot_ms
                 continue
@@ -153,6 +155,7 @@ def _fly(speedup: float) -> tuple[float, float, float]:
             else:
                 vel, acc = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
             setpoint_local(c, lp.time_boot_ms, vel, acc)
+            answer_step(c, lp.time_boot_ms)  # lockstep: the speed-up is a ceiling
             if tau > DURATION_S and math.hypot(lp.vx, lp.vy, lp.vz) < 0.01:
                 assert math.dist(start, (lp.x, lp.y)) > 3.5  # it did fly somewhere (~4.3 m)
                 return lp.x, lp.y, lp.z

@@ -6,12 +6,14 @@ import math
 
 from tests.sim_bridge.mavclient import (
     NAN,
+    answer_step,
     ardu_mode,
     armed,
     command,
     connect,
     custom_mode,
     emulator,
+    leave_lockstep,
     mavutil,
     recv,
     setpoint_local,
@@ -131,8 +133,10 @@ def test_guided_takeoff_vel_acc_and_guided_timeout() -> None:
             if t > 0.5:
                 errors.append(math.dist((lp.vx, lp.vy, lp.vz), (v_ref, 0.0, 0.0)))
             setpoint_local(c, lp.time_boot_ms, (v_ref, 0.0, 0.0), (a_ref, 0.0, 0.0))
+            answer_step(c, lp.time_boot_ms)  # lockstep: never outrun on a busy machine
             if t > 6.0:
                 break
+        leave_lockstep(c)
         assert max(errors) < 0.25
         assert abs(lp.vx - 3.0) < 0.05
         # Stop sending: after GUID_TIMEOUT (3 s) the vehicle stops but stays in GUIDED.

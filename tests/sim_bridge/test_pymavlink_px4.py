@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import json
 import math
 import struct
+from pathlib import Path
 
 import pytest
 
 from tests.sim_bridge.mavclient import (
     NAN,
+    answer_step,
     armed,
     command,
     connect,
     custom_mode,
     emulator,
+    leave_lockstep,
     mavutil,
     px4_mode,
     recv,
@@ -92,8 +96,9 @@ def test_heartbeat_acks_and_arming_rules() -> None:
         assert command(c, M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == DENIED
 
 
-def test_takeoff_offboard_vel_acc_tracking_and_loss_failsafe() -> None:
-    with emulator("--speedup", "5", "--boot-s", "1") as emu:
+def test_takeoff_offboard_vel_acc_tracking_and_loss_failsafe(tmp_path: Path) -> None:
+    stats = tmp_path / "stats.json"
+    with emulator("--speedup", "5", "--boot-s", "1", "--stats-out", str(stats)) as emu:
         c = connect(emu)
         wait_armable(c)
         # MIS_TAKEOFF_ALT via the parameter protocol: PARAM_VALUE echoes name, type and value.
@@ -125,6 +130,8 @@ def test_takeoff_offboard_vel_acc_tracking_and_loss_failsafe() -> None:
             acc = (-speed * omega * math.cos(th), -speed * omega * math.sin(th), 0.0)
             return vel, acc
 
+        # The client answers every step (lockstep), as a companion does: the emulator never
+        # runs ahead of it, so the tracking verdict is the same on a busy machine.
         lp = recv(c, "LOCAL_POSITION_NED", 2)
         t_start = lp.time_boot_ms / 1000.0
         accepted_at = None
@@ -134,9 +141,11 @@ def test_takeoff_offboard_vel_acc_tracking_and_loss_failsafe() -> None:
             t = lp.time_boot_ms / 1000.0 - t_start
             if t < 0.9:  # keep position until the stream is established
                 setpoint_local(c, lp.time_boot_ms, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+                answer_step(c, lp.time_boot_ms)
                 continue
             if accepted_at is None:
                 setpoint_local(c, lp.time_boot_ms, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+                answer_step(c, lp.time_boot_ms)
                 result = px4_mode(c, 6)
                 assert result in (ACCEPTED, TEMP_REJECTED)
                 if result == ACCEPTED:
@@ -147,6 +156,7 @@ def test_takeoff_offboard_vel_acc_tracking_and_loss_failsafe() -> None:
             if tau > 1.5:  # after the initial transient the reference is tracked closely
                 errors.append(math.dist((lp.vx, lp.vy, lp.vz), ref(tau - 0.0)[0]))
             setpoint_local(c, lp.time_boot_ms, vel, acc)
+            answer_step(c, lp.time_boot_ms)
             if tau > 8.0:
                 break
         assert accepted_at is not None and accepted_at < 2.5
@@ -154,12 +164,16 @@ def test_takeoff_offboard_vel_acc_tracking_and_loss_failsafe() -> None:
         assert max(errors) < 0.25, f"velocity tracking error up to {max(errors):.2f} m/s"
         assert sum(errors) / len(errors) < 0.12
         # Stop streaming: after COM_OF_LOSS_T the vehicle leaves OFFBOARD and holds.
+        leave_lockstep(c)
         t_last = lp.time_boot_ms
         hb, t_mode = recv_timed(c, "HEARTBEAT", 5, lambda m: m.custom_mode != OFFBOARD)
         assert hb.custom_mode == LOITER and armed(hb)
         assert 0.95 <= t_mode - t_last / 1000.0 <= 2.0  # (upper bound: this client may lag)
         st = recv(c, "LOCAL_POSITION_NED", 10, lambda m: math.hypot(m.vx, m.vy) < 0.05)
         assert abs(st.z - lp.z) < 0.3  # holds its altitude
+    # the tracking ran in lockstep: every step answered, none waited out, and the goodbye heard
+    ls = json.loads(stats.read_text())["lockstep"]
+    assert ls["answers"] > 200 and ls["timeouts_total"] == 0 and ls["leaves"] == 1, ls
 
 
 def test_modes_params_land_and_rtl() -> None:
