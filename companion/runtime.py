@@ -32,6 +32,7 @@ from companion.fly.drag import DragEstimator
 from companion.fly.frames import VehicleFrame, geodetic_to_mission
 from companion.fly.log import VehicleLog
 from companion.fly.phases import (
+    LAW_PHASES,
     STARTUP_PHASES,
     Action,
     Observation,
@@ -246,6 +247,9 @@ class Companion:
         self._status_t = -1e18
         self._ground_z: float | None = None  # its estimate's height while disarmed (mission)
         self._slow_since: float | None = None  # vehicle time since when it is slow (stopped)
+        # Ctrl-C / SIGTERM while flying the law: "requested" by the signal, "applied" once the
+        # next tick turned it into a hold (or land) under the law (interrupt())
+        self._interrupt: Literal["requested", "applied"] | None = None
         self._clock_report: tuple[tuple[str, float], ...] = ()  # StatusMsg.clocks, 1 Hz
         self._clock_statuses: dict[str, StatusMsg] = {}  # the statuses whose clocks we took
         self._seq = 0
@@ -404,6 +408,13 @@ class Companion:
                     try:
                         async with asyncio.TaskGroup() as tg:
                             await self._loop(tg)
+                        if self._interrupt is not None:
+                            # stopped under the law, and the autopilot holds (or lands)
+                            interrupted = True
+                            self.machine.outcome, self.machine.success = None, False
+                            self._final_status(bus, "interrupted")
+                            await self._drain_status()
+                            return 130
                     except asyncio.CancelledError:
                         task = asyncio.current_task()
                         if task is not None:
@@ -486,6 +497,25 @@ class Companion:
         """Give the bus a moment to send the final retained status (bounded)."""
         await self.bus.flush_status(0.5)
 
+    def interrupt(self) -> bool:
+        """The first Ctrl-C or SIGTERM. A vehicle flying the formation law stops under it, as
+        on a swarm hold (every repulsion on, the followers on their slots), its autopilot then
+        holds (or lands: ``stop_action``), and the companion exits 130. Handing a formation at
+        speed straight to each autopilot's own hold let one vehicle brake into another's path
+        (docs/companion.md, Stop first). False when there is nothing to stop under the law, or
+        on the second signal: the caller cancels, and the autopilot takes over at once."""
+        m = self.machine
+        if self._interrupt is not None or not hasattr(self, "link"):
+            return False
+        if m.stopping is None and m.phase not in LAW_PHASES:
+            return False
+        self._interrupt = "requested"
+        log.warning(
+            "%s: interrupted: stopping under the formation law, then %s (again: at once)",
+            self.id, m.stopping or self.cfg.stop_action,
+        )  # fmt: skip
+        return True
+
     async def _safe_stop(self, why: str) -> None:
         """Leave the vehicle in the autopilot's own hold (or land) when we stop mid-flight."""
         st = self.link.status() if hasattr(self, "link") else None
@@ -551,6 +581,8 @@ class Companion:
             self._publish_status(self._swarm_t(kin.time_boot_s))
             if self.cfg.lockstep:
                 self.link.answer_step(kin.time_boot_s)  # after the setpoint: the step is done
+            if self._interrupt == "applied" and m.stopping is None and m.pending is None:
+                return  # interrupted: stopped, and the autopilot's hold (or landing) is in
 
     async def _share_step(self, now: float, q: np.ndarray, v: np.ndarray) -> None:
         """Lockstep: publish this step's state (with the reference the controller will start
@@ -658,6 +690,13 @@ class Companion:
             )
             stalled = view.stalled(p, t, q, escape_left)
         cmd = commands[-1].command if commands else None
+        to_all = not commands or commands[-1].vehicle is None
+        if self._interrupt == "requested":
+            # the interrupt, as a swarm command to this vehicle: it stops under the law first
+            self._interrupt = "applied"
+            cmd, to_all = self.cfg.stop_action, True
+            self.vlog.event(t, "safe_stop", why="interrupted", under_law=True,
+                            action=m.stopping or cmd)  # fmt: skip
         # stopped: within the arrival speed for STOPPED_S (a hold or land then hands over)
         slow = float(np.linalg.norm(v)) <= self.tol.goal_speed_m_s
         if not slow:
@@ -696,7 +735,7 @@ class Companion:
             landed=st.landed_state == 1 or not st.armed,
             stopped=self._slow_since is not None and t - self._slow_since >= STOPPED_S,
             command=cmd,
-            command_to_all=not commands or commands[-1].vehicle is None,
+            command_to_all=to_all,
             action_done=self._action_done,
             action_failed=self._action_failed,
         )
@@ -855,11 +894,15 @@ class Companion:
         if ph is Phase.GO:
             return "go"
         st = self.link.status()
+        if ph is Phase.ARRIVED and st is not None and st.mode == self.link.flavour.offboard.name:
+            # keep the formation while lingering: each vehicle holding its own point let the
+            # slots drift apart (0.06 -> 0.50 m in the 1 s on the PX4 emulator)
+            return "stop"
         if (
-            ph in (Phase.ARRIVED, Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL)
+            ph in (Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL)
             and st is not None
             and st.mode == self.link.flavour.offboard.name
-            and (self.machine.pending is not None or ph is Phase.ARRIVED)
+            and self.machine.pending is not None
         ):
             return "hold_point"  # keep the stream alive until the hold/land mode is in
         return None

@@ -187,8 +187,15 @@ async def _main(cfg: object) -> int:
     loop = asyncio.get_running_loop()
     task = asyncio.current_task()
     assert task is not None
+
+    def on_signal() -> None:
+        # the first stops a vehicle flying the formation under the law, then hands it to
+        # the autopilot's hold; otherwise (and on the second) the autopilot takes over at once
+        if not comp.interrupt():
+            task.cancel()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, task.cancel)
+        loop.add_signal_handler(sig, on_signal)
     from companion.fly.parent import watch_parent
 
     watch_parent(task.cancel)  # as on SIGTERM: hold the vehicle, write the logs, exit

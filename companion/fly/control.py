@@ -291,12 +291,12 @@ class Controller:
                 base = self._assemble_params
             elif mode == "stop" and self.is_leader:
                 base = self._stopping_params(q_i, v_i)
-            elif mode == "stop" and leader_present:
+            params = self._with_balls(base, extra_balls)
+            if mode == "stop" and not self.is_leader and leader_present:
                 # the target where the leader is: the formation fades as at an arrival, every
                 # follower holds its slot (with full spacing pulls on a standing leader the
                 # followers hunted about their slots at 1 m/s on the PX4 emulator)
-                base = dataclasses.replace(p, target_m=world.q_m[p.leader].copy())
-            params = self._with_balls(base, extra_balls)
+                params = dataclasses.replace(params, target_m=world.q_m[p.leader].copy())
             esc = self.escape
             if leader_axis is not None and not self.is_leader:
                 esc = esc.with_leader_axis(p.leader, leader_axis[0], leader_axis[1])

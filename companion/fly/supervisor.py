@@ -407,14 +407,20 @@ class Supervisor:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
 
+        children: list[Child] = []
+        companions: list[Child] = []
+
         def on_signal() -> None:
+            if stop.is_set():
+                # the second Ctrl-C: each companion hands its vehicle to the autopilot's hold
+                # at once instead of stopping it under the law first
+                for c in companions:
+                    c.signal(signal.SIGTERM)
             self.interrupted = True
             stop.set()
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, on_signal)
-        children: list[Child] = []
-        companions: list[Child] = []
         try:
             async with asyncio.TaskGroup() as pumps:
                 rcs = await self._start_and_supervise(pumps, children, companions, stop, t_start)
@@ -671,7 +677,10 @@ class Supervisor:
                     if not stop.is_set():
                         self.timed_out = True
                     why = "interrupted" if stop.is_set() else f"timeout after {limit:.0f} s"
-                    self.console.print(f"[yellow]{why}: holding every vehicle and stopping[/]")
+                    self.console.print(
+                        f"[yellow]{why}: stopping the formation, then every vehicle holds "
+                        "(Ctrl-C again: hold at once)[/]"
+                    )
                     for c in companions:
                         c.signal(signal.SIGTERM)
                     with contextlib.suppress(TimeoutError):

@@ -149,7 +149,11 @@ async def test_demo_flies_end_to_end_px4_embedded_broker(tmp_path: Path) -> None
     assert rc == 0, text
     s = summary(out)
     assert s["reached"] is True and s["collisions"] == 0
-    assert s["final_tracking_error_m"] < 0.5
+    # the arrival rule (followers within 0.5 m of their slots) holds on the merged logs too;
+    # the last sample is 1 s later, on two PX4 estimates that each wander 0.25 m (1 sigma,
+    # sim_bridge.firmware.PX4_ESTIMATOR, as EKF2 in SIH): 0.39-0.50 m in three flights
+    assert s["arrival_on_logs"]["reached"] is True
+    assert s["final_tracking_error_m"] < 2 * 0.5
     for key in ("time_to_goal_s", "path_length_m", "min_separation_m", "min_clearance_m",
                 "max_tracking_error_m", "escape_activations", "sim_time_s", "wall_time_s"):  # fmt: skip
         assert key in s

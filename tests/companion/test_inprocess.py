@@ -342,3 +342,38 @@ def test_interrupted_while_stopping_for_a_hold_the_autopilot_still_holds(tmp_pat
     clock.run(main())
     for vid, link in sw.links.items():
         assert [c.arg for c in link.seen("mode")][:2] == ["OFFBOARD", "AUTO.LOITER"], vid
+
+
+def test_an_interrupt_in_flight_stops_under_the_law_then_holds_and_exits_130(
+    tmp_path: Path,
+) -> None:
+    """Ctrl-C in go (each companion's first signal, as `iapf run` sends it): every vehicle
+    stops under the law before it asks for AUTO.LOITER, then its companion exits 130 with the
+    logs saying so; a second signal is for the caller (it cancels: hold at once)."""
+    m = tiny(tmp_path, three=True)
+    clock = VirtualClock()
+    sw = swarm(m, clock, log_dir=tmp_path / "logs")
+    speeds: dict[str, float] = {}
+
+    async def interrupt() -> None:
+        lead = sw.companions["L"]
+        await wait_until(lambda: lead.machine.phase.value == "go", 60.0, "go")
+        await wait_until(
+            lambda: float(np.linalg.norm(sw.links["L"].vehicle.vel_ned_m_s)) > 2.0, 20.0, "fast"
+        )
+        for c in sw.companions.values():
+            assert c.interrupt()
+        assert not lead.interrupt()  # the second one: the caller cancels
+        for vid, link in sw.links.items():
+            await wait_until(lambda link=link: bool(link.seen("mode")[1:]), 20.0, f"{vid} hold")
+            speeds[vid] = float(np.linalg.norm(link.vehicle.vel_ned_m_s))
+
+    assert fly(clock, sw, interrupt) == {"L": 130, "F1": 130, "F2": 130}
+    for vid, link in sw.links.items():
+        assert [c.arg for c in link.seen("mode")] == ["OFFBOARD", "AUTO.LOITER"], vid
+        assert speeds[vid] <= m.tolerances.goal_speed_m_s + 0.1, (vid, speeds)
+        events = read_events(tmp_path / "logs" / vid)
+        stop = next(e for e in events if e["event"] == "safe_stop")
+        assert stop["why"] == "interrupted" and stop["under_law"] and stop["action"] == "hold"
+        assert next(e for e in events if e["event"] == "stopped")["then"] == "hold"
+        assert events[-1]["event"] == "end" and events[-1]["outcome"] == "interrupted", vid
