@@ -895,8 +895,8 @@ class Companion:
             return "go"
         st = self.link.status()
         if ph is Phase.ARRIVED and st is not None and st.mode == self.link.flavour.offboard.name:
-            # keep the formation while lingering: each vehicle holding its own point let the
-            # slots drift apart (0.06 -> 0.50 m in the 1 s on the PX4 emulator)
+            # linger as a formation (the followers on their slots on the leader, every
+            # repulsion on), not each vehicle on a point of its own
             return "stop"
         if (
             ph in (Phase.HOLD, Phase.LAND, Phase.PAUSED, Phase.RTL)
