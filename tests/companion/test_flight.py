@@ -317,6 +317,12 @@ async def test_sigint_holds_every_vehicle_stops_children_and_flushes_logs(tmp_pa
         await wait_until(
             lambda: all(modes.get(s) == "OFFBOARD" for s in (1, 2, 3)), 60.0, "all in OFFBOARD"
         )
+        # in go, at speed: each companion stops its vehicle under the law before the hold
+        await wait_until(
+            lambda: any(e["event"] == "phase" and e["phase"] == "go"
+                        for e in read_events(out / "vehicles" / "L")),
+            GO_WAIT_S, "leader in go",
+        )  # fmt: skip
         kids = children_of(proc.pid)
         proc.send_signal(signal.SIGINT)
         rc, text = await finish(proc, 60.0)
@@ -329,9 +335,13 @@ async def test_sigint_holds_every_vehicle_stops_children_and_flushes_logs(tmp_pa
     assert "interrupted" in text and "FAILED" not in text
     assert len(kids) == 5  # broker, emulator, three companions
     assert not any(alive(pid) for pid in kids), "every child process stopped"
+    assert summary(out)["truth"]["collisions"] == 0
     for vid in ("L", "F1", "F2"):
         events = read_events(out / "vehicles" / vid)
-        assert any(e["event"] == "safe_stop" for e in events), vid
+        stop = next(e for e in events if e["event"] == "safe_stop")
+        assert stop["under_law"] and stop["action"] == "hold", (vid, stop)
+        stopped = next(e for e in events if e["event"] == "stopped")
+        assert stopped["then"] == "hold", (vid, stopped)
         assert events[-1]["event"] == "end" and events[-1]["outcome"] == "interrupted"
         assert (out / "vehicles" / vid / "samples.npz").stat().st_size > 0
 
