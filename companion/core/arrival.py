@@ -186,9 +186,18 @@ def held_off(p: ControlParams, q: FloatArray, goal: FloatArray, rows: IntArray) 
 
 
 def arrival(
-    p: ControlParams, q: FloatArray, v: FloatArray, present: BoolArray | None = None
+    p: ControlParams,
+    q: FloatArray,
+    v: FloatArray,
+    present: BoolArray | None = None,
+    rows: IntArray | None = None,
 ) -> Arrival:
-    """The arrival verdict at one state (q, v (N, 3); ``present`` (N,), default all)."""
+    """The arrival verdict at one state (q, v (N, 3); ``present`` (N,), default all).
+
+    ``rows``: only these vehicles' goals get the obstacle geometry (a companion judges itself:
+    for every vehicle it cost each companion O(N) repulsion sums per tick); the others count
+    as in place only when strictly within their tolerance, so ``arrived`` is then not the
+    swarm's verdict, only the rows' fields are."""
     pres = p.all_present if present is None else np.asarray(present, dtype=bool)
     n, lead = p.n, p.leader
     nan = np.full(n, np.nan)
@@ -213,7 +222,12 @@ def arrival(
     clear = np.full(n, np.inf)
     # the geometry of every goal the vehicle is not within (moving or not: SettleWindow
     # averages the excess over time, so a vehicle that is not slow at this sample counts too)
-    rest = np.flatnonzero(pres & (resid > tol))
+    far = pres & (resid > tol)
+    if rows is not None:
+        mine = np.zeros(n, dtype=bool)
+        mine[rows] = True
+        far &= mine
+    rest = np.flatnonzero(far)
     if rest.size and p.m:
         b, r, c, on = _held_off(p, qz[rest], goal[rest], tol[rest], p.leader_mask[rest])
         blocked[rest], reach[rest], clear[rest] = b, r, c

@@ -248,11 +248,18 @@ class Child:
         return self.proc.returncode
 
 
+#: `iapf run`'s live view takes at most one state per vehicle this often [wall s]
+STATE_VIEW_S = 0.2
+
+
 class Progress:
     """The swarm as seen on the bus: latest state and status of every vehicle."""
 
-    def __init__(self, mission: Mission) -> None:
+    def __init__(self, mission: Mission, state_every_s: float = 0.0) -> None:
+        """``state_every_s``: take at most one state per vehicle this often [wall s] (a view
+        that only shows them; `iapf monitor` records every one)."""
         self.mission = mission
+        self.state_every_s = state_every_s
         self.params = control_params(mission)
         self.states: dict[str, StateMsg] = {}
         self.statuses: dict[str, StatusMsg] = {}
@@ -260,6 +267,7 @@ class Progress:
         self.broker_url = ""  # shown in the table's title
         self.keys = ""  # the live view's keys, shown under the table when they work
         self.note = ""  # what the last key did
+        self._state_wall: dict[str, float] = {}  # when each vehicle's shown state came
 
     auth: BusAuth | None = None  # set: only messages signed by their vehicle are shown
     signed_seen = False  # a signed message was heard: the swarm is signed
@@ -279,7 +287,14 @@ class Progress:
         vid, kind = parsed
         try:
             if kind == "state":
+                # `iapf run`'s table shows 4 times a second: most of the 10 Hz states are not
+                # looked at, and their signature checks were half of its CPU (a state counts
+                # only after its check, so forged ones cannot crowd out the real ones)
+                now = time.monotonic()
+                if now - self._state_wall.get(vid, -math.inf) < self.state_every_s:
+                    return None
                 self.states[vid] = codec.state_from(self._load(topic, vid, payload, "state"))
+                self._state_wall[vid] = now
             elif kind == "status":
                 prev = self.statuses.get(vid)
                 st = codec.status_from(self._load(topic, vid, payload, "status"))
@@ -395,7 +410,7 @@ class Supervisor:
         self.mission = mission
         self.opts = opts
         self.console = Console(stderr=False, highlight=False)
-        self.progress = Progress(mission)
+        self.progress = Progress(mission, state_every_s=STATE_VIEW_S)
         self.interrupted = False
 
     async def run(self) -> int:

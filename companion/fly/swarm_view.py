@@ -258,7 +258,7 @@ class SwarmView:
                 self._window = SettleWindow(pa, self.tol.settle_s, rows=np.array([self.index]))
             if world.present[self.leader_index]:
                 # over the last settle_s, as the simulator judges every vehicle (SettleWindow)
-                verdict = arrival(pa, world.q_m, world.v_m_s, world.present)
+                verdict = arrival(pa, world.q_m, world.v_m_s, world.present, self._window.rows)
                 self.in_slot = bool(self._window.add(now, verdict, world.v_m_s)[0])
                 self.obstructed = bool(self._window.obstructed[0])
             else:

@@ -113,6 +113,15 @@ def flown(sw: InProcessSwarm, vid: str) -> list[tuple[str, object]]:
     ]
 
 
+async def in_go_at_speed(sw: InProcessSwarm) -> None:
+    """Until the leader is in go and faster than 2 m/s."""
+    lead = sw.companions["L"]
+    await wait_until(lambda: lead.machine.phase.value == "go", 60.0, "go")
+    await wait_until(
+        lambda: float(np.linalg.norm(sw.links["L"].vehicle.vel_ned_m_s)) > 2.0, 20.0, "fast"
+    )
+
+
 def all_finite(sw: InProcessSwarm) -> bool:
     return all(
         math.isfinite(x)
@@ -295,11 +304,7 @@ def test_a_swarm_hold_in_flight_stops_under_the_law_then_the_autopilots_hold(
     speeds: dict[str, float] = {}
 
     async def hold_then_resume() -> None:
-        lead = sw.companions["L"]
-        await wait_until(lambda: lead.machine.phase.value == "go", 60.0, "go")
-        await wait_until(
-            lambda: float(np.linalg.norm(sw.links["L"].vehicle.vel_ned_m_s)) > 2.0, 20.0, "fast"
-        )
+        await in_go_at_speed(sw)
         sw.bus.command("tiny", "hold")
         for vid, link in sw.links.items():
             await wait_until(lambda link=link: bool(link.seen("mode")[1:]), 20.0, f"{vid} hold")
@@ -326,10 +331,7 @@ def test_interrupted_while_stopping_for_a_hold_the_autopilot_still_holds(tmp_pat
     async def main() -> dict[str, int]:
         run = asyncio.create_task(sw.run())
         lead = sw.companions["L"]
-        await wait_until(lambda: lead.machine.phase.value == "go", 60.0, "go")
-        await wait_until(
-            lambda: float(np.linalg.norm(sw.links["L"].vehicle.vel_ned_m_s)) > 2.0, 20.0, "fast"
-        )
+        await in_go_at_speed(sw)
         sw.bus.command("tiny", "hold")
         await wait_until(lambda: lead.machine.stopping == "hold", 5.0, "stopping")
         for vid, c in sw.companions.items():
@@ -357,10 +359,7 @@ def test_an_interrupt_in_flight_stops_under_the_law_then_holds_and_exits_130(
 
     async def interrupt() -> None:
         lead = sw.companions["L"]
-        await wait_until(lambda: lead.machine.phase.value == "go", 60.0, "go")
-        await wait_until(
-            lambda: float(np.linalg.norm(sw.links["L"].vehicle.vel_ned_m_s)) > 2.0, 20.0, "fast"
-        )
+        await in_go_at_speed(sw)
         for c in sw.companions.values():
             assert c.interrupt()
         assert not lead.interrupt()  # the second one: the caller cancels

@@ -67,6 +67,25 @@ def test_obstructed_slot_needs_a_slow_settled_follower(
     assert not in_slot[1] and not obstructed[1]
 
 
+def test_a_companion_judging_only_itself_gets_the_swarm_verdict_for_its_row(
+    obstructed_run: tuple[Any, SimResult],
+) -> None:
+    m, r = obstructed_run
+    p = control_params(m)
+    q, v = _settled_state(p, r)
+    full = arrival(p, q, v)
+    assert full.obstructed[1]
+    for i in range(p.n):
+        mine = arrival(p, q, v, rows=np.array([i]))
+        for field in ("in_place", "obstructed", "blocked", "residual_m", "allowed_m",
+                      "excess_m", "goal_clearance_m"):  # fmt: skip
+            assert np.array_equal(
+                getattr(mine, field)[i], getattr(full, field)[i], equal_nan=field[-2:] == "_m"
+            ), (i, field)
+        others = np.arange(p.n) != i
+        assert not mine.obstructed[others].any()  # no geometry for the rest
+
+
 def test_a_follower_off_a_free_slot_is_not_in_it() -> None:
     # no ball anywhere near the final slots: only the slot tolerance counts
     m = make_mission(obstacles={"balls": [{"center_m": [50.0, 40.0, 30.0], "radius_m": 4.0}]})
