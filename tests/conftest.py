@@ -21,3 +21,12 @@ def _pymavlink_dialect() -> Iterator[None]:
     saved, name = mavutil.mavlink, mavutil.current_dialect
     yield
     mavutil.mavlink, mavutil.current_dialect = saved, name
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Real firmware flies one flight at a time: every ``sitl`` test goes to one xdist worker
+    (their instances have fixed ports, and each runs in real time, not in lockstep), while the
+    lockstep flights, whose verdicts do not depend on the machine's load, run beside them."""
+    for item in items:
+        if item.get_closest_marker("sitl") is not None:
+            item.add_marker(pytest.mark.xdist_group("sitl"))
