@@ -80,6 +80,26 @@ def _rep(
     return f, clear
 
 
+def _blocked(
+    p: ControlParams, goal: FloatArray, tol_m: FloatArray, lead_rows: BoolArray
+) -> tuple[BoolArray, FloatArray, FloatArray, FloatArray]:
+    """(blocked (K,), repulsion at the goal (K, 3), its norm (K,), goal clearance (K,))."""
+    f0, clear = _rep(p, goal, goal, lead_rows)
+    push = np.sqrt(np.einsum("kx,kx->k", f0, f0))
+    # a goal inside an obstacle is always obstructed
+    blocked = (push > p.k_t * tol_m) | (clear <= 0.0)
+    return blocked, f0, push, clear
+
+
+def goal_blocked(p: ControlParams, goal: FloatArray, rows: IntArray) -> BoolArray:
+    """(K,) for the vehicles ``rows``: their goal (``goal`` (N, 3)) is obstructed (the
+    ``reachable_points`` test, without the reachable point: one repulsion sum per goal)."""
+    if p.m == 0 or rows.size == 0:
+        return np.zeros(rows.size, dtype=bool)
+    tol = np.where(p.leader_mask[rows], p.goal_radius_m, p.slot_tolerance_m)
+    return _blocked(p, goal[rows], tol, p.leader_mask[rows])[0]
+
+
 def reachable_points(
     p: ControlParams,
     goal: FloatArray,
@@ -98,10 +118,8 @@ def reachable_points(
     reach = np.full((k, 3), np.nan)
     if p.m == 0 or k == 0:
         return np.zeros(k, dtype=bool), reach, np.full(k, np.inf)
-    f0, clear = _rep(p, goal, goal, lead_rows)
-    push = np.sqrt(np.einsum("kx,kx->k", f0, f0))
-    inside = clear <= 0.0  # a goal inside an obstacle is always obstructed
-    blocked = (push > p.k_t * tol_m) | inside
+    blocked, f0, push, clear = _blocked(p, goal, tol_m, lead_rows)
+    inside = clear <= 0.0
     if not blocked.any():
         return blocked, reach, clear
     rows = np.flatnonzero(blocked)

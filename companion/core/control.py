@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from companion.core.arrival import arrival, held_off
+from companion.core.arrival import arrival, goal_blocked, held_off
 from companion.core.escape import update_escape
 from companion.core.forces import (
     attraction,
@@ -49,6 +49,7 @@ def _avoid(
     present: BoolArray | None,
     with_potential: bool = False,
     v: FloatArray | None = None,
+    deaf: BoolArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """``avoidance`` between every pair with the mission's gains (zeros and inf when no
     pair has a range: complete graph, or k_v = 0)."""
@@ -66,6 +67,7 @@ def _avoid(
         with_potential=with_potential,
         v=v,
         brake_m_s2=p.a_max_m_s2,
+        deaf=deaf,
     )
 
 
@@ -96,6 +98,38 @@ def formation_fade(p: ControlParams, q: FloatArray, present: BoolArray) -> float
     to_t = q[p.leader] - p.target_m
     span = max(p.d_star_m - p.goal_radius_m, 1e-9)
     return min(1.0, max(0.0, (float(np.sqrt(to_t @ to_t)) - p.goal_radius_m) / span))
+
+
+def pair_fade(
+    p: ControlParams, q: FloatArray, goal: FloatArray, present: BoolArray
+) -> tuple[float | FloatArray, FloatArray, BoolArray | None]:
+    """``formation``'s fade and short-range distances, and ``avoidance``'s ``deaf`` pairs.
+
+    ``formation_fade`` for every pair, ``keep_push_m``, and every vehicle feeling every other;
+    except within d* of the target (fade < 1, the slots standing still) for a follower whose
+    slot is obstructed (``goal_blocked``). It can never stand at its slot, so its formation
+    force is gone altogether (fade 0, no short-range push), and the leader, which must stand
+    at the target, has the right of way over it: the follower still avoids the leader, the
+    leader no longer the follower. Otherwise the follower, held beside the target by the ball
+    that obstructs its slot, holds the leader off the target where its push balances the
+    attraction (seen: the leader kept 3.3 m from the target for good by the formation push,
+    1.8 m by the short-range push alone, 1.2 m by the avoidance alone), and itself off its
+    reachable point, where the arrival rule looks for it."""
+    fade = formation_fade(p, q, present)
+    if fade >= 1.0 or p.m == 0:
+        return fade, p.keep_push_m, None
+    rows = np.flatnonzero(present & ~p.is_leader)
+    blocked = rows[goal_blocked(p, goal, rows)]
+    if blocked.size == 0:
+        return fade, p.keep_push_m, None
+    pairs = np.full((p.n, p.n), fade)
+    keep = np.array(p.keep_push_m, copy=True)
+    for arr in (pairs, keep):
+        arr[blocked, :] = 0.0
+        arr[:, blocked] = 0.0
+    deaf = np.zeros((p.n, p.n), dtype=bool)
+    deaf[p.leader, blocked] = True
+    return pairs, keep, deaf
 
 
 def _held(
@@ -148,16 +182,17 @@ def control_step(
         gnron_rows=p.is_leader,
     )
     edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
+    fade, keep, deaf = pair_fade(p, q, goal, pres)
     f_f, _, neighbour = formation(
         q,
         edges,
         p.d_des_m,
         p.k_a,
         with_potential=False,
-        fade=formation_fade(p, q, pres),
-        keep_m=p.keep_push_m,
+        fade=fade,
+        keep_m=keep,
     )
-    f_v, _, close = _avoid(p, q, None if all_in else pres, v=v)
+    f_v, _, close = _avoid(p, q, None if all_in else pres, v=v, deaf=deaf)
     f_f = f_f + f_v
     neighbour = np.minimum(neighbour, close)
     v_ref = v[p.leader] if pres[p.leader] else np.zeros(3)

@@ -200,13 +200,14 @@ def formation(
     k_a: float,
     r_floor: float = 1e-3,
     with_potential: bool = True,
-    fade: float = 1.0,
+    fade: float | FloatArray = 1.0,
     keep_m: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """F_i = sum_j -k_a (1 - d_ij^2/r^2) (q_i - q_j)/r over the edges (i, j), r = ||q_i - q_j||.
 
-    ``fade`` s in [0, 1) with ``keep_m`` (N, N) (a pair distance r_k <= d_ij; 0 for none)
-    blends each pair's force with its short-range part: F = s F_ij + (1 - s) F_k, where
+    ``fade`` s in [0, 1) (one for every pair, or (N, N) row i's force from j) with ``keep_m``
+    (N, N) (a pair distance r_k <= d_ij; 0 for none) blends each pair's force with its
+    short-range part: F = s F_ij + (1 - s) F_k, where
     F_k = k_a d_ij^2 (1/r^2 - 1/r_k^2) (q_i - q_j)/r for r < r_k, else 0 (the push shifted to
     vanish at r_k: continuous, and growing without bound as r -> 0 like the push itself). So
     at s = 0 the pull and the spacing push beyond r_k are gone and the push inside r_k stays.
@@ -223,7 +224,7 @@ def formation(
     d2 = d_des * d_des
     inv = 1.0 / rs
     coef = np.where(edges, k_a * (d2 * inv * inv - 1.0) * inv, 0.0)
-    if fade < 1.0 and keep_m is not None:
+    if keep_m is not None and bool(np.any(np.asarray(fade) < 1.0)):
         close = edges & (r < keep_m)
         rk = np.where(close, np.maximum(keep_m, r_floor), 1.0)
         short = np.where(close, k_a * d2 * (inv * inv - 1.0 / (rk * rk)) * inv, 0.0)
@@ -276,6 +277,7 @@ def avoidance(
     with_potential: bool = True,
     v: FloatArray | None = None,
     brake_m_s2: float = 0.0,
+    deaf: BoolArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Khatib repulsion between vehicles: for a pair with range P = ``range_m[i, j]`` > 0,
     rho = r_ij - 2 r_vehicle - b (clamped >= rho_min), F_i = k_v (1/rho - 1/P)/rho^2 (q_i - q_j)/r
@@ -286,7 +288,8 @@ def avoidance(
     when each brakes at a = ``brake_m_s2`` (given with ``v`` (N, 3)): a saturated command
     cannot brake harder, so the barrier is moved out by it (b = 0 at rest or when opening;
     the potential, ``with_potential``, is the one at rest). Pairs are looked at out to
-    ``scan_m`` + b_max.
+    ``scan_m`` + b_max. ``deaf`` (N, N): where [i, j] is True, i does not feel j (j still
+    feels i: i has the right of way).
 
     Returns (force (N, 3), potential per vehicle (N,) = sum_j U_ij (zeros unless
     ``with_potential``), nearest other present vehicle (N,) [m], exact when it is closer than
@@ -332,8 +335,13 @@ def avoidance(
     inv = 1.0 / rc - 1.0 / p_v
     f = k_v * inv / (rc * rc)
     fij = (f / np.maximum(r, _TINY))[:, None] * diff
-    for x in range(3):
-        force[:, x] = np.bincount(i, fij[:, x], n) - np.bincount(j, fij[:, x], n)
+    if deaf is None:
+        for x in range(3):
+            force[:, x] = np.bincount(i, fij[:, x], n) - np.bincount(j, fij[:, x], n)
+    else:
+        on_i, on_j = ~deaf[i, j], ~deaf[j, i]
+        for x in range(3):
+            force[:, x] = np.bincount(i, fij[:, x] * on_i, n) - np.bincount(j, fij[:, x] * on_j, n)
     if with_potential:
         u = 0.5 * k_v * inv * inv + np.where(rho < rho_min, f * (rho_min - rho), 0.0)
         pot = (np.bincount(i, u, n) + np.bincount(j, u, n)).astype(float)

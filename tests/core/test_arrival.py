@@ -249,6 +249,25 @@ def test_obstructed_slot_summary_gives_strict_result_residual_and_why(
     assert summary["final_distance_to_target_m"] <= m.tolerances.goal_radius_m
 
 
+def test_a_follower_held_beside_the_target_does_not_hold_the_leader_off_it() -> None:
+    """Issue 11 (sweep, 8 % and 12 % density, seed 1: t_max with the leader static 3.3 m
+    past the target): the ball over F1's slot holds F1 4-5 m from the target, within the
+    leader's formation push and avoidance. Within d* the leader has the right of way over a
+    follower whose slot is obstructed, and that follower's formation force is gone: the
+    leader stands at the target, F1 at the nearest point the ball lets it reach, and no
+    vehicle comes within the minimum separation of another."""
+    ball = {"center_m": [89.0, -6.0, 30.0], "radius_m": 6.0}  # F1's slot is inside it
+    m = make_mission(obstacles={"balls": [ball]}, sim={"t_max_s": 120.0}).with_escape("rotating")
+    r = simulate(m)
+    s = build_summary(m, r.trajectory, wall_time_s=1.0, reached=r.reached)
+    assert r.stop_reason == "arrived" and s["collisions"] == 0
+    assert s["final_distance_to_target_m"] <= m.tolerances.goal_radius_m
+    assert "F1" in s["obstructed_slots"]
+    assert s["min_separation_m"] > m.limits.min_separation_m
+    q = r.trajectory.q_m[-1]
+    assert float(np.linalg.norm(q[1] - q[0])) < 5.0  # within the push it no longer feels
+
+
 def test_verdict_does_not_depend_on_how_long_it_waits() -> None:
     verdicts = []
     for settle_s in (2.0, 12.0):

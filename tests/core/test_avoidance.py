@@ -53,6 +53,24 @@ def test_avoidance_is_minus_gradient_and_pushes_apart() -> None:
     assert float(np.linalg.norm(f2[0] - f[0])) > 1.0
 
 
+def test_a_deaf_pair_pushes_one_way_only() -> None:
+    """``deaf[i, j]``: i has the right of way over j (j is pushed as before, i not at all by j;
+    i still feels everyone else)."""
+    q = np.array([[0.0, 0.0, 30.0], [2.1, 0.4, 30.3], [-2.0, 0.5, 30.0]])
+    rng = np.full((3, 3), 3.0)
+    np.fill_diagonal(rng, 0.0)
+    kw: dict[str, Any] = {"k_v": 200.0, "scan_m": 4.0, "vehicle_radius": 0.5, "rho_min": 0.05}
+    both, _, _ = avoidance(q, rng, **kw)
+    deaf = np.zeros((3, 3), dtype=bool)
+    deaf[0, 1] = True
+    one, _, _ = avoidance(q, rng, deaf=deaf, **kw)
+    np.testing.assert_array_equal(one[1], both[1])  # 1 still avoids 0
+    alone = np.delete(q, 1, axis=0)  # what 0 feels without 1 at all
+    without, _, _ = avoidance(alone, np.delete(np.delete(rng, 1, 0), 1, 1), **kw)
+    np.testing.assert_allclose(one[0], without[0])
+    assert float(np.linalg.norm(one[0] - both[0])) > 1.0
+
+
 def test_close_pairs_from_the_cell_index_list_every_close_pair() -> None:
     q = np.random.default_rng(3).uniform([0, 0, 20], [300, 300, 40], size=(400, 3))
     i, j = close_pairs(q, 12.0)
