@@ -27,7 +27,15 @@ from companion.errors import (
     WaitTimeout,
 )
 from companion.fly.clocks import ClockOffsets
-from companion.fly.control import Balls, Controller, Mode, Setpoint, Shaping, World
+from companion.fly.control import (
+    Balls,
+    Controller,
+    Mode,
+    Setpoint,
+    Shaping,
+    World,
+    ground_floor,
+)
 from companion.fly.drag import DragEstimator
 from companion.fly.frames import VehicleFrame, geodetic_to_mission
 from companion.fly.log import VehicleLog
@@ -215,7 +223,7 @@ class Companion:
         fence = self.mission.limits.geofence
         self._leader_start = leader_start
         self._fence = (
-            None
+            ground_floor(self.params, [float(v.start_m[2]) for v in self.mission.vehicles])
             if fence is None
             else (np.asarray(fence.min_m, dtype=float), np.asarray(fence.max_m, dtype=float))
         )

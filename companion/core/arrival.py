@@ -83,21 +83,49 @@ def _rep(
 def _blocked(
     p: ControlParams, goal: FloatArray, tol_m: FloatArray, lead_rows: BoolArray
 ) -> tuple[BoolArray, FloatArray, FloatArray, FloatArray]:
-    """(blocked (K,), repulsion at the goal (K, 3), its norm (K,), goal clearance (K,))."""
+    """(blocked (K,), repulsion at the goal (K, 3), its norm (K,), goal clearance (K,)).
+
+    A follower's slot that may carry the GNRON factor (``goal_factor``) is never obstructed:
+    near the target it gets it, which makes the slot an equilibrium."""
     f0, clear = _rep(p, goal, goal, lead_rows)
     push = np.sqrt(np.einsum("kx,kx->k", f0, f0))
+    free = goal_factor(p, push, clear) & ~lead_rows
     # a goal inside an obstacle is always obstructed
-    blocked = (push > p.k_t * tol_m) | (clear <= 0.0)
+    blocked = ((push > p.k_t * tol_m) & ~free) | (clear <= 0.0)
     return blocked, f0, push, clear
 
 
-def goal_blocked(p: ControlParams, goal: FloatArray, rows: IntArray) -> BoolArray:
-    """(K,) for the vehicles ``rows``: their goal (``goal`` (N, 3)) is obstructed (the
-    ``reachable_points`` test, without the reachable point: one repulsion sum per goal)."""
+def goal_factor(p: ControlParams, push: FloatArray, goal_clearance_m: FloatArray) -> BoolArray:
+    """(K,) the goals that may carry the GNRON factor sigma(s) = s^n/(s^n + s0^n), s the
+    distance to the goal, given the repulsion's size at the goal ``push`` (K,):
+
+    - push < k_t s0 / max(sigma(s) s0 / s) (= 2 k_t s0 for n = 2): the goal is then the only
+      equilibrium on its far side from the balls, where the attraction k_t s beats
+      sigma(s) F <= sigma(s) F(goal), the repulsion falling off away from the balls;
+    - every ball's surface at least s0 4^(-1/n) from the goal (s0 / 2 for n = 2), so sigma >=
+      1/5 wherever the vehicle meets a ball: the barrier, which grows without bound at the
+      surface, is never weakened more than that (the target's own gap keeps sigma >= 1/2 for
+      the leader).
+    """
+    n = p.gnron_n
+    if n <= 0.0:
+        return np.zeros(push.shape[0], dtype=bool)
+    s0 = p.gnron_s0_m
+    # max over s of sigma(s) s0 / s, at s^n = (n - 1) s0^n (at s -> 0 for n = 1)
+    peak = 1.0 if n <= 1.0 else (n - 1.0) ** ((n - 1.0) / n) / n
+    ok = (push < p.k_t * s0 / peak) & (goal_clearance_m >= s0 * 4.0 ** (-1.0 / n))
+    return np.asarray(ok, dtype=bool)
+
+
+def goal_blocked(p: ControlParams, goal: FloatArray, rows: IntArray) -> tuple[BoolArray, BoolArray]:
+    """For the vehicles ``rows``: (their goal (``goal`` (N, 3)) is obstructed (K,), it may
+    carry the GNRON factor (K,), ``goal_factor``): the ``reachable_points`` test without the
+    reachable point, one repulsion sum per goal."""
     if p.m == 0 or rows.size == 0:
-        return np.zeros(rows.size, dtype=bool)
+        return np.zeros(rows.size, dtype=bool), np.ones(rows.size, dtype=bool)
     tol = np.where(p.leader_mask[rows], p.goal_radius_m, p.slot_tolerance_m)
-    return _blocked(p, goal[rows], tol, p.leader_mask[rows])[0]
+    blocked, _, push, clear = _blocked(p, goal[rows], tol, p.leader_mask[rows])
+    return blocked, goal_factor(p, push, clear)
 
 
 def reachable_points(

@@ -102,8 +102,11 @@ def formation_fade(p: ControlParams, q: FloatArray, present: BoolArray) -> float
 
 def pair_fade(
     p: ControlParams, q: FloatArray, goal: FloatArray, present: BoolArray
-) -> tuple[float | FloatArray, FloatArray, BoolArray | None]:
-    """``formation``'s fade and short-range distances, and ``avoidance``'s ``deaf`` pairs.
+) -> tuple[float | FloatArray, FloatArray, BoolArray | None, BoolArray]:
+    """``formation``'s fade and short-range distances, ``avoidance``'s ``deaf`` pairs, and the
+    rows whose repulsion carries the GNRON factor: the leader, and within d* of the target
+    every follower whose slot may (``goal_factor``: its slot is then an equilibrium, as the
+    target is the leader's; far out a follower on its moving slot keeps its full avoidance).
 
     ``formation_fade`` for every pair, ``keep_push_m``, and every vehicle feeling every other;
     except within d* of the target (fade < 1, the slots standing still) for a follower whose
@@ -117,11 +120,14 @@ def pair_fade(
     reachable point, where the arrival rule looks for it."""
     fade = formation_fade(p, q, present)
     if fade >= 1.0 or p.m == 0:
-        return fade, p.keep_push_m, None
+        return fade, p.keep_push_m, None, p.is_leader
     rows = np.flatnonzero(present & ~p.is_leader)
-    blocked = rows[goal_blocked(p, goal, rows)]
+    hit, may = goal_blocked(p, goal, rows)
+    factor = p.is_leader.copy()
+    factor[rows[may]] = True
+    blocked = rows[hit]
     if blocked.size == 0:
-        return fade, p.keep_push_m, None
+        return fade, p.keep_push_m, None, factor
     pairs = np.full((p.n, p.n), fade)
     keep = np.array(p.keep_push_m, copy=True)
     for arr in (pairs, keep):
@@ -129,7 +135,7 @@ def pair_fade(
         arr[:, blocked] = 0.0
     deaf = np.zeros((p.n, p.n), dtype=bool)
     deaf[p.leader, blocked] = True
-    return pairs, keep, deaf
+    return pairs, keep, deaf, factor
 
 
 def _held(
@@ -174,15 +180,15 @@ def control_step(
         f_a = attraction(q, pull, p.k_t, p.d_star_m)
     else:
         f_a = attraction(q, goal, p.k_t, p.d_star_m)
+    fade, keep, deaf, factor = pair_fade(p, q, goal, pres)
     f_r, _, clearance = _repulse(
         p,
         q,
         goal=goal,
         with_potential=False,
-        gnron_rows=p.is_leader,
+        gnron_rows=factor,
     )
     edges = p.adjacency if all_in else p.adjacency & pres[:, None] & pres[None, :]
-    fade, keep, deaf = pair_fade(p, q, goal, pres)
     f_f, _, neighbour = formation(
         q,
         edges,

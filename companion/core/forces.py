@@ -121,8 +121,9 @@ def repulsion(
     rho = ||q - c|| - R - r_vehicle (clamped >= rho_min); F = k_r (1/rho - 1/P_o)/rho^2 n_hat
     within P_o. With gnron_n > 0 the potential is multiplied by sigma(s) = s^n/(s^n + s0^n),
     s = ||q - goal||, which adds a pull toward the goal of size U_r sigma'(s); ``gnron_rows``
-    (N,) bool limits it to some vehicles (the control law: the leader only, since a follower
-    sitting on its moving slot would otherwise lose its obstacle avoidance).
+    (N,) bool limits it to some vehicles (the control law: the leader, and near the target
+    the followers whose slots allow it, ``arrival.goal_factor``; a follower sitting on its
+    moving slot far out would otherwise lose its obstacle avoidance).
     Returns (force (N, 3), potential (N,) (zeros unless ``with_potential`` or GNRON),
     clearance (N,) = min rho (unclamped) over the balls within P_o, inf when there are none).
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from companion.core.control import control_step
 from companion.core.forces import limit_velocity, saturate
-from companion.core.params import with_extra_balls
+from companion.core.params import GUIDE_FLOOR_M, with_extra_balls
 from companion.core.types import BoolArray, ControlParams, EscapeState, FloatArray
 
 # stop: the formation law with the leader's target moved to where it can stop (a swarm hold or
@@ -105,6 +105,21 @@ class World:
     q_m: FloatArray
     v_m_s: FloatArray
     present: BoolArray
+
+
+def ground_floor(p: ControlParams, start_z_m: list[float]) -> tuple[FloatArray, FloatArray] | None:
+    """Without a geofence, the box the law's setpoints brake before: above a floor of
+    ``GUIDE_FLOOR_M`` (2 m; half the lowest altitude the mission flies at, the starts'
+    ``start_z_m``, the target and the slots there, when that is lower; none when it is at the
+    ground), unbounded elsewhere. Take-off and landing are the autopilot's: the law never
+    needs to go lower, and without it nothing kept a vehicle off the ground (a follower pushed
+    down out of a lost neighbour's ball flew into it)."""
+    at_target = p.target_m[2] + p.offsets_m[:, 2]
+    lowest = min([*start_z_m, float(p.target_m[2]), float(at_target.min())])
+    floor = min(GUIDE_FLOOR_M, 0.5 * lowest)
+    if floor <= 0.0:
+        return None
+    return np.array([-np.inf, -np.inf, floor]), np.full(3, np.inf)
 
 
 class Controller:

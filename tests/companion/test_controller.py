@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.core.params import control_params
-from companion.fly.control import Controller, World
+from companion.core.params import control_params, with_extra_balls
+from companion.fly.control import Controller, World, ground_floor
 from companion.mission import load_mission
 
 DEMO = Path(__file__).resolve().parents[2] / "missions" / "demo.yaml"
@@ -68,6 +68,32 @@ def test_geofence_brakes_before_the_wall() -> None:
         q[0] = q[0] + sp.vel_m_s * dt
     assert q[0, 0] <= hi[0] + 0.05, "never through the east wall (target is beyond it)"
     assert q[0, 0] > hi[0] - 1.0
+
+
+def test_without_a_geofence_the_law_stops_above_the_ground() -> None:
+    """A follower pushed down (a lost neighbour's ball grew over it, SITL-like PX4 in the
+    emulator: it flew from 12 m into the ground) brakes before the 2 m floor instead."""
+    m = load_mission(DEMO)
+    p = control_params(m)
+    floor = ground_floor(p, [float(v.start_m[2]) for v in m.vehicles])
+    assert floor is not None and floor[0][2] == 2.0 and np.isinf(floor[1]).all()
+    ball = np.array([[-6.93, -4.0, 20.0]])  # over F1, down to 4 m: it is pushed below 0
+    p2 = with_extra_balls(p, ball, np.array([16.0]))
+    q = np.array([v.start_m for v in m.vehicles], dtype=float)
+    c = Controller(p2, 1, start_m=q[p.leader], geofence=floor)
+    v = np.zeros_like(q)
+    present = np.ones(p.n, dtype=bool)
+    dt = 0.04
+    lowest = np.inf
+    for k in range(1500):
+        sp = c.step(world(k * dt, q, v, present), "go")
+        v[1] = sp.vel_m_s
+        q[1] = q[1] + sp.vel_m_s * dt
+        lowest = min(lowest, float(q[1, 2]))
+    assert lowest >= 1.9, "never below the floor"
+    # a mission that flies lower gets a lower floor, one on the ground none
+    assert ground_floor(p, [1.0])[0][2] == 0.5  # type: ignore[index]
+    assert ground_floor(p, [0.0]) is None
 
 
 def test_hold_point_converges_and_a_follower_without_leader_brakes() -> None:

@@ -16,6 +16,7 @@ from companion.core import (
     control_step,
     slot_status,
 )
+from companion.core.arrival import goal_blocked
 from companion.core.simulator import SimResult, simulate
 from companion.core.types import ControlParams
 from companion.report.writer import build_summary
@@ -266,6 +267,29 @@ def test_a_follower_held_beside_the_target_does_not_hold_the_leader_off_it() -> 
     assert s["min_separation_m"] > m.limits.min_separation_m
     q = r.trajectory.q_m[-1]
     assert float(np.linalg.norm(q[1] - q[0])) < 5.0  # within the push it no longer feels
+
+
+def test_a_slot_a_few_metres_from_a_ball_is_reached_strictly() -> None:
+    """Issue 11 (strict = reported): F1's slot 5 m clear of a ball's surface, inside its reach
+    (P_o = 15 m), where the full repulsion (2.7 m/s^2) would hold F1 2.7 m off. Near the
+    target the slot carries the GNRON factor (``goal_factor``: the push is under 2 k_t s0 and
+    the surface farther than s0 / 2), so it is an equilibrium: F1 stands on it, the run is
+    strictly in place, nothing is listed as obstructed."""
+    ball = {"center_m": [91.34, -14.5, 30.0], "radius_m": 4.0}
+    m = make_mission(obstacles={"balls": [ball]}).with_escape("rotating")
+    p = control_params(m)
+    goal = p.target_m + p.offsets_m
+    blocked, may = goal_blocked(p, goal, np.arange(p.n))
+    assert may[1] and not blocked[1]
+    r = simulate(m)
+    s = build_summary(m, r.trajectory, wall_time_s=1.0, reached=r.reached)
+    assert s["reached"] and s["strict_reached"] and s["obstructed_slots"] == []
+    assert s["collisions"] == 0
+    assert r.trajectory.tracking_error_m[-1][1] <= m.tolerances.slot_tolerance_m
+    # 2 m nearer, the slot stays obstructed (its push 26 m/s^2 > 2 k_t s0): the honest rule
+    near = {"center_m": [91.34, -12.0, 30.0], "radius_m": 4.0}
+    p2 = control_params(make_mission(obstacles={"balls": [near]}))
+    assert goal_blocked(p2, p2.target_m + p2.offsets_m, np.arange(p2.n))[0][1]
 
 
 def test_verdict_does_not_depend_on_how_long_it_waits() -> None:
