@@ -82,8 +82,9 @@ def _rep(
 
 def _blocked(
     p: ControlParams, goal: FloatArray, tol_m: FloatArray, lead_rows: BoolArray
-) -> tuple[BoolArray, FloatArray, FloatArray, FloatArray]:
-    """(blocked (K,), repulsion at the goal (K, 3), its norm (K,), goal clearance (K,)).
+) -> tuple[BoolArray, BoolArray, FloatArray, FloatArray, FloatArray]:
+    """(blocked (K,), a follower's slot that may carry the GNRON factor (K,), repulsion at the
+    goal (K, 3), its norm (K,), goal clearance (K,)).
 
     A follower's slot that may carry the GNRON factor (``goal_factor``) is never obstructed:
     near the target it gets it, which makes the slot an equilibrium."""
@@ -92,7 +93,7 @@ def _blocked(
     free = goal_factor(p, push, clear) & ~lead_rows
     # a goal inside an obstacle is always obstructed
     blocked = ((push > p.k_t * tol_m) & ~free) | (clear <= 0.0)
-    return blocked, f0, push, clear
+    return blocked, free, f0, push, clear
 
 
 def goal_factor(p: ControlParams, push: FloatArray, goal_clearance_m: FloatArray) -> BoolArray:
@@ -124,8 +125,8 @@ def goal_blocked(p: ControlParams, goal: FloatArray, rows: IntArray) -> tuple[Bo
     if p.m == 0 or rows.size == 0:
         return np.zeros(rows.size, dtype=bool), np.ones(rows.size, dtype=bool)
     tol = np.where(p.leader_mask[rows], p.goal_radius_m, p.slot_tolerance_m)
-    blocked, _, push, clear = _blocked(p, goal[rows], tol, p.leader_mask[rows])
-    return blocked, goal_factor(p, push, clear)
+    blocked, free, _, _, _ = _blocked(p, goal[rows], tol, p.leader_mask[rows])
+    return blocked, free
 
 
 def reachable_points(
@@ -146,7 +147,7 @@ def reachable_points(
     reach = np.full((k, 3), np.nan)
     if p.m == 0 or k == 0:
         return np.zeros(k, dtype=bool), reach, np.full(k, np.inf)
-    blocked, f0, push, clear = _blocked(p, goal, tol_m, lead_rows)
+    blocked, _, f0, push, clear = _blocked(p, goal, tol_m, lead_rows)
     inside = clear <= 0.0
     if not blocked.any():
         return blocked, reach, clear
