@@ -294,3 +294,21 @@ def test_simulate_shows_progress_on_a_terminal(tmp_path: Path) -> None:
     assert r.returncode == 0
     assert "simulating demo" in r.stderr and "(simulated)" in r.stderr
     assert "leader to target" in r.stderr
+
+
+def test_the_emulator_is_given_every_vehicle_of_a_lattice_mission(tmp_path: Path) -> None:
+    """`iapf run missions/lattice_50.yaml` exited 2: the file lists only the leader, and the
+    emulator read the file, so the signing key of F1 named a vehicle it did not have. The
+    supervisor now writes the resolved vehicles for it; sim_bridge reads them as a mission."""
+    from companion.fly.supervisor import _emulator_vehicles
+    from sim_bridge.config import load_mission as emulator_mission
+
+    mission = load_mission(ROOT / "missions" / "lattice_50.yaml")
+    path = tmp_path / "emulator_vehicles.yaml"
+    path.write_text(_emulator_vehicles(mission))
+    origin, ids, starts = emulator_mission(path)
+    assert ids == mission.vehicle_ids and len(ids) == 50
+    assert starts.tolist() == [list(v.start_m) for v in mission.vehicles]
+    assert (origin.lat_deg, origin.lon_deg, origin.alt_m) == (
+        mission.origin.lat_deg, mission.origin.lon_deg, mission.origin.alt_m,
+    )  # fmt: skip

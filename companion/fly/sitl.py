@@ -251,7 +251,8 @@ def plan_instances(
             url = f"tcpout://127.0.0.1:{port}"
             probe: tuple[Literal["tcp", "udp"], int] = ("tcp", port + ARDUCOPTER_PROBE_OFFSET)
         else:
-            px4 = sitl_dir / PX4_BIN_DIR / "px4"
+            # absolute: PX4 starts in its instance folder, where a relative RUN/ is not found
+            px4 = sitl_dir.resolve() / PX4_BIN_DIR / "px4"
             argv = (str(px4), "-i", str(i), "-d", str(firmware.data))
             env = {
                 "PX4_SYS_AUTOSTART": PX4_AIRFRAME,

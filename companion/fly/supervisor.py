@@ -60,6 +60,9 @@ MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was fl
 EMULATOR_STATS = "emulator_stats.json"  # in the run folder: the emulator's clock and lockstep
 # in the run folder: the emulator's true positions (sim_bridge --truth-out; report.writer reads it)
 TRUTH = "truth.npz"
+#: in the run folder: the emulator's vehicles, origin and starts of the resolved mission (a
+#: lattice file lists only its leader; the emulator reads the vehicles from this one)
+EMULATOR_VEHICLES = "emulator_vehicles.yaml"
 #: why the live view's keys send nothing to a signed swarm without the operator's key
 UNSIGNED_REFUSED = (
     "the swarm is signed and no operator key was given (--keys DIR or --operator-key FILE)"
@@ -140,6 +143,16 @@ def free_udp_base(count: int) -> int:
                 s.close()
         return base
     raise UsageError(f"no run of {count} free UDP ports on 127.0.0.1")
+
+
+def _emulator_vehicles(mission: Mission) -> str:
+    """The part of the resolved mission that sim_bridge --mission reads, as YAML (JSON is YAML):
+    the origin and every vehicle's id and start, the generated lattice followers included."""
+    doc = {
+        "origin": mission.origin.model_dump(),
+        "vehicles": [{"id": v.id, "start_m": list(v.start_m)} for v in mission.vehicles],
+    }
+    return json.dumps(doc, indent=1) + "\n"
 
 
 def bus_security_counters(vehicle_dirs: dict[str, Path]) -> dict[str, Any]:
@@ -561,11 +574,13 @@ class Supervisor:
         MAVLink 2 key); each vehicle's connect URL."""
         opts, mission = self.opts, self.mission
         base = opts.base_port or free_udp_base(len(mission.vehicles))
+        vehicles = opts.out_dir / EMULATOR_VEHICLES
+        vehicles.write_text(_emulator_vehicles(mission))
         emu = Child(
             "emulator",
             [
                 sys.executable, "-m", "sim_bridge",
-                "--mission", str(opts.mission_path),
+                "--mission", str(vehicles),
                 "--base-port", str(base),
                 "--autopilot", opts.autopilot,
                 "--speedup", "max" if math.isinf(opts.speedup) else f"{opts.speedup:g}",

@@ -188,6 +188,18 @@ def test_plans_put_each_instance_at_its_home_with_its_own_ports_dir_and_sysid(
         sitl.plan_instances(px4, mission, tmp_path / "sitl", instance_base=8)
 
 
+def test_px4_is_started_by_an_absolute_path_when_the_run_folder_is_relative(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """PX4 starts in its instance folder: a relative ``--out px4`` once gave it argv[0]
+    'px4/sitl/px4-bin/px4', which is not found there."""
+    px4 = sitl.find_firmware("px4", fake_firmware(tmp_path / "px4", "px4", ""), {})
+    monkeypatch.chdir(tmp_path)
+    specs = sitl.plan_instances(px4, load_mission(DEMO), Path("run") / "sitl", instance_base=7)
+    for spec in specs:
+        assert Path(spec.argv[0]) == tmp_path / "run" / "sitl" / sitl.PX4_BIN_DIR / "px4"
+
+
 # --------------------------------------------------------------------- the fleet, stand-in firmware
 
 
