@@ -197,10 +197,10 @@ async def test_preflight_passes_at_the_start_and_fails_a_vehicle_booted_1_km_awa
     assert len(fails) == 1 and fails[0].startswith("FAIL F1 home: home 1000.0 m from start_m")
     assert "2 of 3 vehicles pass" in out
     # one vehicle alone
-    rc, out, _ = await iapf(
+    rc, out, err = await iapf(
         "preflight", str(DEMO), "--connect", fleet_url(fleet, "L"), "--vehicle", "L"
     )
-    assert rc == 0 and "1 of 1 vehicles pass" in out
+    assert rc == 0 and "1 of 1 vehicles pass" in out, out + err
 
 
 def fleet_url(fleet: Path, vid: str) -> str:

@@ -159,13 +159,17 @@ def test_takeoff_offboard_vel_acc_tracking_and_loss_failsafe(tmp_path: Path) -> 
             answer_step(c, lp.time_boot_ms)
             if tau > 8.0:
                 break
+        # Stop streaming: after COM_OF_LOSS_T the vehicle leaves OFFBOARD and holds. Leave the
+        # lockstep first, before reading anything else: a member that reads a HEARTBEAT instead
+        # of answering the next step holds simulated time (and so the heartbeat) until the
+        # emulator's wall-clock bound drops it, counted as a timeout (one CI run with two CPU
+        # hogs: timeouts_total 1, leaves 0).
+        leave_lockstep(c)
+        t_last = lp.time_boot_ms
         assert accepted_at is not None and accepted_at < 2.5
         assert custom_mode(c) == OFFBOARD
         assert max(errors) < 0.25, f"velocity tracking error up to {max(errors):.2f} m/s"
         assert sum(errors) / len(errors) < 0.12
-        # Stop streaming: after COM_OF_LOSS_T the vehicle leaves OFFBOARD and holds.
-        leave_lockstep(c)
-        t_last = lp.time_boot_ms
         hb, t_mode = recv_timed(c, "HEARTBEAT", 5, lambda m: m.custom_mode != OFFBOARD)
         assert hb.custom_mode == LOITER and armed(hb)
         assert 0.95 <= t_mode - t_last / 1000.0 <= 2.0  # (upper bound: this client may lag)
