@@ -40,6 +40,9 @@ from companion.core.types import BoolArray, ControlParams, FloatArray, IntArray
 
 _BISECT = 24  # 2 P_o / 2^24: micrometres
 _TURNS = 8  # re-aimings of the ray at the repulsion (several balls)
+#: ``goal_factor``'s samples of the ray the goal is pushed along, in units of P_o
+_RAY_S = np.geomspace(0.005, 2.0, 32)
+_RAY_MARGIN = 0.8  # the attraction beats the weakened push by 1/0.8 at every sample
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,31 +93,59 @@ def _blocked(
     near the target it gets it, which makes the slot an equilibrium."""
     f0, clear = _rep(p, goal, goal, lead_rows)
     push = np.sqrt(np.einsum("kx,kx->k", f0, f0))
-    free = goal_factor(p, push, clear) & ~lead_rows
+    free = np.zeros(goal.shape[0], dtype=bool)
+    rows = np.flatnonzero(~lead_rows)
+    if rows.size:
+        free[rows] = goal_factor(p, goal[rows], f0[rows], clear[rows])
     # a goal inside an obstacle is always obstructed
     blocked = ((push > p.k_t * tol_m) & ~free) | (clear <= 0.0)
     return blocked, free, f0, push, clear
 
 
-def goal_factor(p: ControlParams, push: FloatArray, goal_clearance_m: FloatArray) -> BoolArray:
-    """(K,) the goals that may carry the GNRON factor sigma(s) = s^n/(s^n + s0^n), s the
-    distance to the goal, given the repulsion's size at the goal ``push`` (K,):
+def goal_factor(
+    p: ControlParams, goal: FloatArray, push: FloatArray, goal_clearance_m: FloatArray
+) -> BoolArray:
+    """(K,) the follower goals (K, 3) that may carry the GNRON factor sigma(s) = s^n/(s^n +
+    s0^n), s the distance to the goal, given the repulsion at the goal ``push`` (K, 3) and the
+    goal's clearance (K,):
 
-    - push < k_t s0 / max(sigma(s) s0 / s) (= 2 k_t s0 for n = 2): the goal is then the only
-      equilibrium on its far side from the balls, where the attraction k_t s beats
-      sigma(s) F <= sigma(s) F(goal), the repulsion falling off away from the balls;
-    - every ball's surface at least s0 4^(-1/n) from the goal (s0 / 2 for n = 2), so sigma >=
-      1/5 wherever the vehicle meets a ball: the barrier, which grows without bound at the
-      surface, is never weakened more than that (the target's own gap keeps sigma >= 1/2 for
-      the leader).
+    - the goal is the only equilibrium on the ray it is pushed along (where the follower is
+      held off it without the factor): at every sample s of that ray the attraction
+      k_t min(s, d*) beats the weakened push sigma(s) F_r . d, with a margin;
+    - the barrier is kept: every ball's surface at least s0 4^(-1/n) from the goal (sigma >=
+      1/5 wherever the vehicle meets a ball), or, for a goal nearer a ball than that, the
+      weakened repulsion halfway from the goal to the surface, sigma(c/2) F_r, still at least
+      a_max (the barrier, which grows as 1/rho^3 toward the surface while sigma shrinks only
+      as s^n, then stops the vehicle before the ball as the full one would).
+
+    The first test replaced the bound ||F_r(goal)|| < 2 k_t s0 (n = 2), which assumed the
+    push as large all along the ray as at the goal: it left slots 2-3 m from a ball's surface
+    obstructed that the follower reaches (the push falls off as 1/rho^2 away from the ball).
     """
+    k = goal.shape[0]
     n = p.gnron_n
-    if n <= 0.0:
-        return np.zeros(push.shape[0], dtype=bool)
+    if n <= 0.0 or k == 0:
+        return np.zeros(k, dtype=bool)
     s0 = p.gnron_s0_m
-    # max over s of sigma(s) s0 / s, at s^n = (n - 1) s0^n (at s -> 0 for n = 1)
-    peak = 1.0 if n <= 1.0 else (n - 1.0) ** ((n - 1.0) / n) / n
-    ok = (push < p.k_t * s0 / peak) & (goal_clearance_m >= s0 * 4.0 ** (-1.0 / n))
+    norm = np.sqrt(np.einsum("kx,kx->k", push, push))
+    d = push / np.maximum(norm, 1e-12)[:, None]
+    s = _RAY_S * p.p_o_m
+    pts = (goal[:, None, :] + s[None, :, None] * d[:, None, :]).reshape(-1, 3)
+    f, _, _ = mission_repulsion(p, pts, with_potential=False)
+    along = np.einsum("ksx,kx->ks", f.reshape(k, s.size, 3), d)
+    sig = s**n / (s**n + s0**n)
+    pull = p.k_t * np.minimum(s, p.d_star_m)
+    unique = np.all(sig[None, :] * along < _RAY_MARGIN * pull[None, :], axis=1)
+    far = goal_clearance_m >= s0 * 4.0 ** (-1.0 / n)
+    near = ~far & (goal_clearance_m > 0.0)
+    barrier = far.copy()
+    if near.any():
+        half = 0.5 * goal_clearance_m[near]
+        x = goal[near] - half[:, None] * d[near]
+        fh, _, _ = mission_repulsion(p, x, with_potential=False)
+        sig_h = half**n / (half**n + s0**n)
+        barrier[near] = sig_h * np.linalg.norm(fh, axis=1) >= p.a_max_m_s2
+    ok = (unique | (norm <= 1e-12)) & barrier
     return np.asarray(ok, dtype=bool)
 
 

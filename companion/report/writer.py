@@ -71,6 +71,24 @@ def arrived_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
     return out
 
 
+def strict_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
+    """``arrived_on_samples`` with no obstructed allowance: every vehicle strictly within its
+    tolerance (and slow) over the ``tolerances.settle_s`` that ends at the sample. The same
+    window as the arrival, so a swarm that arrives strictly is a strict success however its
+    last sample looks (a gust after the arrival does not undo it)."""
+    from companion.core.arrival import SettleWindow, arrival
+    from companion.core.params import control_params
+
+    p = control_params(mission)
+    window = SettleWindow(p, mission.tolerances.settle_s)
+    none = np.zeros(0, dtype=np.int64)  # no vehicle's goal gets the obstacle geometry
+    out = np.zeros(trajectory.n_samples, dtype=bool)
+    for k in range(trajectory.n_samples):
+        q, v = trajectory.q_m[k], trajectory.v_m_s[k]
+        out[k] = bool(window.add(float(trajectory.t_s[k]), arrival(p, q, v, rows=none), v).all())
+    return out
+
+
 def _final_arrival(trajectory: Trajectory, mission: Mission) -> Arrival | None:
     """The core's arrival verdict on the last sample (vehicles without finite data absent)."""
     from companion.core.arrival import arrival
@@ -189,9 +207,12 @@ def build_summary(
     summary.update(extra)
     summary.setdefault("reached", False)
     summary.setdefault("time_to_goal_s", None)
-    # strict: reached, and with no obstructed allowance (a run that never arrived is not a
-    # strict success because its last sample happened to be in place)
-    summary["strict_reached"] = bool(summary["reached"] and final is not None and final.strict)
+    # strict: reached, and in place with no obstructed allowance over a settle window, as the
+    # arrival itself is judged (a run that never arrived is not a strict success because its
+    # last sample happened to be in place)
+    summary["strict_reached"] = bool(
+        summary["reached"] and bool(strict_on_samples(trajectory, mission).any())
+    )
     clean: dict[str, Any] = _jsonable(summary)
     return clean
 

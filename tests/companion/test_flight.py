@@ -371,7 +371,7 @@ async def test_swarm_land_command_lands_every_vehicle(tmp_path: Path, mosquitto:
 
 
 async def test_obstructed_slot_arrives_on_the_stack_as_in_the_ideal_model(tmp_path: Path) -> None:
-    """A ball 3 m from F1's final slot holds it ~2.5 m off: the companions apply the core's one
+    """A ball 2 m from F1's final slot holds it ~3.3 m off: the companions apply the core's one
     arrival rule (companion.core.arrival, as `iapf simulate` does: F1 sits between its slot and
     the nearest point the ball lets it reach) and end the mission as arrived instead of waiting
     for a slot they cannot reach; the leader holds the target (near it the formation's pull
@@ -385,7 +385,7 @@ async def test_obstructed_slot_arrives_on_the_stack_as_in_the_ideal_model(tmp_pa
 
     d = mission_dict(
         name="obstructed",
-        obstacles={"balls": [{"center_m": [91.34, -12.0, 30.0], "radius_m": 4.0}]},
+        obstacles={"balls": [{"center_m": [91.34, -11.0, 30.0], "radius_m": 4.0}]},
         limits={"v_max_m_s": 5.0},
     )
     mission = tmp_path / "obstructed.yaml"
@@ -405,7 +405,7 @@ async def test_obstructed_slot_arrives_on_the_stack_as_in_the_ideal_model(tmp_pa
     assert "F1" in s["obstructed_slots"] and not s["strict_reached"]
     (held,) = s["obstructed"]
     assert held["vehicle"] == "F1" and held["residual_m"] <= held["allowed_m"] + 0.5
-    assert 1.0 < s["final_tracking_error_m"] < 3.0  # the true residual, not hidden
+    assert 1.0 < s["final_tracking_error_m"] < 4.0  # the true residual, not hidden
     for vid in ("L", "F1", "F2"):
         assert end_event(out, vid)["outcome"] == "success"
 

@@ -3,6 +3,7 @@ escape once the leader has arrived."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -22,8 +23,9 @@ from companion.core.types import ControlParams
 from companion.report.writer import build_summary
 from tests.core.helpers import make_mission
 
-# F1's final slot is (91.34, -5, 30); this ball's surface is 3 m from it (P_o = 15 m)
-NEAR_SLOT = {"balls": [{"center_m": [91.34, -12.0, 30.0], "radius_m": 4.0}]}
+# F1's final slot is (91.34, -5, 30); this ball's surface is 2 m from it (P_o = 15 m): the
+# repulsion, 54 m/s^2 at the slot, holds F1 off it even with the GNRON factor
+NEAR_SLOT = {"balls": [{"center_m": [91.34, -11.0, 30.0], "radius_m": 4.0}]}
 
 
 @pytest.fixture(scope="module")
@@ -272,9 +274,10 @@ def test_a_follower_held_beside_the_target_does_not_hold_the_leader_off_it() -> 
 def test_a_slot_a_few_metres_from_a_ball_is_reached_strictly() -> None:
     """Issue 11 (strict = reported): F1's slot 5 m clear of a ball's surface, inside its reach
     (P_o = 15 m), where the full repulsion (2.7 m/s^2) would hold F1 2.7 m off. Near the
-    target the slot carries the GNRON factor (``goal_factor``: the push is under 2 k_t s0 and
-    the surface farther than s0 / 2), so it is an equilibrium: F1 stands on it, the run is
-    strictly in place, nothing is listed as obstructed."""
+    target the slot carries the GNRON factor (``goal_factor``: along the ray the slot is
+    pushed along the attraction beats the weakened push, and the surface is farther than
+    s0 / 2), so it is an equilibrium: F1 stands on it, the run is strictly in place, nothing
+    is listed as obstructed."""
     ball = {"center_m": [91.34, -14.5, 30.0], "radius_m": 4.0}
     m = make_mission(obstacles={"balls": [ball]}).with_escape("rotating")
     p = control_params(m)
@@ -286,9 +289,9 @@ def test_a_slot_a_few_metres_from_a_ball_is_reached_strictly() -> None:
     assert s["reached"] and s["strict_reached"] and s["obstructed_slots"] == []
     assert s["collisions"] == 0
     assert r.trajectory.tracking_error_m[-1][1] <= m.tolerances.slot_tolerance_m
-    # 2 m nearer, the slot stays obstructed (its push 26 m/s^2 > 2 k_t s0): the honest rule
-    near = {"center_m": [91.34, -12.0, 30.0], "radius_m": 4.0}
-    p2 = control_params(make_mission(obstacles={"balls": [near]}))
+    # 3 m nearer (NEAR_SLOT), the weakened push still beats the attraction just off the slot:
+    # it stays obstructed, the honest rule
+    p2 = control_params(make_mission(obstacles=NEAR_SLOT))
     assert goal_blocked(p2, p2.target_m + p2.offsets_m, np.arange(p2.n))[0][1]
 
 
@@ -363,3 +366,32 @@ def test_a_run_that_never_arrived_is_no_strict_success() -> None:
     assert done["strict_reached"]
     cut = build_summary(m, r.trajectory, wall_time_s=1.0, reached=False)
     assert not cut["strict_reached"] and not cut["reached"]
+
+
+def test_a_swarm_that_arrived_strictly_stays_a_strict_success_after_a_gust() -> None:
+    """Issue 11 (strict = reported): strict_reached is judged over the settle window as the
+    arrival is, not on the last sample: on the stack the logs go on after the arrival, and
+    wind 10 m/s with 4 m/s gusts reported reached beside strict_reached false because a gust
+    had pushed two followers 0.9 m off their slots at the last sample."""
+    m = make_mission()
+    r = simulate(m.with_escape("rotating"))
+    assert r.reached
+    t = r.trajectory
+    # the logs go on for 2 s after the arrival (the simulator stops at it), then a gust blows
+    # F1 1.5 m off its slot (tolerance 0.5 m) at the last sample
+    k, dt = 20, float(t.t_s[-1] - t.t_s[-2])
+    more: dict[str, Any] = {}
+    for fld in dataclasses.fields(t):
+        x = getattr(t, fld.name)
+        if isinstance(x, np.ndarray) and x.ndim and x.shape[0] == t.n_samples:
+            more[fld.name] = np.concatenate([x, np.repeat(x[-1:], k, axis=0)])
+    more["t_s"] = np.concatenate([t.t_s, t.t_s[-1] + dt * np.arange(1, k + 1)])
+    more["q_m"][-1, 1] += (0.0, 1.5, 0.0)
+    gust = dataclasses.replace(t, **more)
+    s = build_summary(m, gust, wall_time_s=1.0, reached=True)
+    assert s["reached"] and s["strict_reached"]
+    # a swarm that was only ever in place thanks to an allowance is no strict success
+    q = t.q_m.copy()
+    q[:, 1] += (0.0, 1.5, 0.0)
+    off = dataclasses.replace(t, q_m=q)
+    assert not build_summary(m, off, wall_time_s=1.0, reached=True)["strict_reached"]
