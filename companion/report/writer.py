@@ -207,11 +207,13 @@ def build_summary(
     summary.update(extra)
     summary.setdefault("reached", False)
     summary.setdefault("time_to_goal_s", None)
-    # strict: reached, and in place with no obstructed allowance over a settle window, as the
-    # arrival itself is judged (a run that never arrived is not a strict success because its
-    # last sample happened to be in place)
+    # strict: reached, and with no obstructed allowance: at the last sample (the simulator
+    # stops at the arrival, which a slot's allowance may have carried for part of its window)
+    # or over a whole settle window (the stack's logs go on after the arrival, through gusts).
+    # A run that never arrived is not a strict success because its last sample was in place.
+    in_place = final is not None and final.strict
     summary["strict_reached"] = bool(
-        summary["reached"] and bool(strict_on_samples(trajectory, mission).any())
+        summary["reached"] and (in_place or bool(strict_on_samples(trajectory, mission).any()))
     )
     clean: dict[str, Any] = _jsonable(summary)
     return clean

@@ -369,8 +369,8 @@ def test_a_run_that_never_arrived_is_no_strict_success() -> None:
 
 
 def test_a_swarm_that_arrived_strictly_stays_a_strict_success_after_a_gust() -> None:
-    """Issue 11 (strict = reported): strict_reached is judged over the settle window as the
-    arrival is, not on the last sample: on the stack the logs go on after the arrival, and
+    """Issue 11 (strict = reported): strict_reached is also judged over the settle window as
+    the arrival is, not only on the last sample: on the stack the logs go on after it, and
     wind 10 m/s with 4 m/s gusts reported reached beside strict_reached false because a gust
     had pushed two followers 0.9 m off their slots at the last sample."""
     m = make_mission()
