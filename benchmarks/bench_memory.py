@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -19,6 +20,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from companion.fly.log import PART_GLOB, load_samples
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = """
@@ -54,17 +57,28 @@ def companion_pid(run_pid: int) -> int | None:
     return None
 
 
+def part_times(part: Path) -> np.ndarray:
+    """The sample times of one log part, read as ``load_samples`` reads a killed companion's
+    parts (their packed format is the log's business): from a folder holding only that part."""
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copy(part, Path(tmp) / part.name)
+        samples = load_samples(Path(tmp))
+    return np.zeros(0) if samples is None else samples["t_s"]
+
+
 def flown_s(folder: Path, t0: list[float]) -> float:
     """Seconds of streaming so far: the newest part's last sample minus the first one's."""
-    parts = sorted(folder.glob("samples.part-*.npz"))
+    parts = sorted(folder.glob(PART_GLOB))
     if not parts:
         return 0.0
     try:
         if not t0:
-            with np.load(parts[0]) as z:
-                t0.append(float(z["t_s"][0]))
-        with np.load(parts[-1]) as z:
-            return float(z["t_s"][-1]) - t0[0]
+            first = part_times(parts[0])
+            if first.size == 0:
+                return 0.0
+            t0.append(float(first[0]))
+        last = part_times(parts[-1])
+        return float(last[-1]) - t0[0] if last.size else 0.0
     except (OSError, ValueError, KeyError):
         return 0.0  # a part being renamed in
 
@@ -104,6 +118,12 @@ def main() -> None:
                         flush=True,
                     )
                     marks.pop(0)
+            if marks:
+                print(
+                    f"bench_memory: the run ended (exit {proc.returncode}) before "
+                    f"{marks[0] / 60:g} simulated min of streaming; its folder: {out}",
+                    file=sys.stderr,
+                )
         finally:
             proc.terminate()  # it holds, merges the 30 min of parts and writes the report
             try:
