@@ -171,11 +171,16 @@ async def test_iapf_fly_flies_a_fleet_of_separately_started_autopilots(
     # each companion measured its neighbours' clocks as they were (set apart, and drifting
     # apart as the load slows each emulator process), over its last 10 s
     truth = {vid: float(np.median(clocks[i][-10:])) for i, vid in enumerate(IDS, start=1)}
+    # how far each clock moved within that window: an emulator process that falls behind on a
+    # busy machine slips its clock, and this GCS's window and the companion's are not the same
+    # 10 s (one CI run with two CPU hogs: 0.15 s apart, its clocks 0.7-1.6 s behind ours)
+    moved = {vid: float(np.ptp(clocks[i][-10:])) for i, vid in enumerate(IDS, start=1)}
     for vid in IDS:
         end = [e for e in read_events(out / "vehicles" / vid) if e["event"] == "end"][-1]
         measured = end["counters"]["clocks_s"]
         for other, diff in measured.items():
-            assert diff == pytest.approx(truth[other] - truth[vid], abs=0.1), (vid, other, truth)
+            tol = 0.1 + moved[other] + moved[vid]
+            assert diff == pytest.approx(truth[other] - truth[vid], abs=tol), (vid, other, truth)
     assert record["mavlink_signing"] == ["F1", "L"]
 
 

@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.mavlink.link import MavlinkLink
 from companion.mavlink.url import parse_link_url
-from tests.support import free_tcp_port, one_emulator
+from tests.support import TIMEOUT_SCALE, free_tcp_port, one_emulator
 
 
 def emulator_port() -> contextlib.AbstractAsyncContextManager[int]:
@@ -43,10 +43,13 @@ class UdpSide(asyncio.DatagramProtocol):
 
 async def exercise(url: str) -> None:
     async with MavlinkLink(parse_link_url(url), name="t") as link:
-        await link.wait_connected(20.0)  # includes SET_MESSAGE_INTERVAL commands with ACKs
+        # wall-clock waits, scaled: a boot of 10 simulated s at --speedup 5 takes longer on a
+        # busy machine (one CI run with two CPU hogs: no EKF origin within 20 s); the connect
+        # includes SET_MESSAGE_INTERVAL commands with ACKs
+        await link.wait_connected(20.0 * TIMEOUT_SCALE)
         assert link.flavour.name == "px4" and link.sysid == 1
-        k1 = await link.next_kinematics(5.0)
-        k2 = await link.next_kinematics(5.0)
+        k1 = await link.next_kinematics(5.0 * TIMEOUT_SCALE)
+        k2 = await link.next_kinematics(5.0 * TIMEOUT_SCALE)
         assert k2.time_boot_s > k1.time_boot_s
         await link.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
         await link.set_param("MIS_TAKEOFF_ALT", 12.5)
