@@ -23,8 +23,9 @@ from companion.core.types import ControlParams
 from companion.report.writer import build_summary
 from tests.core.helpers import make_mission
 
-# F1's final slot is (91.34, -5, 30); this ball's surface is 2 m from it (P_o = 15 m): the
-# repulsion, 54 m/s^2 at the slot, holds F1 off it even with the GNRON factor
+# F1's final slot is (91.34, -5, 30); this ball's surface is 2 m from it (P_o = 15 m; a
+# clearance of 1.5 m after the vehicle's radius): the repulsion, 133 m/s^2 at the slot, holds
+# F1 off it even with the GNRON factor
 NEAR_SLOT = {"balls": [{"center_m": [91.34, -11.0, 30.0], "radius_m": 4.0}]}
 
 
