@@ -59,16 +59,7 @@ def arrived_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
     """The core's arrival (companion.core.arrival) at every sample: every vehicle in place
     over the ``tolerances.settle_s`` that ends there (SettleWindow), as the simulator and the
     leader's companion judge it."""
-    from companion.core.arrival import SettleWindow, arrival
-    from companion.core.params import control_params
-
-    p = control_params(mission)
-    window = SettleWindow(p, mission.tolerances.settle_s)
-    out = np.zeros(trajectory.n_samples, dtype=bool)
-    for k in range(trajectory.n_samples):
-        q, v = trajectory.q_m[k], trajectory.v_m_s[k]
-        out[k] = bool(window.add(float(trajectory.t_s[k]), arrival(p, q, v), v).all())
-    return out
+    return _settled_on_samples(trajectory, mission, strict=False)
 
 
 def strict_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
@@ -76,16 +67,21 @@ def strict_on_samples(trajectory: Trajectory, mission: Mission) -> BoolArray:
     tolerance (and slow) over the ``tolerances.settle_s`` that ends at the sample. The same
     window as the arrival, so a swarm that arrives strictly is a strict success however its
     last sample looks (a gust after the arrival does not undo it)."""
+    return _settled_on_samples(trajectory, mission, strict=True)
+
+
+def _settled_on_samples(trajectory: Trajectory, mission: Mission, *, strict: bool) -> BoolArray:
     from companion.core.arrival import SettleWindow, arrival
     from companion.core.params import control_params
 
     p = control_params(mission)
     window = SettleWindow(p, mission.tolerances.settle_s)
-    none = np.zeros(0, dtype=np.int64)  # no vehicle's goal gets the obstacle geometry
+    # strict: no vehicle's goal gets the obstacle geometry, so none has an allowance
+    rows = np.zeros(0, dtype=np.int64) if strict else None
     out = np.zeros(trajectory.n_samples, dtype=bool)
     for k in range(trajectory.n_samples):
         q, v = trajectory.q_m[k], trajectory.v_m_s[k]
-        out[k] = bool(window.add(float(trajectory.t_s[k]), arrival(p, q, v, rows=none), v).all())
+        out[k] = bool(window.add(float(trajectory.t_s[k]), arrival(p, q, v, rows=rows), v).all())
     return out
 
 
