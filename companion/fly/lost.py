@@ -8,7 +8,9 @@ autopilot's own timeout, and then brakes:
   speeding up, then it stops (SITL: 2.8 -> 3.9 m/s, stopped 15 m on, 5.5 s after the kill);
 - PX4 OFFBOARD keeps the last setpoint for COM_OF_LOSS_T (1 s), then its failsafe brakes
   (SITL: 4-6 m on) and, by default (COM_OBL_RC_ACT), returns home: straight back at about its
-  altitude, through where the formation behind it flies (SITL: F2 came 1.9 m from it).
+  altitude, through where the formation behind it flies (SITL: F2 came 1.9 m from it), and
+  lands there (SITL: 1.2 m/s down to 10 m, 0.7-0.9 m/s below). A ball left hanging at the
+  return altitude sent a follower under it, into the landing vehicle (SITL: 1.1 m).
 
 The others treat it as a ball moving along that prediction (home: its mission start), with a
 radius that grows with the distance predicted and the state's age.
@@ -35,11 +37,12 @@ class CoastModel:
     keeps_acceleration: bool
     brake_m_s2: float
     return_m_s: float = 0.0  # then flies home at this speed (PX4's RTL), 0: stays
+    land_m_s: float = 0.0  # and lands there at this speed, down to the ground (z = 0)
 
     @classmethod
     def for_autopilot(cls, name: str, a_max_m_s2: float, v_max_m_s: float = 5.0) -> CoastModel:
         if name == "px4":  # RTL at MPC_XY_CRUISE (5 m/s) or the mission's limit
-            return cls(1.0, False, 0.5 * a_max_m_s2, return_m_s=min(5.0, v_max_m_s))
+            return cls(1.0, False, 0.5 * a_max_m_s2, return_m_s=min(5.0, v_max_m_s), land_m_s=0.8)
         return cls(coast_s=3.0, keeps_acceleration=True, brake_m_s2=0.5 * a_max_m_s2)
 
 
@@ -78,7 +81,8 @@ def predict(
     home_m: FloatArray | None = None,
 ) -> LostTrack:
     """The track of a vehicle last seen at ``q_m, v_m_s`` commanding ``a_m_s2``, returning to
-    above ``home_m`` when the model says its autopilot does."""
+    above ``home_m`` and landing there (the mission's ground, z = 0) when the model says its
+    autopilot does."""
     q = np.asarray(q_m, dtype=float).copy()
     v = np.asarray(v_m_s, dtype=float).copy()
     a = np.zeros(3) if a_m_s2 is None or not model.keeps_acceleration else np.asarray(a_m_s2)
@@ -106,6 +110,14 @@ def predict(
             q = q + (home - q) / float(np.linalg.norm(home - q)) * step
             pts.append(q.copy())
         pts.append(home)
+        q = home
+        if model.land_m_s > 0.0:
+            ground = np.array([home[0], home[1], 0.0])
+            step = model.land_m_s * STEP_S
+            while q[2] > step:
+                q = q + np.array([0.0, 0.0, -step])
+                pts.append(q.copy())
+            pts.append(ground)
     arr = np.asarray(pts)
     path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(arr, axis=0), axis=1))])
     return LostTrack(arr, path)
