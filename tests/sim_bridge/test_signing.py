@@ -21,7 +21,7 @@ from companion.errors import WaitTimeout
 from companion.mavlink.link import MavlinkLink
 from companion.mavlink.signing import enable_signing, load_key, write_new_key
 from companion.mavlink.url import parse_link_url
-from tests.support import free_udp_port_range, wait_until
+from tests.support import TIMEOUT_SCALE, free_udp_port_range, wait_until
 
 
 @asynccontextmanager
@@ -116,9 +116,11 @@ async def test_a_provisioned_emulator_refuses_strangers_and_flies_with_the_key(
         emulator("--signing-key", str(path)) as (port, emu_port, errors),
         MavlinkLink(parse_link_url(f"udpin://127.0.0.1:{port}"), name="t", signing_key=key) as link,
     ):
-        await link.wait_connected(20.0)  # HEARTBEAT, SET_MESSAGE_INTERVAL ACKs: all signed
-        k1 = await link.next_kinematics(5.0)
-        k2 = await link.next_kinematics(5.0)
+        await link.wait_connected(
+            20.0 * TIMEOUT_SCALE
+        )  # HEARTBEAT, SET_MESSAGE_INTERVAL ACKs: all signed
+        k1 = await link.next_kinematics(5.0 * TIMEOUT_SCALE)
+        k2 = await link.next_kinematics(5.0 * TIMEOUT_SCALE)
         assert k2.time_boot_s > k1.time_boot_s
         await _strangers_refused(emu_port, key, wrong)
         assert link.counters()["signature_rejected"] == 0
@@ -149,14 +151,16 @@ async def test_the_companion_provisions_the_emulator_over_setup_signing(tmp_path
             parse_link_url(f"udpin://127.0.0.1:{port}"), name="t", provision_signing_key=key
         ) as link,
     ):
-        await link.wait_connected(20.0)  # the streams are requested after SETUP_SIGNING
-        await link.next_kinematics(5.0)
+        await link.wait_connected(
+            20.0 * TIMEOUT_SCALE
+        )  # the streams are requested after SETUP_SIGNING
+        await link.next_kinematics(5.0 * TIMEOUT_SCALE)
         await _strangers_refused(emu_port, key, wrong)
         # the link refused the few unsigned frames still in flight when it started verifying;
         # from then on the emulator signs everything
         before = link.counters()["signature_rejected"]
         for _ in range(5):
-            await link.next_kinematics(5.0)
+            await link.next_kinematics(5.0 * TIMEOUT_SCALE)
         assert link.counters()["signature_rejected"] == before
     assert any("SETUP_SIGNING" in line and "applied" in line for line in errors)
 

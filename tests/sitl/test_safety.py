@@ -20,7 +20,7 @@ from companion.mavlink.url import parse_link_url
 from companion.mission import load_mission
 from tests.companion.conftest import Mosquitto
 from tests.sitl.conftest import ROOT, processes_under
-from tests.support import wait_until
+from tests.support import TIMEOUT_SCALE, wait_until
 
 pytestmark = pytest.mark.sitl
 
@@ -87,18 +87,18 @@ async def interrupt_and_watch(fw: sitl.Firmware, tmp_path: Path, base: int) -> N
     async with solo_companion(fw, tmp_path, base) as (url, logs, comp):
         await wait_until(lambda: "go" in phases(logs), 120.0, "flying the mission")
         comp.send_signal(signal.SIGINT)
-        async with asyncio.timeout(30):
+        async with asyncio.timeout(30 * TIMEOUT_SCALE):
             assert await comp.wait() == 130
         stop = [e for e in read_events(logs) if e["event"] == "safe_stop"]
         assert stop and stop[0]["action"] == "hold"
         async with MavlinkLink(parse_link_url(url), name="watch") as watch:
-            await watch.wait_connected(30.0)
-            first = await watch.next_kinematics(5.0)
+            await watch.wait_connected(30.0 * TIMEOUT_SCALE)
+            first = await watch.next_kinematics(5.0 * TIMEOUT_SCALE)
             alt0 = -first.pos_ned_m[2]
             assert alt0 > 7.0, f"at {alt0:.1f} m when stopped"
             lowest = alt0
             while True:
-                k = await watch.next_kinematics(5.0)
+                k = await watch.next_kinematics(5.0 * TIMEOUT_SCALE)
                 lowest = min(lowest, -k.pos_ned_m[2])
                 if k.time_boot_s - first.time_boot_s >= 10.0:
                     break
@@ -132,8 +132,8 @@ async def refuse_far_start(fw: sitl.Firmware, tmp_path: Path, base: int) -> None
         assert outcome.startswith("refused to start: "), outcome
         assert 990.0 < float(outcome.split()[3]) < 1010.0, outcome
         async with MavlinkLink(parse_link_url(url), name="watch") as watch:
-            await watch.wait_connected(30.0)
-            await watch.next_kinematics(5.0)
+            await watch.wait_connected(30.0 * TIMEOUT_SCALE)
+            await watch.next_kinematics(5.0 * TIMEOUT_SCALE)
             st = watch.status()
             assert st is not None and not st.armed
 
