@@ -236,6 +236,11 @@ def _arr(n: int, value: float = 0.0) -> F64:
     return np.full(n, value, dtype=np.float64)
 
 
+#: PX4's take-off trigger on the ground (FlightTask::_checkTakeoff) [m above, m/s up]
+TAKEOFF_ABOVE_M = 0.2
+TAKEOFF_CLIMB_M_S = 0.3
+
+
 class PositionController:
     """Base of the two autopilots' position controllers over N vehicles.
 
@@ -408,6 +413,21 @@ class PositionController:
         self._active = ~ground
         return est_pos, est_vel, ground, restart
 
+    def _ground_idle(self, out: F64, ground: Bool, est_pos: F64) -> F64:
+        """A vehicle standing on the ground idles until its setpoint asks it up (PX4's
+        takeoff trigger, FlightTask::_checkTakeoff: a position setpoint more than
+        ``TAKEOFF_ABOVE_M`` above the estimate, or a climb faster than ``TAKEOFF_CLIMB_M_S``;
+        ArduCopter's land_complete likewise holds the throttle down until a take-off). The
+        controller alone would lift it: a drifting estimate that seems to sink made the
+        velocity loop climb, and an armed vehicle rose 1.6 m in Hold ("Takeoff detected")."""
+        ph = self.phys
+        with np.errstate(invalid="ignore"):
+            want = (ph.pos_sp[:, 2] < est_pos[:, 2] - TAKEOFF_ABOVE_M) | (
+                ph.vel_sp[:, 2] < -TAKEOFF_CLIMB_M_S
+            )
+        idle = ground & (~want | (out[:, 2] >= 0.0))
+        return np.where(idle[:, None], 0.0, out)
+
     def _grounded(self) -> Bool:
         """Vehicles resting on the ground or disarmed: their controllers restart."""
         ph = self.phys
@@ -505,7 +525,7 @@ class ArduPosControl(PositionController):
         acc[:, :2] = _limit2(acc[:, :2], self.a_tilt)
         acc[:, 2] = np.clip(acc[:, 2], -GRAVITY_M_S2, 7.5)
         out = self._attitude_lag(acc, self.tau_att, _arr(self.n, self.TAU_Z_S), dt)
-        return np.where(ground[:, None] & (out[:, 2:3] >= 0.0), 0.0, out)
+        return self._ground_idle(out, ground, est_pos)
 
     def reset(self, mask: Bool, est_pos: F64, est_vel: F64) -> None:
         super().reset(mask, est_pos, est_vel)
@@ -582,4 +602,4 @@ class Px4PosControl(PositionController):
         grow[sat, :2] = 0.0
         self.integ = np.clip(self.integ + grow, -GRAVITY_M_S2, GRAVITY_M_S2)
         out = self._attitude_lag(acc, self.tau_att, _arr(self.n, self.TAU_Z_S), dt)
-        return np.where(ground[:, None] & (out[:, 2:3] >= 0.0), 0.0, out)
+        return self._ground_idle(out, ground, est_pos)

@@ -232,3 +232,30 @@ def test_px4_hold_from_cruise_holds_at_its_projected_braking_point() -> None:
     projected = v * (v / (2.0 * veh.params["MPC_ACC_HOR"]) + 0.6)
     assert abs((veh.pos[0] - x0) - projected) < 0.4, (veh.pos[0] - x0, projected)
     assert abs(veh.pos[2] - z0) < 0.5, "at the altitude it had"
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_an_armed_vehicle_idles_on_the_ground_whatever_its_estimate_does(autopilot: str) -> None:
+    # `iapf run --wind-m-s 10 --gust-m-s 4 --pos-drift-m 2` (PX4): armed in Hold, its estimate
+    # sinking, the velocity loop lifted the vehicle 1.6 m before any take-off ("Takeoff
+    # detected"), and the companion, judging the take-off by the state, never sent one
+    emu = replay._emulator(autopilot, "firmware", seed=5)
+    veh, ph = emu.links[0].vehicle, emu.phys
+    emu.advance(1.5)
+    if autopilot == "ardupilot":
+        assert replay._command(emu, mav.MAV_CMD_DO_SET_MODE, 1, 4) == 0  # GUIDED
+    assert replay._command(emu, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+    end = emu.now_s + 8.0
+    while emu.now_s < end:
+        ph.vel_err[0] = (0.0, 0.0, 1.5)  # the estimate says: sinking at 1.5 m/s
+        emu.advance(emu.now_s + 0.05)
+        assert veh.on_ground and ph.pos[0, 2] == ph.ground_d[0], emu.now_s
+    assert veh.armed and "takeoff_detected" not in veh.events
+    ph.vel_err[0] = 0.0
+    if autopilot == "ardupilot":
+        assert replay._command(emu, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, 5.0) == 0
+    else:
+        alt = emu.links[0].home_alt_m() + 5.0
+        nan = math.nan
+        assert replay._command(emu, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, alt) == 0
+    replay._run_until(emu, lambda: veh.height_m() > 4.5, 30.0)  # a take-off still lifts it
