@@ -259,6 +259,8 @@ def swarm_mission(n: int, m: int, seed: int = 0, gnron: bool = False) -> Mission
         "leader": "L",
         "target_m": [500.0, 0.0, 40.0],
         "formation": {"slots": slots},
+        # the paper's law, pair by pair: the guide's path search is no pairwise sum
+        "escape": {"method": "rotating", "guide": False},
         "obstacles": {
             "random": {
                 "count": m,

@@ -35,7 +35,7 @@ limits:
   min_separation_m: 2.0
   vehicle_radius_m: 0.5
   geofence: {min_m: [-100.0, -100.0, 2.0], max_m: [300.0, 100.0, 120.0]}
-escape: {method: rotating}
+escape: {method: rotating, guide: false}   # the paper's IAPF: the rotating field alone (guide: true flies round)
 tolerances: {goal_radius_m: 1.0, goal_speed_m_s: 0.5, slot_tolerance_m: 0.5}
 # dt 0.05 s (20 Hz, the companion's own control rate): same verdicts and metrics as 0.01 s
 # (tests/core/test_simulator.py checks it); the step is still split near obstacles

@@ -122,6 +122,13 @@ def ground_floor(p: ControlParams, start_z_m: list[float]) -> tuple[FloatArray, 
     return np.array([-np.inf, -np.inf, floor]), np.full(3, np.inf)
 
 
+def _unguided(params: ControlParams) -> ControlParams:
+    """``params`` without the leader's guide (companion.core.guide)."""
+    if not params.escape.guide:
+        return params
+    return dataclasses.replace(params, escape=dataclasses.replace(params.escape, guide=False))
+
+
 class Controller:
     """The control law for vehicle ``index`` of the mission, with its reference model.
 
@@ -150,8 +157,12 @@ class Controller:
         self.p = params
         self.i = index
         self.is_leader = index == params.leader
+        # the guide bends only the leader's pull toward the target: a follower's command does
+        # not depend on it, and the assembly (to the start) and a stop (to where the leader
+        # can brake) have no target to be guided to, so they skip its path search
+        self._law = params if self.is_leader else _unguided(params)
         self._assemble_params = dataclasses.replace(
-            params, target_m=np.asarray(start_m, dtype=float)
+            _unguided(params), target_m=np.asarray(start_m, dtype=float)
         )
         self._fence = geofence
         self._resync = resync_m_s
@@ -209,7 +220,9 @@ class Controller:
             if self.stop_point is None:
                 a = 0.5 * self.p.a_max_m_s2
                 self.stop_point = q_i + v_i * float(np.linalg.norm(v_i)) / (2.0 * a)
-            self._stop_params = dataclasses.replace(self.p, target_m=self.stop_point.copy())
+            self._stop_params = dataclasses.replace(
+                _unguided(self.p), target_m=self.stop_point.copy()
+            )
         return self._stop_params
 
     def _with_balls(self, params: ControlParams, balls: Balls | None) -> ControlParams:
@@ -301,7 +314,7 @@ class Controller:
             f_a, f_r, f_f, f_e, goal = u, zero, zero, zero, point
             esc_active, axis, clearance = False, None, float("inf")
         else:
-            base = p
+            base = self._law
             if mode == "assemble":
                 base = self._assemble_params
             elif mode == "stop" and self.is_leader:

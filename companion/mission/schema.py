@@ -226,7 +226,7 @@ class Limits(_Model):
 class Guide(_Model):
     """The leader follows the lone-vehicle shortest path (companion/core/guide.py)."""
 
-    enabled: bool = False
+    enabled: bool = True
     clearance_m: NonNegNum = 0.0  # [m] off the balls, beyond vehicle radius + half width
     lookahead_m: PosNum = 12.0  # [m] along the path
     replan_m: PosNum = 10.0  # [m] off the path: planned again ...

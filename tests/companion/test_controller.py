@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -17,9 +18,13 @@ def world(t: float, q: np.ndarray, v: np.ndarray, present: np.ndarray) -> World:
     return World(t, q.copy(), v.copy(), present.copy())
 
 
-def setup(index: int, fence: tuple[np.ndarray, np.ndarray] | None = None) -> tuple:
+def setup(
+    index: int, fence: tuple[np.ndarray, np.ndarray] | None = None, *, guide: bool = True
+) -> tuple:
     m = load_mission(DEMO)
     p = control_params(m)
+    if not guide:
+        p = dataclasses.replace(p, escape=dataclasses.replace(p.escape, guide=False))
     q = np.array([v.start_m for v in m.vehicles], dtype=float)
     c = Controller(p, index, start_m=q[p.leader], geofence=fence)
     return m, p, q, c
@@ -159,10 +164,12 @@ def fly_delayed(c: Controller, q: np.ndarray, ahead_s: float, delay_s: float) ->
 
 def test_a_late_link_is_flown_ahead_of_the_measurement_without_resyncs() -> None:
     """0.6 s round trip: told the delay, the reference runs ahead and is compared with the
-    measurement as it was, so it is never re-seeded; not told, the vehicle seems to lag."""
-    m, p, q, told = setup(0)
+    measurement as it was, so it is never re-seeded; not told, the vehicle seems to lag. (The
+    paper's law, unguided: its stop in front of the ball and the escape's acceleration are
+    where a lag shows; the guide's smooth way round stays within the re-sync bounds.)"""
+    m, p, q, told = setup(0, guide=False)
     fly_delayed(told, q, ahead_s=0.6, delay_s=0.6)
-    _, _, q2, blind = setup(0)
+    _, _, q2, blind = setup(0, guide=False)
     fly_delayed(blind, q2, ahead_s=0.0, delay_s=0.6)
     assert told.resyncs == 0
     assert blind.resyncs > told.resyncs

@@ -32,6 +32,8 @@ def mission_dict(**overrides: Any) -> dict[str, Any]:
             ]
         },
         "obstacles": {"balls": [{"center_m": [50.0, 0.0, 30.0], "radius_m": 8.0}]},
+        # the paper's IAPF, the rotating field alone: the law's tests fly it unguided
+        "escape": {"method": "rotating", "guide": False},
     }
     d.update(overrides)
     return d

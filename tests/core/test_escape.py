@@ -117,7 +117,7 @@ def test_absent_vehicles_exert_nothing_and_keep_their_state() -> None:
 
 def _trap_activations(memory_radius_m: float) -> int:
     """The leader held 20 s in the collinear trap, each activation timed out after 1 s."""
-    esc = {"timeout_s": 1.0, "cooldown_s": 0.5, "memory_radius_m": memory_radius_m}
+    esc = {"timeout_s": 1.0, "cooldown_s": 0.5, "memory_radius_m": memory_radius_m, "guide": False}
     p = control_params(make_mission(**LEADER_ONLY, escape=esc))
     return int(_hold(p, _stall_point(p), 20.0)[-1].escape.activations[0])
 
