@@ -1,6 +1,6 @@
 """`iapf sweep FILE`: Monte Carlo over random ball fields (densities x seeds x escape methods)
-on the ideal model, in a local process pool or on a Dask cluster; a table, sweep.csv,
-sweep.json and sweep.png."""
+and scenario families (companion.report.families) on the ideal model, with FILE's settings, in
+a local process pool or on a Dask cluster; a table, sweep.csv, sweep.json and sweep.png."""
 
 from __future__ import annotations
 
@@ -20,12 +20,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import yaml
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from companion.cli.common import load_or_report, out_dir_problem
 from companion.errors import IapfError
+from companion.report.families import FAMILIES
 
 if TYPE_CHECKING:
     from distributed import Client
@@ -34,6 +36,8 @@ if TYPE_CHECKING:
 
 MAX_RUNS = 100_000
 ESCAPES = ("none", "rotating")
+DEFAULT_DENSITIES = (0.02, 0.05)
+FAMILY_NAMES = tuple(FAMILIES)
 # What --scheduler takes besides "local": a Dask comm address (IPv6 hosts in brackets).
 SCHEDULER_ADDRESS = re.compile(r"(?:tcp|tls)://(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
 # How long a scheduler gets to answer, and then to have a worker, before we give up on it.
@@ -43,16 +47,21 @@ CONNECT_TIMEOUT_S = 10.0
 def register(sub: Any) -> None:
     p = sub.add_parser(
         "sweep",
-        help="Monte Carlo: fly a mission over many random ball fields, both escape methods",
+        help="Monte Carlo: fly a mission over many random ball fields and scenario families, "
+        "both escape methods",
         description=(
             "Fly FILE in the ideal-model simulator once per (density, seed, escape method), "
             "with a random ball field of that volume density drawn with that seed (the file's "
             "explicit balls kept; the box is the file's obstacles.random region, else the box "
-            "around the starts and the target, 15 m wider and 8 m higher and lower), in a local "
-            "process pool or on a Dask cluster (--scheduler). Prints success rate, collisions "
-            "and path-ratio percentiles per family and writes sweep.csv (one row per run), "
-            "sweep.json and sweep.png. Exit 0 once every run is done, 1 when a run raised "
-            "(its density, seed and method named), 2 on bad input or an unreachable scheduler."
+            "around the starts and the target, 15 m wider and 8 m higher and lower), and once "
+            "per scenario of each --family and escape method (the family's geometry: starts, "
+            "target, balls, slots; FILE's gains, limits without the geofence, escape, "
+            "tolerances, sim and graph), in a local process pool or on a Dask cluster "
+            "(--scheduler). Prints success rate, collisions, path-ratio and tracking-error "
+            "percentiles per family and writes sweep.csv (one row per run), sweep.json and "
+            "sweep.png. Exit 0 once every run is done, 1 when a run raised (its density and "
+            "seed, or family and scenario, and method named), 2 on bad input or an "
+            "unreachable scheduler."
         ),
     )
     p.add_argument("file", type=Path, metavar="FILE", help="mission YAML file")
@@ -60,9 +69,26 @@ def register(sub: Any) -> None:
         "--density",
         type=float,
         nargs="+",
-        default=[0.02, 0.05],
+        default=None,
         metavar="D",
-        help="volume fractions of the box filled with balls, each in [0, 0.5]",
+        help="volume fractions of the box filled with balls, each in [0, 0.5] "
+        "(default: 0.02 0.05 without --family, none with it)",
+    )
+    p.add_argument(
+        "--family",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help=f"a scenario family, repeatable: {', '.join(FAMILY_NAMES)}, or all "
+        "(docs/simulate.md; its scenarios are fixed: --seeds does not apply)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=YAML",
+        help="set a mission field in every run, e.g. escape.guide=false or "
+        "gains.p_o_m=20, repeatable",
     )
     p.add_argument("--seeds", type=int, default=10, metavar="N", help="seeds per density")
     p.add_argument("--first-seed", type=int, default=1, metavar="S", help="seeds S .. S+N-1")
@@ -104,8 +130,26 @@ def register(sub: Any) -> None:
     p.set_defaults(func=run)
 
 
+def _densities(args: argparse.Namespace) -> list[float]:
+    if args.density is not None:
+        return list(args.density)
+    return [] if args.family else list(DEFAULT_DENSITIES)
+
+
+def _families(args: argparse.Namespace) -> list[str]:
+    names = args.family or []
+    return list(FAMILY_NAMES) if "all" in names else list(dict.fromkeys(names))
+
+
 def _bad_input(args: argparse.Namespace) -> str | None:
-    if any(not (0.0 <= d <= 0.5) or not math.isfinite(d) for d in args.density):
+    for name in args.family or []:
+        if name not in (*FAMILY_NAMES, "all"):
+            return f"--family {name}: expected one of {', '.join(FAMILY_NAMES)} or all"
+    for item in args.set:
+        key, eq, value = item.partition("=")
+        if not eq or not key or any(not part for part in key.split(".")):
+            return f"--set {item}: expected KEY=YAML, KEY a dotted mission field"
+    if any(not (0.0 <= d <= 0.5) or not math.isfinite(d) for d in _densities(args)):
         return f"--density {args.density}: expected volume fractions in [0, 0.5]"
     if args.seeds < 1:
         return f"--seeds {args.seeds}: expected at least 1"
@@ -121,7 +165,7 @@ def _bad_input(args: argparse.Namespace) -> str | None:
         m = SCHEDULER_ADDRESS.fullmatch(address)
         if m is None or not 0 < int(m[1]) < 65536:
             return f"--scheduler {address}: expected tcp://HOST:PORT, tls://HOST:PORT or local"
-    n = len(args.density) * args.seeds * len(args.escape or ESCAPES)
+    n = len(_densities(args)) * args.seeds * len(args.escape or ESCAPES)
     if n > MAX_RUNS:
         return f"{n} runs: expected at most {MAX_RUNS} (fewer densities, seeds or methods)"
     return None
@@ -130,7 +174,13 @@ def _bad_input(args: argparse.Namespace) -> str | None:
 def run(args: argparse.Namespace) -> int:
     from companion.mission import parse_mission
     from companion.mission.yamlread import compose, construct, read_text
-    from companion.report.sweep import aggregate, default_field, jobs, scenario
+    from companion.report.sweep import (
+        aggregate,
+        apply_overrides,
+        default_field,
+        family_jobs,
+        jobs,
+    )
 
     why = _bad_input(args)
     if why is not None:
@@ -140,17 +190,29 @@ def run(args: argparse.Namespace) -> int:
     if mission is None:
         return 2
     doc = construct(compose(read_text(args.file)))  # valid: load_or_report parsed it
+    try:
+        doc = apply_overrides(doc, args.set)
+    except (ValueError, yaml.YAMLError) as exc:
+        print(f"iapf sweep: --set: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
     points = [v.start_m for v in mission.vehicles] + [mission.target_m]
     field = default_field(doc, points, (args.radius_range[0], args.radius_range[1]))
-    # the first seed of each density must build (a box with no room says so now, not N times)
+    densities, families = _densities(args), _families(args)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    escapes = args.escape or ESCAPES
+    todo = jobs(doc, field, densities, seeds, escapes, str(args.file))
+    todo += family_jobs(doc, families, escapes, str(args.file))
+    # the first seed of each density and the first scenario of each family must build (a box
+    # with no room, or a --set the schema refuses, says so now, not N times)
     from companion.errors import MissionError
 
-    for density in args.density:
+    firsts = {job.group: job for job in reversed(todo)}
+    for job in reversed(firsts.values()):
         try:
-            parse_mission(scenario(doc, field, density, args.first_seed), source=str(args.file))
+            parse_mission(job.doc, source=str(args.file))
         except MissionError as exc:
             for problem in exc.problems:
-                print(f"{args.file} [density {density:g}]: {problem}", file=sys.stderr)
+                print(f"{args.file} [{job.what}]: {problem}", file=sys.stderr)
             return 2
     out_dir: Path = args.out or Path("runs") / f"{mission.name}-sweep"
     why = out_dir_problem(out_dir)
@@ -158,8 +220,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"iapf sweep: {why}", file=sys.stderr)
         return 2
 
-    seeds = range(args.first_seed, args.first_seed + args.seeds)
-    todo = jobs(doc, field, args.density, seeds, args.escape or ESCAPES, str(args.file))
     err = Console(stderr=True, highlight=False)
     with ExitStack() as stack:
         backend = _open_backend(args.scheduler, args.jobs, stack)
@@ -172,8 +232,8 @@ def run(args: argparse.Namespace) -> int:
         except _RunFailed as exc:
             job = todo[exc.index]
             print(
-                f"iapf sweep: the run at density {job.density:g}, seed {job.seed}, escape "
-                f"{job.escape} failed {backend.where}: {exc}",
+                f"iapf sweep: the run at {job.what}, escape {job.escape} failed "
+                f"{backend.where}: {exc}",
                 file=sys.stderr,
             )
             return 1
@@ -181,7 +241,8 @@ def run(args: argparse.Namespace) -> int:
     table = aggregate(rows)
     cpu = sum(float(r["wall_time_s"] or 0.0) for r in rows)
 
-    out = Console(highlight=False)
+    # (a file or a pipe gets the whole table, not 80 columns of it)
+    out = Console(highlight=False, width=None if sys.stdout.isatty() else 150)
     out.print(family_table(mission.name, table))
     out.print(
         f"{len(rows)} runs in {wall:.1f} s wall {backend.where}; "
@@ -195,8 +256,10 @@ def run(args: argparse.Namespace) -> int:
             "region_min_m": list(field.region_min_m),
             "region_max_m": list(field.region_max_m),
             "radius_range_m": list(field.radius_range_m),
-            "counts": {f"{d:g}": field.count_for(d) for d in args.density},
+            "counts": {f"{d:g}": field.count_for(d) for d in densities},
         },
+        "scenario_families": families,
+        "overrides": args.set,
         "jobs": backend.slots,
         "backend": backend.meta,
         "wall_time_s": wall,
@@ -403,13 +466,14 @@ def _fmt(x: float | None, digits: int = 2) -> str:
 def family_table(name: str, table: list[dict[str, Any]]) -> Table:
     t = Table(title=f"{name}: sweep (success = reached, no collision)", title_justify="left")
     for col, justify in (
-        ("density", "right"),
+        ("family", "left"),
         ("escape", "left"),
         ("runs", "right"),
         ("success", "right"),
         ("strict", "right"),
         ("coll. runs", "right"),
         ("path ratio p50 / p90", "right"),
+        ("vs shortest p50 / p90", "right"),
         ("max err p50 / p90 [m]", "right"),
         ("stops", "left"),
     ):
@@ -417,13 +481,14 @@ def family_table(name: str, table: list[dict[str, Any]]) -> Table:
     for f in table:
         rate = f["success_rate"]
         t.add_row(
-            f"{f['density']:g}",
+            f["family"],
             f["escape"],
             str(f["runs"]),
             f"{f['success']} ({100 * rate:.0f} %)" if rate is not None else "-",
             str(f["strict_reached"]),
             str(f["runs_with_collision"]),
             f"{_fmt(f['path_ratio_p50'])} / {_fmt(f['path_ratio_p90'])}",
+            f"{_fmt(f['path_vs_shortest_p50'])} / {_fmt(f['path_vs_shortest_p90'])}",
             f"{_fmt(f['max_tracking_error_p50_m'], 1)} / {_fmt(f['max_tracking_error_p90_m'], 1)}",
             " ".join(f"{k} {v}" for k, v in sorted(f["stop_reasons"].items())),
         )
@@ -441,33 +506,40 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def plot_families(path: Path, table: list[dict[str, Any]], rows: list[dict[str, Any]]) -> None:
-    """Success rate and the reached runs' path ratios per family, side by side."""
+    """Per family, side by side: the success rate; the reached runs' leader path over the
+    lone-vehicle shortest path; every run's worst tracking error."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = [f"{f['density']:g}\n{f['escape']}" for f in table]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(max(6.0, 1.2 * len(table) + 3.0), 4.0))
-    a.bar(range(len(table)), [100.0 * (f["success_rate"] or 0.0) for f in table])
-    a.set_xticks(range(len(table)), labels)
+    labels = [f"{f['family']}\n{f['escape']}" for f in table]
+    width = max(9.0, 1.6 * len(table) + 4.0)
+    fig, (a, b, c) = plt.subplots(3, 1, figsize=(width, 9.0), sharex=True)
+    a.bar(range(1, len(table) + 1), [100.0 * (f["success_rate"] or 0.0) for f in table])
     a.set_ylim(0.0, 100.0)
     a.set_ylabel("success [%]")
-    a.set_xlabel("density / escape")
-    ratios = [
-        [
-            r["path_length_ratio"]
-            for r in rows
-            if r["reached"]
-            and (r["density"], r["escape"]) == (f["density"], f["escape"])
-            and isinstance(r["path_length_ratio"], float)
-        ]
-        for f in table
-    ]
-    b.boxplot([x if x else [math.nan] for x in ratios])
-    b.set_xticks(range(1, len(table) + 1), labels)
-    b.set_ylabel("leader path / straight line")
-    b.set_xlabel("density / escape")
+
+    def per_family(key: str, reached: bool) -> list[list[float]]:
+        out = []
+        for f in table:
+            x = [
+                float(r[key])
+                for r in rows
+                if (r["family"], r["escape"]) == (f["family"], f["escape"])
+                and (r["reached"] or not reached)
+                and isinstance(r[key], int | float)
+                and math.isfinite(r[key])
+            ]
+            out.append(x or [math.nan])
+        return out
+
+    b.boxplot(per_family("path_ratio_vs_shortest", True))
+    b.set_ylabel("leader path /\nshortest path")
+    c.boxplot(per_family("max_tracking_error_m", False))
+    c.set_ylabel("max tracking\nerror [m]")
+    c.set_xticks(range(1, len(table) + 1), labels, rotation=90 if len(table) > 8 else 0)
+    c.set_xlabel("family / escape")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -1,8 +1,11 @@
-"""Monte Carlo sweeps on the ideal model: one mission, random ball fields of several densities
-and seeds, each escape method; one row per run, one table line per family (density, method).
+"""Monte Carlo sweeps on the ideal model: one mission's settings over random ball fields of
+several densities and seeds and over the scenario families of companion.report.families, each
+escape method; one row per run, one table line per family (a density or a named family) and
+method.
 
-Pure apart from the simulations themselves: ``scenarios`` builds the mission documents,
-``run_one`` (picklable, for a process pool) flies one, ``aggregate`` makes the table.
+Pure apart from the simulations themselves: ``scenario`` builds a random field's mission
+document, ``jobs`` / ``family_jobs`` the runs, ``run_one`` (picklable, for a process pool)
+flies one, ``aggregate`` makes the table.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ from companion.errors import MissionError
 
 # Columns of sweep.csv, in order (every row has them; None where they do not apply).
 ROW_KEYS = (
+    "family",
+    "scenario",
     "density",
     "escape",
     "seed",
@@ -111,15 +116,49 @@ def scenario(doc: dict[str, Any], field: Field, density: float, seed: int) -> di
     return d
 
 
+def apply_overrides(doc: dict[str, Any], items: Sequence[str]) -> dict[str, Any]:
+    """``doc`` with each ``KEY=YAML`` of ``items`` set (``escape.guide=false``: KEY a dotted
+    path, missing mappings made); ValueError names an item whose path runs through a value
+    that is not a mapping."""
+    import yaml
+
+    doc = copy.deepcopy(doc)
+    for item in items:
+        path, _, value = item.partition("=")
+        *parents, leaf = path.split(".")
+        node: Any = doc
+        for key in parents:
+            node = node.setdefault(key, {}) if isinstance(node, dict) else None
+            if not isinstance(node, dict):
+                raise ValueError(f"{item}: {key} is not a mapping in the mission")
+        node[leaf] = yaml.safe_load(value)
+    return doc
+
+
 @dataclass(frozen=True, slots=True)
 class Job:
-    """One run: the mission document, what it is, the escape method."""
+    """One run: the mission document, what it is, the escape method. A random field's run has
+    its density and seed; a family's its family and scenario name (density None, seed 0)."""
 
     doc: dict[str, Any]
     source: str
-    density: float
+    density: float | None
     seed: int
     escape: str
+    family: str = ""
+    scenario: str = ""
+
+    @property
+    def what(self) -> str:
+        """The run in words: "density 0.05, seed 3" or "family concave, scenario u_r15_b5"."""
+        if self.density is None:
+            return f"family {self.family}, scenario {self.scenario}"
+        return f"density {self.density:g}, seed {self.seed}"
+
+    @property
+    def group(self) -> str:
+        """Its table line (with the escape): the family's name, or "density 0.05"."""
+        return self.family if self.density is None else f"density {self.density:g}"
 
 
 def jobs(
@@ -137,7 +176,25 @@ def jobs(
             d = scenario(doc, field, density, seed)
             for esc in escapes:
                 where = f"{source} [density {density:g}, seed {seed}]"
-                out.append(Job(d, where, density, seed, esc))
+                out.append(
+                    Job(d, where, density, seed, esc, f"density {density:g}", f"seed {seed}")
+                )
+    return out
+
+
+def family_jobs(
+    doc: dict[str, Any], families: Sequence[str], escapes: Sequence[str], source: str
+) -> list[Job]:
+    """Every scenario of ``families`` (companion.report.families) with the settings of the
+    mission document ``doc``, each escape method, family-major."""
+    from companion.report.families import mission_doc, scenarios
+
+    out = []
+    for sc in scenarios(list(families)):
+        d = mission_doc(sc, doc)
+        for esc in escapes:
+            where = f"{source} [family {sc.family}, scenario {sc.name}]"
+            out.append(Job(d, where, None, 0, esc, sc.family, sc.name))
     return out
 
 
@@ -149,7 +206,14 @@ def run_one(job: Job) -> dict[str, Any]:
     from companion.report.writer import build_summary
 
     row: dict[str, Any] = dict.fromkeys(ROW_KEYS)
-    row.update(density=job.density, escape=job.escape, seed=job.seed, success=False)
+    row.update(
+        family=job.group,
+        scenario=job.scenario,
+        density=job.density,
+        escape=job.escape,
+        seed=None if job.density is None else job.seed,
+        success=False,
+    )
     started = time.perf_counter()
     try:
         mission = parse_mission(job.doc, source=job.source)
@@ -178,19 +242,21 @@ def _percentiles(values: list[Any], qs: Sequence[float]) -> list[float | None]:
 
 
 def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One entry per family (density, escape), in first-seen order: runs, successes and
-    their rate, strict arrivals, collisions, stop reasons, percentiles of the leader's path
-    ratio (runs that reached) and of the worst tracking error."""
-    families: dict[tuple[float, str], list[dict[str, Any]]] = {}
+    """One entry per family (its name or density, and the escape), in first-seen order: runs,
+    successes and their rate, strict arrivals, collisions, stop reasons, percentiles of the
+    leader's path ratio to the straight line and to the lone-vehicle shortest path (runs that
+    reached) and of the worst tracking error."""
+    families: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
-        families.setdefault((r["density"], r["escape"]), []).append(r)
+        name = r["family"] or f"density {r['density']:g}"
+        families.setdefault((name, r["escape"]), []).append(r)
     table = []
-    for (density, escape), sel in families.items():
+    for (family, escape), sel in families.items():
         n = len(sel)
         ok = [r for r in sel if r["success"]]
         reached = [r for r in sel if r["reached"]]
         p50, p90 = _percentiles([r["path_length_ratio"] for r in reached], (50, 90))
-        s50 = _percentiles([r["path_ratio_vs_shortest"] for r in reached], (50,))[0]
+        s50, s90 = _percentiles([r["path_ratio_vs_shortest"] for r in reached], (50, 90))
         e50, e90 = _percentiles([r["max_tracking_error_m"] for r in sel], (50, 90))
         t50 = _percentiles([r["time_to_goal_s"] for r in reached], (50,))[0]
         stops: dict[str, int] = {}
@@ -199,7 +265,8 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             stops[key] = stops.get(key, 0) + 1
         table.append(
             {
-                "density": density,
+                "family": family,
+                "density": sel[0]["density"],
                 "escape": escape,
                 "runs": n,
                 "success": len(ok),
@@ -210,6 +277,7 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "path_ratio_p50": p50,
                 "path_ratio_p90": p90,
                 "path_vs_shortest_p50": s50,
+                "path_vs_shortest_p90": s90,
                 "max_tracking_error_p50_m": e50,
                 "max_tracking_error_p90_m": e90,
                 "time_to_goal_p50_s": t50,
