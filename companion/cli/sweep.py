@@ -37,6 +37,13 @@ if TYPE_CHECKING:
 MAX_RUNS = 100_000
 ESCAPES = ("none", "rotating")
 DEFAULT_DENSITIES = (0.02, 0.05)
+# the ideal simulator's disturbances (companion/core/disturbance.py), as sim.faults names them
+FAULTS = (
+    ("wind_m_s", "M/S", "mean wind [m/s]"),
+    ("wind_from_deg", "DEG", "where the wind blows from [deg, 270 = west]"),
+    ("gust_m_s", "M/S", "gusts, 1 sigma [m/s]"),
+    ("pos_drift_m", "M", "drift of the estimates the law sees, 1 sigma [m]"),
+)
 FAMILY_NAMES = tuple(FAMILIES)
 # What --scheduler takes besides "local": a Dask comm address (IPv6 hosts in brackets).
 SCHEDULER_ADDRESS = re.compile(r"(?:tcp|tls)://(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
@@ -82,6 +89,14 @@ def register(sub: Any) -> None:
         help=f"a scenario family, repeatable: {', '.join(FAMILY_NAMES)}, or all "
         "(docs/simulate.md; its scenarios are fixed: --seeds does not apply)",
     )
+    for name, metavar, what in FAULTS:
+        p.add_argument(
+            f"--{name.replace('_', '-')}",
+            type=float,
+            default=None,
+            metavar=metavar,
+            help=f"{what} in every run (sim.faults.{name}; the noise drawn with the run's seed)",
+        )
     p.add_argument(
         "--set",
         action="append",
@@ -190,8 +205,13 @@ def run(args: argparse.Namespace) -> int:
     if mission is None:
         return 2
     doc = construct(compose(read_text(args.file)))  # valid: load_or_report parsed it
+    given = [
+        f"sim.faults.{name}={getattr(args, name)!r}"
+        for name, _, _ in FAULTS
+        if getattr(args, name) is not None
+    ]
     try:
-        doc = apply_overrides(doc, args.set)
+        doc = apply_overrides(doc, [*given, *args.set])
     except (ValueError, yaml.YAMLError) as exc:
         print(f"iapf sweep: --set: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
@@ -201,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     escapes = args.escape or ESCAPES
     todo = jobs(doc, field, densities, seeds, escapes, str(args.file))
-    todo += family_jobs(doc, families, escapes, str(args.file))
+    todo += family_jobs(doc, families, escapes, str(args.file), args.first_seed)
     # the first seed of each density and the first scenario of each family must build (a box
     # with no room, or a --set the schema refuses, says so now, not N times)
     from companion.errors import MissionError
@@ -259,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
             "counts": {f"{d:g}": field.count_for(d) for d in densities},
         },
         "scenario_families": families,
-        "overrides": args.set,
+        "overrides": [*given, *args.set],
         "jobs": backend.slots,
         "backend": backend.meta,
         "wall_time_s": wall,

@@ -34,6 +34,7 @@ from companion.core.control import (
     energy_series,
     tracking_error_series,
 )
+from companion.core.disturbance import Disturbance
 from companion.core.params import control_params
 from companion.core.types import (
     ASSEMBLE_TIMEOUT_S,
@@ -184,21 +185,28 @@ class _Minima:
         self.contacts = 0
         self._below = False
 
-    def add(self, p: ControlParams, out: ControlOutput, q: FloatArray) -> tuple[float, float]:
-        """Returns the step's (clearance, neighbour distance), what the substeps are sized on."""
+    def add(
+        self, p: ControlParams, out: ControlOutput, q: FloatArray, truth: bool = False
+    ) -> tuple[float, float]:
+        """Returns the step's (clearance, neighbour distance), what the substeps are sized on.
+        ``truth``: the law saw estimates (drift), so both are measured on ``q`` itself."""
         clear = float(out.clearance_m.min())
         sep = float(out.neighbour_m.min()) if p.n > 1 else math.inf
-        self.clearance = min(self.clearance, clear)
-        seen = sep
-        if self.all_pairs and p.n > 1:
+        true_clear, seen = clear, sep
+        if truth and p.m:
+            gap = np.linalg.norm(q[:, None, :] - p.centers_m[None], axis=-1) - p.radii_m
+            true_clear = float(gap.min()) - p.vehicle_radius_m
+        if (self.all_pairs or truth) and p.n > 1:
             d = q[:, None, :] - q[None, :, :]
             iu = np.triu_indices(p.n, 1)
-            seen = min(sep, float(np.sqrt(np.einsum("pk,pk->p", d[iu], d[iu])).min()))
+            pairs = float(np.sqrt(np.einsum("pk,pk->p", d[iu], d[iu])).min())
+            seen = pairs if truth else min(sep, pairs)
+        self.clearance = min(self.clearance, true_clear)
         self.separation = min(self.separation, seen)
         below = seen < self.limit
         self.contacts += int(below and not self._below)
         self._below = below
-        return clear, sep
+        return min(clear, true_clear), min(sep, seen)
 
 
 def _advance(
@@ -210,20 +218,39 @@ def _advance(
     clear: float,
     sep: float,
     mission: Mission,
+    dist: Disturbance | None = None,
 ) -> tuple[FloatArray, FloatArray, float, ControlOutput, int]:
-    """One sample period ``sim.dt_s`` in as many substeps as the state's stiffness needs."""
+    """One sample period ``sim.dt_s`` in as many substeps as the state's stiffness needs;
+    with a disturbance the wind pushes the true state and the law sees its estimate."""
     sim = mission.sim
     n_sub = substeps(p, clear, sep, sim.dt_s, sim.max_substeps)
     h = sim.dt_s / n_sub
     steps = 0
     for k in range(n_sub):
         if k:
-            out = control_step(p, q, v, t, out.escape)
+            out = _step(p, q, v, t, out.escape, dist)
             steps += 1
-        q, v = advance(p, q, v, out.u, h)
+        u = out.u if dist is None else out.u + dist.push()
+        q, v = advance(p, q, v, u, h)
         t += h
-    out = control_step(p, q, v, t, out.escape)
+    if dist is not None:
+        dist.advance(sim.dt_s)
+    out = _step(p, q, v, t, out.escape, dist)
     return q, v, t, out, steps + 1
+
+
+def _step(
+    p: ControlParams,
+    q: FloatArray,
+    v: FloatArray,
+    t: float,
+    escape: EscapeState,
+    dist: Disturbance | None,
+) -> ControlOutput:
+    """The law at the state the vehicles' estimates give."""
+    if dist is None:
+        return control_step(p, q, v, t, escape)
+    return control_step(p, *dist.seen(q, v), t, escape)
 
 
 def _assembled(
@@ -238,7 +265,11 @@ def _assembled(
 
 
 def assemble(
-    p: ControlParams, mission: Mission, q: FloatArray, v: FloatArray
+    p: ControlParams,
+    mission: Mission,
+    q: FloatArray,
+    v: FloatArray,
+    dist: Disturbance | None = None,
 ) -> tuple[FloatArray, FloatArray, ControlOutput, Assembly, int]:
     """Fly the assembly from (q, v): the law with the target at the leader's start and no
     escape (a companion keeps no escape state before the go: fly/control.py)."""
@@ -247,15 +278,16 @@ def assemble(
     minima = _Minima(p.min_separation_m, all_pairs=True)
     out = control_step(pa, q, v, 0.0, EscapeState.initial(p.n))
     t, steps, eps = 0.0, 1, 1e-9
+    truth = dist is not None and dist.drifts
     while True:
-        clear, sep = minima.add(pa, out, q)
+        clear, sep = minima.add(pa, out, q, truth)
         if _assembled(p, mission, q, v, start):
             done = True
             break
         if t >= ASSEMBLE_TIMEOUT_S - eps:
             done = False
             break
-        q, v, t, out, n = _advance(pa, q, v, t, out, clear, sep, mission)
+        q, v, t, out, n = _advance(pa, q, v, t, out, clear, sep, mission, dist)
         steps += n
     assembly = Assembly(t, minima.separation, minima.clearance, minima.contacts, done)
     return q, v, out, assembly, steps
@@ -277,7 +309,9 @@ def simulate(
     target = p.target_m
     q: FloatArray = np.array([v.start_m for v in mission.vehicles], dtype=float)
     v: FloatArray = np.zeros_like(q)
-    q, v, _, assembly, steps = assemble(p, mission, q, v)
+    disturbance = Disturbance.of(mission)
+    truth = disturbance is not None and disturbance.drifts
+    q, v, _, assembly, steps = assemble(p, mission, q, v, disturbance)
     t = 0.0
     rec = _Recorder()
     period = 1.0 / sim.sample_hz
@@ -295,7 +329,7 @@ def simulate(
     minima = _Minima(p.min_separation_m)
     eps = 1e-9
     # the go starts from the assembled state, the escape from nothing (as on the stack)
-    out = control_step(p, q, v, t, EscapeState.initial(p.n))
+    out = _step(p, q, v, t, EscapeState.initial(p.n), disturbance)
     steps += 1
     while True:
         if t >= next_sample - eps:
@@ -303,16 +337,18 @@ def simulate(
             next_sample += period
             if progress is not None:
                 progress(t, float(np.linalg.norm(q[lead] - target)))
-        clear, sep = minima.add(p, out, q)
+        clear, sep = minima.add(p, out, q, truth)
         if not assembly.assembled:
             break
         d = q[lead] - target
         dist2 = float(d @ d)
         in_place_now = False
         if dist2 <= goal_r2:
-            now = arrival(p, q, v)
+            # judged on what the swarm knows, its estimates (as the companions do on the stack)
+            q_e, v_e = (q, v) if disturbance is None else disturbance.seen(q, v)
+            now = arrival(p, q_e, v_e)
             in_place_now = now.arrived
-            if window.add(t, now, v).all():
+            if window.add(t, now, v_e).all():
                 arrived_since = t - mission.tolerances.settle_s  # when that window began
                 stop = "arrived"
                 break
@@ -337,7 +373,7 @@ def simulate(
             break
         if t >= sim.t_max_s - eps:
             break
-        q, v, t, out, n = _advance(p, q, v, t, out, clear, sep, mission)
+        q, v, t, out, n = _advance(p, q, v, t, out, clear, sep, mission, disturbance)
         steps += n
     if rec.t[-1] < t - eps:
         rec.add(t, q, v, out)

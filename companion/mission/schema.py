@@ -313,6 +313,8 @@ class Sim(_Model):
     # escape.progress_min_m for this long: stop "stalled", whatever escapes are left
     give_up_s: Annotated[float, Strict(), Field(gt=0, le=86_400)] = 90.0
     faults: Faults = Faults()
+    # the ideal simulator's wind and drift noise (companion/core/disturbance.py)
+    seed: Annotated[int, Strict(), Field(ge=0, le=2**32 - 1)] = 0
 
 
 class Mission(_Model):

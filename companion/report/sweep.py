@@ -113,7 +113,14 @@ def scenario(doc: dict[str, Any], field: Field, density: float, seed: int) -> di
             "min_gap_m": field.min_gap_m,
         }
     d["obstacles"] = obstacles
-    return d
+    return with_seed(d, seed)
+
+
+def with_seed(doc: dict[str, Any], seed: int) -> dict[str, Any]:
+    """``doc`` with ``sim.seed`` (the wind and drift noise) set to ``seed``."""
+    sim = doc.get("sim")
+    doc["sim"] = {**(sim if isinstance(sim, dict) else {}), "seed": seed}
+    return doc
 
 
 def apply_overrides(doc: dict[str, Any], items: Sequence[str]) -> dict[str, Any]:
@@ -183,15 +190,20 @@ def jobs(
 
 
 def family_jobs(
-    doc: dict[str, Any], families: Sequence[str], escapes: Sequence[str], source: str
+    doc: dict[str, Any],
+    families: Sequence[str],
+    escapes: Sequence[str],
+    source: str,
+    seed: int = 0,
 ) -> list[Job]:
     """Every scenario of ``families`` (companion.report.families) with the settings of the
-    mission document ``doc``, each escape method, family-major."""
+    mission document ``doc``, each escape method, family-major; ``seed`` draws the wind and
+    drift noise."""
     from companion.report.families import mission_doc, scenarios
 
     out = []
     for sc in scenarios(list(families)):
-        d = mission_doc(sc, doc)
+        d = with_seed(mission_doc(sc, doc), seed)
         for esc in escapes:
             where = f"{source} [family {sc.family}, scenario {sc.name}]"
             out.append(Job(d, where, None, 0, esc, sc.family, sc.name))

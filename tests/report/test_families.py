@@ -109,3 +109,22 @@ def test_no_family_asked_is_no_family_run(tmp_path: Path) -> None:
     assert scenarios([]) == [] and len(scenarios()) == sum(
         len(list(g())) for g in FAMILIES.values()
     )
+
+
+def test_sweep_wind_and_drift_options_reach_every_run(tmp_path: Path) -> None:
+    src = str(small_mission(tmp_path))
+    common = ("--density", "0.01", "--seeds", "1", "--escape", "rotating", "--no-plots")
+    calm = iapf(src, *common, "--out", str(tmp_path / "calm"))
+    gusty = iapf(src, *common, "--wind-m-s", "6", "--gust-m-s", "2", "--pos-drift-m", "0.5",
+                 "--out", str(tmp_path / "gusty"))  # fmt: skip
+    assert calm.returncode == 0 and gusty.returncode == 0, calm.stderr + gusty.stderr
+    meta = json.loads((tmp_path / "gusty" / "sweep.json").read_text())
+    assert meta["overrides"] == [
+        "sim.faults.wind_m_s=6.0",
+        "sim.faults.gust_m_s=2.0",
+        "sim.faults.pos_drift_m=0.5",
+    ]
+    (a,) = json.loads((tmp_path / "calm" / "sweep.json").read_text())["runs"]
+    (b,) = meta["runs"]
+    assert b["error"] is None and b["collisions"] == 0
+    assert a["max_tracking_error_m"] != b["max_tracking_error_m"]  # the gusts moved them
