@@ -23,7 +23,7 @@ from companion.core.forces import (
     mission_repulsion,
     saturate,
 )
-from companion.core.guide import guide_step
+from companion.core.guide import Planner, guide_step
 from companion.core.types import (
     BoolArray,
     ControlOutput,
@@ -159,8 +159,10 @@ def control_step(
     t_s: float,
     escape: EscapeState,
     present: BoolArray | None = None,
+    planner: Planner | None = None,
 ) -> ControlOutput:
-    """Evaluate eq. 17 at time ``t_s`` for every present vehicle.
+    """Evaluate eq. 17 at time ``t_s`` for every present vehicle; ``planner`` plans the
+    leader's guide (default at once, companion.core.guide.plan).
 
     q, v: (N, 3) ENU positions [m] and velocities [m/s]; present: (N,) bool (default all).
     u = sat(F_a + sum F_r + sum F_ij + F_e - k_d (v_i - v_L), a_max) for followers,
@@ -174,7 +176,7 @@ def control_step(
     goal = goals(p, q, pres)
     guide = None
     if p.escape.enabled and p.escape.guide and pres[p.leader]:
-        guide = guide_step(p, q[p.leader], t_s, escape.guide_m, escape.guide_planned_s)
+        guide = guide_step(p, q[p.leader], t_s, escape.guide_m, escape.guide_planned_s, planner)
         pull = goal.copy()
         pull[p.leader] = guide[0]
         f_a = attraction(q, pull, p.k_t, p.d_star_m)

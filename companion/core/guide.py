@@ -19,6 +19,8 @@ the followers keep their slots (DESIGN.md section 3).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from companion.core.shortest import segment_blocked, shortest_path
@@ -75,14 +77,26 @@ def plan(p: ControlParams, q: FloatArray) -> FloatArray:
     return sp.points_m
 
 
+# plans a guide from the leader's position; None: not yet (a planner off the control loop)
+Planner = Callable[[ControlParams, FloatArray], FloatArray | None]
+
+
 def guide_step(
-    p: ControlParams, q: FloatArray, t_s: float, path: FloatArray, planned_s: float
+    p: ControlParams,
+    q: FloatArray,
+    t_s: float,
+    path: FloatArray,
+    planned_s: float,
+    planner: Planner | None = None,
 ) -> tuple[FloatArray, FloatArray, float]:
     """(the point the leader at ``q`` (3,) is pulled to, the guide, when it was planned [s]):
     ``path`` (K, 3) is kept unless the leader is off it or cannot see its pull point (see the
-    module docstring); an empty ``path`` is planned at once."""
+    module docstring); an empty ``path`` is planned at once. ``planner`` (default ``plan``,
+    at once) may answer None, still planning: the old guide is followed meanwhile, without
+    one the pull is the target's own."""
     ep = p.escape
     grown = p.radii_m + p.vehicle_radius_m
+    point = corner = None
     if path.shape[0] >= 2:
         point, corner, off = carrot(path, q, ep.guide_lookahead_m)
         if not segment_blocked(q, point, p.centers_m, grown):
@@ -93,6 +107,11 @@ def guide_step(
         ):
             # the pull point is round a corner: the corner (the end of this leg) instead
             return corner, path, planned_s
-    path = plan(p, q)
-    point, _, _ = carrot(path, q, ep.guide_lookahead_m)
-    return point, path, t_s
+    new = plan(p, q) if planner is None else planner(p, q)
+    if new is None:
+        if point is None or corner is None:
+            return np.asarray(p.target_m, dtype=float).copy(), path, planned_s
+        visible = not segment_blocked(q, point, p.centers_m, grown)
+        return (point if visible else corner), path, planned_s
+    point, _, _ = carrot(new, q, ep.guide_lookahead_m)
+    return point, new, t_s

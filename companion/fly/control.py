@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
 from collections import deque
 from dataclasses import dataclass
 from typing import Literal
@@ -11,6 +12,7 @@ import numpy as np
 
 from companion.core.control import control_step
 from companion.core.forces import limit_velocity, saturate
+from companion.core.guide import plan
 from companion.core.params import GUIDE_FLOOR_M, with_extra_balls
 from companion.core.types import BoolArray, ControlParams, EscapeState, FloatArray
 
@@ -122,6 +124,48 @@ def ground_floor(p: ControlParams, start_z_m: list[float]) -> tuple[FloatArray, 
     return np.array([-np.inf, -np.inf, floor]), np.full(3, np.inf)
 
 
+class BackgroundPlanner:
+    """Plans the leader's guide (companion.core.guide.plan) off the control loop: the search
+    takes 10-50 ms among tens of balls but seconds among hundreds, and a tick that long would
+    stop the setpoint stream (PX4 leaves OFFBOARD after COM_OF_LOSS_T, 1 s). A call starts a
+    plan in a daemon thread and waits ``wait_s`` for it (the common case: the answer in the
+    same tick, as the simulator's); later calls take the result once it is there, None until
+    then (the guide keeps its old path meanwhile). A daemon thread: a plan still running
+    does not hold up the exit after Ctrl-C."""
+
+    def __init__(self, wait_s: float = 0.02) -> None:
+        self.wait_s = wait_s
+        self._done = threading.Event()
+        self._busy = False
+        self._result: FloatArray | None = None
+        self.plans = 0  # finished
+        self.late = 0  # answered after the tick that asked
+
+    def __call__(self, params: ControlParams, q: FloatArray) -> FloatArray | None:
+        wait = 0.0
+        if not self._busy:
+            self._busy, wait = True, self.wait_s
+            self._done.clear()
+            threading.Thread(
+                target=self._work, args=(params, q.copy()), name="guide-plan", daemon=True
+            ).start()
+        if not self._done.wait(wait):
+            return None
+        self._busy = False
+        self.plans += 1
+        self.late += int(wait == 0.0)
+        out, self._result = self._result, None
+        return out
+
+    def _work(self, params: ControlParams, q: FloatArray) -> None:
+        try:
+            self._result = plan(params, q)
+        except Exception:  # a guide is only a pull point: the straight line will do
+            self._result = np.stack([q, np.asarray(params.target_m, dtype=float)])
+        finally:
+            self._done.set()
+
+
 def _unguided(params: ControlParams) -> ControlParams:
     """``params`` without the leader's guide (companion.core.guide)."""
     if not params.escape.guide:
@@ -161,6 +205,7 @@ class Controller:
         # not depend on it, and the assembly (to the start) and a stop (to where the leader
         # can brake) have no target to be guided to, so they skip its path search
         self._law = params if self.is_leader else _unguided(params)
+        self.planner = BackgroundPlanner() if self.is_leader and params.escape.guide else None
         self._assemble_params = dataclasses.replace(
             _unguided(params), target_m=np.asarray(start_m, dtype=float)
         )
@@ -330,7 +375,7 @@ class Controller:
                 esc = esc.with_leader_axis(p.leader, leader_axis[0], leader_axis[1])
             qs, vs = world.q_m.copy(), world.v_m_s.copy()
             qs[i], vs[i] = q_r, v_r
-            out = control_step(params, qs, vs, world.t_s, esc, world.present)
+            out = control_step(params, qs, vs, world.t_s, esc, world.present, self.planner)
             if mode in ("go", "stop"):
                 self.escape = out.escape
             u = out.u[i]

@@ -197,3 +197,38 @@ def test_stop_brings_a_closing_formation_to_rest_apart() -> None:
     assert np.linalg.norm(v, axis=1).max() < m.tolerances.goal_speed_m_s, "all at rest"
     assert cs[0].stop_point is not None and np.allclose(cs[0].stop_point, stop)
     assert np.linalg.norm(q[0] - stop) < 2.0, "the leader stops where it could"
+
+
+def test_the_leaders_guide_is_planned_off_the_control_loop(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A plan that takes long (hundreds of balls) does not hold up the tick: the leader is
+    pulled at the target until the guide arrives, then along it; followers never plan."""
+    import threading
+
+    from companion.fly import control as fly_control
+
+    release = threading.Event()
+    calls = []
+    real_plan = fly_control.plan
+
+    def slow_plan(params, q):  # type: ignore[no-untyped-def]
+        calls.append(q.copy())
+        release.wait(30.0)
+        return real_plan(params, q)
+
+    monkeypatch.setattr(fly_control, "plan", slow_plan)
+    m, p, q, leader = setup(0)
+    assert p.escape.guide and leader.planner is not None
+    present = np.ones(p.n, dtype=bool)
+    v = np.zeros_like(q)
+    leader.step(world(0.0, q, v, present), "go")
+    assert len(calls) == 1 and leader.escape.guide_m.shape[0] == 0  # still planning
+    leader.step(world(0.04, q, v, present), "go")
+    assert len(calls) == 1  # one plan at a time
+    release.set()
+    assert leader.planner._done.wait(30.0)  # the plan finishes (whatever the machine's load)
+    leader.step(world(0.08, q, v, present), "go")
+    assert leader.escape.guide_m.shape[0] >= 2 and leader.planner.late == 1
+    follower = Controller(p, 1, start_m=q[p.leader], geofence=None)
+    assert follower.planner is None
+    follower.step(world(0.0, q, v, present), "go")
+    assert len(calls) == 1

@@ -114,3 +114,23 @@ def test_a_guided_leader_flies_round_a_cup_instead_of_into_it() -> None:
     assert sp is not None
     assert length[True] / sp.length_m < 1.05
     assert length[False] / sp.length_m > 1.2  # into the cup and out again
+
+
+def test_while_the_planner_is_busy_the_old_guide_or_the_target_pulls() -> None:
+    from companion.core.guide import guide_step
+
+    m = make_mission(escape={"method": "rotating", "guide": True})
+    p = control_params(m)
+    q = np.array(m.vehicles[0].start_m, dtype=float)
+    busy = lambda params, at: None  # noqa: E731  (a planner that has no answer yet)
+    point, path, planned = guide_step(p, q, 0.0, np.zeros((0, 3)), -np.inf, busy)
+    np.testing.assert_allclose(point, p.target_m)  # no guide yet: the target's own pull
+    assert path.shape[0] == 0 and planned == -np.inf
+    old = plan(p, q)
+    off = q + np.array([0.0, 0.0, 15.0])  # 15 m off the guide: it would be planned again
+    point, path, planned = guide_step(p, off, 10.0, old, 0.0, busy)
+    assert path is old and planned == 0.0  # kept, with its pull point, until the answer
+    np.testing.assert_allclose(point, carrot(old, off, p.escape.guide_lookahead_m)[0])
+    new = plan(p, off)
+    point, path, planned = guide_step(p, off, 10.0, old, 0.0, lambda params, at: new)
+    assert path is new and planned == 10.0
