@@ -19,8 +19,11 @@ from companion.errors import MalformedMessage
 VERSION = 1
 MAX_PAYLOAD = 4096  # bytes; a signed state is about 450
 MAX_DEPTH = 3  # our messages nest an object holding arrays: depth 2
-# a JSON string (skipped whole, so brackets inside it do not count) or one bracket
-_TOKENS = re.compile(rb'"(?:[^"\\]|\\.)*"|[\[\]{}]')
+# a JSON string (cut out whole, so brackets inside it do not count); every other byte but
+# the brackets is dropped after it
+_STRINGS = re.compile(rb'"(?:[^"\\]|\\.)*"')
+_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
+_OPENING = frozenset(b"[{")
 Vec3 = tuple[float, float, float]
 Command = Literal["abort", "hold", "land", "rtl", "resume"]
 COMMANDS: tuple[Command, ...] = ("abort", "hold", "land", "rtl", "resume")
@@ -175,17 +178,19 @@ def command_body(m: CommandMsg) -> dict[str, Any]:
 
 def nesting_depth(payload: bytes, limit: int) -> int:
     """How deep ``payload``'s brackets nest outside JSON strings, counting stops past ``limit``
-    (a linear scan done by the regex engine: no recursion, whatever the input)."""
+    (linear scans: the strings cut out and everything but the brackets dropped in C, then a
+    loop over the few brackets left; no recursion, whatever the input). Every state a
+    companion receives goes through here: scanning its tokens in Python (every key a string)
+    was 5 % of a leader's CPU with 30 vehicles."""
     depth = deepest = 0
-    for m in _TOKENS.finditer(payload):
-        c = m.group()
-        if c in (b"[", b"{"):
+    for c in _STRINGS.sub(b"", payload).translate(None, _NOT_BRACKETS):
+        if c in _OPENING:
             depth += 1
             if depth > deepest:
                 deepest = depth
                 if deepest > limit:
                     break
-        elif c in (b"]", b"}"):
+        else:
             depth -= 1
     return deepest
 
