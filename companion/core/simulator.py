@@ -84,6 +84,9 @@ class SimResult:
                          from the graph neighbours)
     contacts:            times two vehicles came closer than ``min_separation_m`` after the go
     assembly:            the assembly before the go
+    truth_q_m:           with estimate drift (sim.faults.pos_drift_m): the true positions at
+                         the trajectory's samples (T, N, 3) [m]; the trajectory then holds the
+                         estimates, what the companions log on the stack. None without drift
     """
 
     trajectory: Trajectory
@@ -98,6 +101,7 @@ class SimResult:
     min_separation_m: float
     contacts: int
     assembly: Assembly
+    truth_q_m: FloatArray | None = None
 
 
 def substeps(
@@ -239,6 +243,13 @@ def _advance(
     return q, v, t, out, steps + 1
 
 
+def _logged(
+    q: FloatArray, v: FloatArray, dist: Disturbance | None
+) -> tuple[FloatArray, FloatArray]:
+    """What a companion logs: its estimate of the state."""
+    return (q, v) if dist is None else dist.seen(q, v)
+
+
 def _step(
     p: ControlParams,
     q: FloatArray,
@@ -314,6 +325,7 @@ def simulate(
     q, v, _, assembly, steps = assemble(p, mission, q, v, disturbance)
     t = 0.0
     rec = _Recorder()
+    true_q: list[FloatArray] = []
     period = 1.0 / sim.sample_hz
     next_sample = 0.0
     arrived_since: float | None = None
@@ -333,7 +345,9 @@ def simulate(
     steps += 1
     while True:
         if t >= next_sample - eps:
-            rec.add(t, q, v, out)
+            rec.add(t, *_logged(q, v, disturbance), out)
+            if truth:
+                true_q.append(q)
             next_sample += period
             if progress is not None:
                 progress(t, float(np.linalg.norm(q[lead] - target)))
@@ -376,7 +390,9 @@ def simulate(
         q, v, t, out, n = _advance(p, q, v, t, out, clear, sep, mission, disturbance)
         steps += n
     if rec.t[-1] < t - eps:
-        rec.add(t, q, v, out)
+        rec.add(t, *_logged(q, v, disturbance), out)
+        if truth:
+            true_q.append(q)
     reached = stop == "arrived"
     return SimResult(
         trajectory=rec.trajectory(p, mission.vehicle_ids),
@@ -391,4 +407,5 @@ def simulate(
         min_separation_m=minima.separation,
         contacts=minima.contacts,
         assembly=assembly,
+        truth_q_m=np.stack(true_q) if truth else None,
     )

@@ -48,9 +48,13 @@ def test_gusts_move_the_vehicles_by_their_seed() -> None:
     assert float(np.abs(a.trajectory.q_m[:n] - calm.trajectory.q_m[:n]).max()) > 0.1
 
 
-def test_with_drift_the_separation_and_clearance_are_the_truths() -> None:
+def test_with_drift_the_log_is_the_estimate_and_the_separation_the_truths() -> None:
     r = _run(3, pos_drift_m=1.5)
-    q = r.trajectory.q_m  # the true positions, sampled
+    assert _run().truth_q_m is None and r.truth_q_m is not None
+    q = r.truth_q_m  # the true positions, sampled
+    assert q.shape == r.trajectory.q_m.shape
+    off = np.linalg.norm(r.trajectory.q_m - q, axis=-1)  # the log holds the estimates
+    assert 0.1 < float(off.mean()) < 4.0 * 1.5
     pairs = [
         float(np.linalg.norm(q[:, i] - q[:, j], axis=-1).min())
         for i in range(q.shape[1])
