@@ -28,6 +28,8 @@ from companion.errors import (
 )
 from companion.fly.clocks import ClockOffsets
 from companion.fly.control import (
+    GUIDE_WAIT_LOCKSTEP_S,
+    GUIDE_WAIT_S,
     Balls,
     Controller,
     Mode,
@@ -307,6 +309,7 @@ class Companion:
             start_m=self._leader_start,
             geofence=self._fence,
             shaping=shaping,
+            guide_wait_s=GUIDE_WAIT_LOCKSTEP_S if self.cfg.lockstep else GUIDE_WAIT_S,
         )
 
     async def _adopt_limits(self, link: VehicleLink) -> None:

@@ -124,6 +124,14 @@ def ground_floor(p: ControlParams, start_z_m: list[float]) -> tuple[FloatArray, 
     return np.array([-np.inf, -np.inf, floor]), np.full(3, np.inf)
 
 
+# how long a tick waits for the guide's plan [wall s]: on a real autopilot's clock a tick must
+# not stall the setpoint stream; in lockstep the emulator's clock waits for the answer (up to
+# its --lockstep-wait-s, 2 s), so the tick waits too and the flight does not depend on how busy
+# the machine is (a plan of tens of balls takes tens of ms, whatever the load, well inside)
+GUIDE_WAIT_S = 0.02
+GUIDE_WAIT_LOCKSTEP_S = 1.0
+
+
 class BackgroundPlanner:
     """Plans the leader's guide (companion.core.guide.plan) off the control loop: the search
     takes 10-50 ms among tens of balls but seconds among hundreds, and a tick that long would
@@ -133,7 +141,7 @@ class BackgroundPlanner:
     then (the guide keeps its old path meanwhile). A daemon thread: a plan still running
     does not hold up the exit after Ctrl-C."""
 
-    def __init__(self, wait_s: float = 0.02) -> None:
+    def __init__(self, wait_s: float = GUIDE_WAIT_S) -> None:
         self.wait_s = wait_s
         self._done = threading.Event()
         self._busy = False
@@ -197,6 +205,7 @@ class Controller:
         position_gain: float = 1.0,
         hold_gain: float = 1.0,
         shaping: Shaping | None = None,
+        guide_wait_s: float = GUIDE_WAIT_S,
     ) -> None:
         self.p = params
         self.i = index
@@ -205,7 +214,9 @@ class Controller:
         # not depend on it, and the assembly (to the start) and a stop (to where the leader
         # can brake) have no target to be guided to, so they skip its path search
         self._law = params if self.is_leader else _unguided(params)
-        self.planner = BackgroundPlanner() if self.is_leader and params.escape.guide else None
+        self.planner = (
+            BackgroundPlanner(guide_wait_s) if self.is_leader and params.escape.guide else None
+        )
         self._assemble_params = dataclasses.replace(
             _unguided(params), target_m=np.asarray(start_m, dtype=float)
         )
