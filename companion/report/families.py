@@ -30,6 +30,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from companion.report.sweep import Field
+
 if TYPE_CHECKING:
     from companion.mission import Mission
 
@@ -225,6 +227,18 @@ def _lattice(rows: int) -> tuple[dict[str, Any], ...]:
 def _swarm() -> Iterator[Scenario]:
     """Other formations on the collinear trap and in a random field: 3, 10, abreast, stacked."""
     t = (TARGET_X, 0.0, CRUISE_Z)
+
+    def field(end_x: float) -> dict[str, Any]:
+        """40 balls of 3-8 m (seed 5) from x = 30 to ``end_x``."""
+        return {
+            "count": 40,
+            "region_min_m": [30.0, -25.0, 8.0],
+            "region_max_m": [end_x, 25.0, 32.0],
+            "radius_range_m": [3.0, 8.0],
+            "seed": 5,
+            "min_gap_m": 6.0,
+        }
+
     ball = (((100.0, 0.0, CRUISE_Z), 10.0),)
     three = (
         {"vehicle": "F1", "distance_m": 10.0, "bearing_deg": 30.0},
@@ -246,28 +260,14 @@ def _swarm() -> Iterator[Scenario]:
         "swarm",
         "ten_random_n40",
         t,
-        random={  # ends at x = 150: the lattice's final slots (x >= 174) stay clear
-            "count": 40,
-            "region_min_m": [30.0, -25.0, 8.0],
-            "region_max_m": [150.0, 25.0, 32.0],
-            "radius_range_m": [3.0, 8.0],
-            "seed": 5,
-            "min_gap_m": 6.0,
-        },
+        random=field(150.0),  # ends at x = 150: the lattice's final slots (x >= 174) stay clear
         slots=_lattice(3),
     )
     yield Scenario(  # the field reaches the target area: final slots 4.1 m from a ball
         "swarm",
         "ten_random_n40_to_goal",
         t,
-        random={
-            "count": 40,
-            "region_min_m": [30.0, -25.0, 8.0],
-            "region_max_m": [175.0, 25.0, 32.0],
-            "radius_range_m": [3.0, 8.0],
-            "seed": 5,
-            "min_gap_m": 6.0,
-        },
+        random=field(175.0),
         slots=_lattice(3),
     )
 
@@ -339,10 +339,9 @@ def _large() -> Iterator[Scenario]:
     wall = tuple(((100.0, y, CRUISE_Z), 6.0) for y in (-20.0, -10.0, 0.0, 10.0, 20.0))
     yield Scenario("large", "twenty_wall_5", t, wall, slots=lattice)
     lo, hi = (40.0, -30.0, 6.0), (150.0, 30.0, 34.0)  # ends 24 m before the last row's slots
-    volume = (hi[0] - lo[0]) * (hi[1] - lo[1]) * (hi[2] - lo[2])
-    mean_r3 = (8.0**4 - 3.0**4) / (4.0 * (8.0 - 3.0))  # radii uniform in [3, 8] m
+    box = Field(lo, hi, (3.0, 8.0), 6.0)
     for density in (0.05, 0.12):
-        count = round(density * volume / (4.0 / 3.0 * math.pi * mean_r3))
+        count = box.count_for(density)
         for seed in (1, 2):
             yield Scenario(
                 "large",
