@@ -11,7 +11,11 @@ The same processes as the emulator's (sim_bridge/faults.py), on the ideal vehicl
   moves the vehicle until it is rejected;
 - drift: the estimate the law sees (positions and velocities) is off by a smooth error, a
   Gauss-Markov velocity error (5 s) that the position error integrates and forgets over 30 s,
-  1 sigma ``pos_drift_m`` in position. The verdict is on the true positions.
+  1 sigma ``pos_drift_m`` in position. The arrival is judged and the trajectory logged on the
+  estimates, as the companions do on the stack; collisions are the true positions'.
+
+The Gauss-Markov step is the emulator's own (sim_bridge/faults.py), written again here: the
+companion package and the emulator do not import each other.
 """
 
 from __future__ import annotations
