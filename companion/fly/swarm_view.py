@@ -44,6 +44,8 @@ ENDED_PHASES = frozenset({"failed", "hold", "land", "rtl", "done"})
 START_H_ACC_FACTOR = 2.0
 #: a follower's in-slot flag is taken from its state when that is at most this old (our clock)
 FLAG_STATE_AGE_S = 1.0
+#: a silent vehicle is a ball where it is predicted now and at these times ahead [s]
+LOST_LOOKAHEAD_S = (0.0, 0.5, 1.0, 1.5)
 #: the detail of a vehicle that ended its start-up because another did: every vehicle then
 #: names the one whose start-up failed first, whichever of the two statuses it saw first
 _CHAINED = re.compile(r"^refused to start: (\S+ ended its start-up \(.*\))$")
@@ -429,15 +431,19 @@ class SwarmView:
                     ),
                 )
                 self.lost_tracks[vid] = track
-            centre, radius = lost_ball(
-                track[1],
-                min(ages[vid], 1e3),
-                vehicle_radius_m=self.mission.limits.vehicle_radius_m,
-                growth_m_s=self.lost_growth_m_s,
-                radius_max_m=self.lost_radius_max_m,
-            )
-            centers.append(centre)
-            radii.append(radius)
+            # where it is and where it will be over the next LOST_LOOKAHEAD_S: a vehicle
+            # that turns back (PX4's RTL) comes head-on, faster than a ball that is only
+            # where it is now can push anyone aside (SITL: F2 once came within 1.9 m)
+            for ahead in LOST_LOOKAHEAD_S:
+                centre, radius = lost_ball(
+                    track[1],
+                    min(ages[vid], 1e3) + ahead,
+                    vehicle_radius_m=self.mission.limits.vehicle_radius_m,
+                    growth_m_s=self.lost_growth_m_s,
+                    radius_max_m=self.lost_radius_max_m,
+                )
+                centers.append(centre)
+                radii.append(radius)
         if not centers:
             return None
         return np.asarray(centers), np.round(np.asarray(radii), 1)

@@ -11,7 +11,7 @@ import numpy as np
 
 from companion.core.params import control_params
 from companion.fly.clocks import ClockOffsets
-from companion.fly.swarm_view import SwarmView
+from companion.fly.swarm_view import LOST_LOOKAHEAD_S, SwarmView
 from companion.mission import load_mission
 from companion.swarm.codec import StateMsg, StatusMsg
 
@@ -124,8 +124,14 @@ def test_a_silent_airborne_neighbour_is_a_ball_where_its_autopilot_takes_it() ->
     balls = v.silent_balls(bus, 103.0, p, "px4")
     assert balls is not None
     centres, radii = balls
-    assert centres.shape == (1, 3) and centres[0][0] > 10.0, "coasted on from where it was"
+    assert centres.shape == (len(LOST_LOOKAHEAD_S), 3), "now, and where it will be"
+    assert centres[0][0] > 10.0, "coasted on from where it was"
+    track = v.lost_tracks["L"][1]
+    assert np.allclose(centres, [track.at(3.0 + a) for a in LOST_LOOKAHEAD_S]), "along its track"
+    home = np.asarray(MISSION.vehicles[0].start_m)
+    assert np.linalg.norm(centres[-1] - home) < np.linalg.norm(centres[0] - home), "RTL: coming back"
     assert radii[0] > MISSION.limits.vehicle_radius_m
+    assert (np.diff(radii) >= 0.0).all(), "the further ahead, the less certain"
     bus.connected = False
     assert v.silent_balls(bus, 103.0, p, "px4") is None, "our own outage: nobody is known lost"
     assert np.isfinite(centres).all()

@@ -346,7 +346,9 @@ async def test_a_killed_arducopter_follower_is_flown_round_by_the_one_behind(
     for GUID_TIMEOUT (3 s), then brakes and hovers in GUIDED. Measured (3 flights): killed at
     x = -2.8 m and 2.8 m/s, it sped up to 3.9 m/s and stopped 14.7-15.0 m further on, 5.5 s
     after the kill; the leader, held back by the formation, came within 3.05 / 2.81 / 2.41 m
-    of it, F2 within 6.5-6.8 m while flying round it. Wall time about 100 s."""
+    of it, F2 within 6.5-6.8 m while flying round it; since the others see the silent vehicle
+    where it will be over the next 1.5 s too (fly/swarm_view.LOST_LOOKAHEAD_S), the leader
+    6.86 m and F2 7.95 m (2 flights). Wall time about 100 s."""
     base = 6
     port = sitl.ARDUCOPTER_TCP_BASE + 10 * (base + KILLED_INDEX) + ARDUCOPTER_SERIAL2_OFFSET
     await twice_if_the_simulator_fails(
@@ -363,8 +365,10 @@ async def test_a_killed_px4_follower_is_avoided_by_the_others(
 ) -> None:
     """PX4 brakes after COM_OF_LOSS_T (1 s; coast 4.3-5.9 m), then its offboard-loss action
     (RTL here) flies F1 back at 10 m to its home, 8 m behind its start, through where F2
-    flies. Measured (2 flights): F2 came within 3.09 / 5.55 m of it, 5.7-6.8 s after the
-    kill, while going round where F1 had stopped. Wall time 60-80 s."""
+    flies. Measured (4 flights): F2 came within 3.09 / 5.55 / 3.68 m of it, 4.9-6.8 s after
+    the kill, while going round where F1 had stopped, once 1.88 m as F1 flew back at it; seeing
+    it where it will be over the next 1.5 s as well: 7.35 / 7.55 m (2 flights). Wall time
+    60-80 s."""
     base = 6
     port = PX4_GCS_LOCAL_BASE + base + KILLED_INDEX
     await twice_if_the_simulator_fails(
