@@ -348,7 +348,7 @@ async def test_a_killed_arducopter_follower_is_flown_round_by_the_one_behind(
     after the kill; the leader, held back by the formation, came within 3.05 / 2.81 / 2.41 m
     of it, F2 within 6.5-6.8 m while flying round it; since the others see the silent vehicle
     where it will be over the next 1.5 s too (fly/swarm_view.LOST_LOOKAHEAD_S), the leader
-    6.86 m and F2 7.95 m (2 flights). Wall time about 100 s."""
+    6.69 / 6.86 m and F2 7.99 / 7.95 m (2 flights). Wall time about 100 s."""
     base = 6
     port = sitl.ARDUCOPTER_TCP_BASE + 10 * (base + KILLED_INDEX) + ARDUCOPTER_SERIAL2_OFFSET
     await twice_if_the_simulator_fails(
