@@ -150,9 +150,10 @@ def inside_polygon(poly_ne: F64, north: float, east: float) -> bool:
     """Whether (north, east) lies inside the polygon (K, 2) of (north, east) vertices [m]
     (even-odd ray casting; a point on an edge may fall either way)."""
     inside = False
-    k = len(poly_ne)
+    pts = poly_ne.tolist()  # Python floats: the loop runs per vehicle per physics step
+    k = len(pts)
     for a in range(k):
-        (n0, e0), (n1, e1) = poly_ne[a], poly_ne[(a + 1) % k]
+        (n0, e0), (n1, e1) = pts[a], pts[(a + 1) % k]
         if (e0 > east) != (e1 > east):
             n_cross = n0 + (east - e0) * (n1 - n0) / (e1 - e0)
             if north < n_cross:

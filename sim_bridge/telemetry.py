@@ -467,6 +467,9 @@ NEEDS_GEODETIC = frozenset(
 STREAM_IDS: tuple[int, ...] = tuple(k for k in BUILDERS if k != M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
 STREAM_COLUMN: dict[int, int] = {m: j for j, m in enumerate(STREAM_IDS)}
 GEODETIC_COLUMNS = np.array([STREAM_COLUMN[m] for m in NEEDS_GEODETIC])
+# the same as a mask over the stream columns: one lookup per emission, not a set test
+_GEODETIC_MASK = np.zeros(max(STREAM_COLUMN.values()) + 1, dtype=bool)
+_GEODETIC_MASK[GEODETIC_COLUMNS] = True
 
 
 #: A deadline this close after a physics step counts as due at it [s] (rounding of the sums).
@@ -531,7 +534,7 @@ class Schedule:
         return rows, cols
 
     def needs_geodetic(self, cols: np.ndarray) -> bool:
-        return bool(np.isin(cols, GEODETIC_COLUMNS).any())
+        return bool(_GEODETIC_MASK[cols].any())
 
     def next_deadline(self) -> float:
         """Earliest deadline of any stream (cached until the table changes)."""

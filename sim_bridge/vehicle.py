@@ -675,7 +675,9 @@ class Vehicle:
         ph, i = self.phys, self.i
         ph.pos_sp[i] = sp.pos
         ph.vel_sp[i] = sp.vel
-        ph.acc_sp[i] = np.nan_to_num(sp.acc)
+        acc = ph.acc_sp[i]
+        acc[:] = sp.acc
+        acc[np.isnan(acc)] = 0.0  # not commanded
         ph.yaw_sp[i] = sp.yaw
         ph.yaw_rate_sp[i] = sp.yaw_rate
 

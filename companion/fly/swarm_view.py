@@ -127,6 +127,8 @@ class SwarmView:
         self.in_slot = False
         self.obstructed = False  # follower: settled off an obstructed slot (published)
         self._window: SettleWindow | None = None  # in go: this vehicle's arrival over time
+        # (the control params, the same with the arrival margins): made once per params
+        self._arrival_params: tuple[ControlParams, ControlParams] | None = None
         self.arrived_since: float | None = None
         self.best_dist = float("inf")
         self.best_t = 0.0
@@ -251,11 +253,13 @@ class SwarmView:
             # measured states (the report's), not on the references; this view (neighbours a
             # message old and extrapolated) differs from the report's time-aligned logs by a
             # few centimetres, and the report keeps both (``arrival_on_logs``)
-            pa = dataclasses.replace(
-                params,
-                goal_radius_m=ARRIVAL_MARGIN * params.goal_radius_m,
-                slot_tolerance_m=ARRIVAL_MARGIN * params.slot_tolerance_m,
-            )
+            if self._arrival_params is None or self._arrival_params[0] is not params:
+                self._arrival_params = (params, dataclasses.replace(
+                    params,
+                    goal_radius_m=ARRIVAL_MARGIN * params.goal_radius_m,
+                    slot_tolerance_m=ARRIVAL_MARGIN * params.slot_tolerance_m,
+                ))  # fmt: skip
+            pa = self._arrival_params[1]
             if self._window is None:
                 self._window = SettleWindow(pa, self.tol.settle_s, rows=np.array([self.index]))
             if world.present[self.leader_index]:

@@ -123,6 +123,8 @@ class MavlinkLink:
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._params: dict[str, asyncio.Future[float]] = {}
         self._param_types: dict[str, int] = {}  # MAV_PARAM_TYPE of each PARAM_VALUE seen
+        # per parameter, the exchanges that timed out and whose PARAM_VALUE may still come
+        self._param_late: dict[str, int] = {}
         self._count: dict[str, int] = {"setpoints": 0, "statustext": 0, "step_answers": 0}
         self._gate = TelemetryGate()
         # TIMESYNC requests in flight: our ts1 -> the freshest telemetry's time_boot at sending
@@ -513,8 +515,9 @@ class MavlinkLink:
         before is read first there. A PARAM_VALUE lost on the way back is asked for again
         with PARAM_REQUEST_READ (the set is not sent twice when it took); a read that shows
         the old value means the set was lost, and it is sent again. Raises CommandRejected
-        when the autopilot answers the set twice with another value (it kept its own): one
-        such answer may be the late PARAM_VALUE of an earlier, timed-out read."""
+        when the autopilot answers the set twice with another value (it kept its own), not
+        counting as many such answers as earlier exchanges of that parameter timed out: those
+        may be their late PARAM_VALUEs (a busy autopilot answers every read, late)."""
         assert self._target is not None
         if self.flavour.name == "px4" and name not in self._param_types:
             await self.get_param(name)
@@ -537,6 +540,9 @@ class MavlinkLink:
                 if got is None or not same(got):
                     continue  # nothing came back, or the set never arrived: set again
             elif not same(got):
+                if self._param_late.get(name, 0) > 0:
+                    self._param_late[name] -= 1
+                    continue  # the late answer of an earlier, timed-out exchange: set again
                 kept += 1
                 if kept >= 2:
                     raise CommandRejected(
@@ -560,6 +566,7 @@ class MavlinkLink:
             async with self._timeout(self._cmd_timeout_s):
                 return await fut
         except TimeoutError:
+            self._param_late[name] = self._param_late.get(name, 0) + 1
             return None
         finally:
             self._params.pop(name, None)
@@ -644,6 +651,7 @@ class MavlinkLink:
             # not used by the companion: off on this link (-1), to save both ends' CPU
             mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: -1.0,
             mavlink.MAVLINK_MSG_ID_VFR_HUD: -1.0,
+            mavlink.MAVLINK_MSG_ID_ALTITUDE: -1.0,  # PX4 streams it at 10 Hz by default
         }
         for msg_id, hz in rates.items():
             interval_us = -1.0 if hz < 0 else 1e6 / hz
@@ -907,6 +915,8 @@ class MavlinkLink:
         fut = self._params.get(name)
         if fut is not None and not fut.done():
             fut.set_result(value)
+        elif self._param_late.get(name, 0) > 0:
+            self._param_late[name] -= 1  # a timed-out exchange's answer, between exchanges
 
     def _on_statustext(self, msg: Any, rx: float) -> None:
         self._count["statustext"] += 1

@@ -52,6 +52,28 @@ async def test_a_late_answer_to_an_earlier_read_does_not_refuse_the_set() -> Non
         await wait_until(lambda: ap.received["PARAM_SET"] == 2, 5.0, "the second PARAM_SET")
 
 
+async def test_the_late_answers_of_two_timed_out_reads_do_not_refuse_the_set() -> None:
+    # a busy autopilot (50 vehicles starting on one emulator) answers every read, late: both
+    # reads of the old value arrive after the set, each one as its answer
+    held: list[tuple[str, float]] = []
+
+    def script(msg: Any) -> list[tuple[str, float]]:
+        if msg.get_type() == "PARAM_REQUEST_READ" and ap.received["PARAM_REQUEST_READ"] <= 2:
+            held.extend(ap.answer(msg))
+            return []
+        if msg.get_type() == "PARAM_SET" and held:
+            return [held.pop()]  # each set is answered with one of the reads' old values
+        return ap.answer(msg)
+
+    async with connected(command_timeout_s=0.3, command_retries=4) as (link, ap):
+        ap.on_param = script
+        assert await link.get_param(NAME) == 2.5
+        assert ap.received["PARAM_REQUEST_READ"] == 3, "the first two reads timed out"
+        await link.set_param(NAME, 30.0)
+        assert ap.params[NAME] == 30.0
+        assert ap.received["PARAM_SET"] == 3, "set again after each late answer"
+
+
 async def test_a_set_answered_twice_with_the_old_value_is_refused() -> None:
     def refuse(msg: Any) -> list[tuple[str, float]]:
         name = msg.param_id.rstrip("\x00")
