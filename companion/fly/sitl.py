@@ -517,6 +517,21 @@ async def probe(
 # ---------------------------------------------------------------------------------------- fleet
 
 
+def child_preexec(nice: int = 0) -> Callable[[], None] | None:
+    """The preexec_fn of a child of ours: pdeathsig_preexec's, and ``nice`` added to its
+    niceness (a lower priority; any user may lower their own)."""
+    death = pdeathsig_preexec()
+    if nice == 0:
+        return death
+
+    def preexec() -> None:
+        if death is not None:
+            death()
+        os.nice(nice)
+
+    return preexec
+
+
 def pdeathsig_preexec() -> Callable[[], None] | None:
     """A preexec_fn asking the kernel to SIGTERM the child when its parent dies (Linux);
     a child whose parent is already gone by then (the race before prctl) exits at once."""

@@ -57,6 +57,8 @@ log = logging.getLogger(__name__)
 SimKind = Literal["emulator", "arducopter", "px4", "fleet"]
 RUN_RECORD = "run.json"  # in the run folder: how it was made, read back by `iapf report`
 MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was flown
+#: niceness added to the companions beside a free-running emulator (Child, run)
+COMPANION_NICE = 5
 EMULATOR_STATS = "emulator_stats.json"  # in the run folder: the emulator's clock and lockstep
 # in the run folder: the emulator's true positions (sim_bridge --truth-out; report.writer reads it)
 TRUTH = "truth.npz"
@@ -177,11 +179,18 @@ class Child:
     """One child process, its log file, and a READY wait on its stdout."""
 
     def __init__(
-        self, name: str, argv: list[str], log_path: Path, env: dict[str, str] | None = None
+        self,
+        name: str,
+        argv: list[str],
+        log_path: Path,
+        env: dict[str, str] | None = None,
+        *,
+        nice: int = 0,
     ) -> None:
         self.name = name
         self.argv = argv
         self.env = env
+        self.nice = nice  # added to its scheduling niceness (lower priority)
         self.log_path = log_path
         self.proc: asyncio.subprocess.Process | None = None
         self._log: IO[bytes] | None = None
@@ -199,7 +208,7 @@ class Child:
             start_new_session=True,  # Ctrl-C in the terminal goes to us; we stop the children
             # they die with us, even on SIGKILL: the kernel's parent-death signal, and their
             # own watch of their parent (PARENT_PID_ENV) where that is not available
-            preexec_fn=sitl.pdeathsig_preexec(),
+            preexec_fn=sitl.child_preexec(self.nice),
             env={**(self.env or os.environ), PARENT_PID_ENV: str(os.getpid())},
         )
         if wait_ready_s is not None:
@@ -521,7 +530,11 @@ class Supervisor:
                     *(["--gcs", opts.gcs] if opts.gcs else []),
                     *(["--lockstep"] if opts.lockstep else []),
                 ]  # fmt: skip
-                c = Child(vid, argv, vdirs[vid] / "companion.log", env=self._child_env)
+                # The emulator stands for autopilots with processors of their own: on its
+                # free-running clock a machine the companions saturate must slow them (missed
+                # ticks, counted), not the autopilots' clock it shares out as one process
+                nice = COMPANION_NICE if opts.sim == "emulator" and not opts.lockstep else 0
+                c = Child(vid, argv, vdirs[vid] / "companion.log", env=self._child_env, nice=nice)
                 await c.start(pumps, wait_ready_s=None)
                 companions.append(c)
             return await self._supervise(companions, broker_url, stop, t_start)

@@ -12,6 +12,7 @@ wall clock ``wall_s``, and acts on the answers; nothing here sleeps, sends or re
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from collections.abc import Iterable, Mapping
 from typing import Protocol
@@ -44,6 +45,9 @@ ENDED_PHASES = frozenset({"failed", "hold", "land", "rtl", "done"})
 START_H_ACC_FACTOR = 2.0
 #: a follower's in-slot flag is taken from its state when that is at most this old (our clock)
 FLAG_STATE_AGE_S = 1.0
+#: in go, a vehicle's arrival is judged this often [s] (its settle window's sample spacing;
+#: the rule runs on the whole swarm's view, a tenth of a follower's CPU when run every tick)
+JUDGE_PERIOD_S = 0.2
 #: a silent vehicle is a ball where it is predicted now and at these times ahead [s]
 LOST_LOOKAHEAD_S = (0.0, 0.5, 1.0, 1.5)
 #: the detail of a vehicle that ended its start-up because another did: every vehicle then
@@ -129,6 +133,7 @@ class SwarmView:
         self._window: SettleWindow | None = None  # in go: this vehicle's arrival over time
         # (the control params, the same with the arrival margins): made once per params
         self._arrival_params: tuple[ControlParams, ControlParams] | None = None
+        self._judged_at = -math.inf  # when the window last took a sample
         self.arrived_since: float | None = None
         self.best_dist = float("inf")
         self.best_t = 0.0
@@ -262,6 +267,9 @@ class SwarmView:
             pa = self._arrival_params[1]
             if self._window is None:
                 self._window = SettleWindow(pa, self.tol.settle_s, rows=np.array([self.index]))
+            elif now - self._judged_at < JUDGE_PERIOD_S:
+                return  # the window is sampled every JUDGE_PERIOD_S, not every tick
+            self._judged_at = now
             if world.present[self.leader_index]:
                 # over the last settle_s, as the simulator judges every vehicle (SettleWindow)
                 verdict = arrival(pa, world.q_m, world.v_m_s, world.present, self._window.rows)
