@@ -40,8 +40,8 @@ from companion.core.types import BoolArray, ControlParams, FloatArray, IntArray
 
 _BISECT = 24  # 2 P_o / 2^24: micrometres
 _TURNS = 8  # re-aimings of the ray at the repulsion (several balls)
-#: ``goal_factor``'s samples of the ray the goal is pushed along, in units of P_o
-_RAY_S = np.geomspace(0.005, 2.0, 32)
+#: ``goal_factor``'s samples of the ray the goal is pushed along, in units of its length
+_RAY_S = np.geomspace(0.0025, 1.0, 32)
 _RAY_MARGIN = 0.8  # the attraction beats the weakened push by 1/0.8 at every sample
 
 
@@ -111,7 +111,11 @@ def goal_factor(
 
     - the goal is the only equilibrium on the ray it is pushed along (where the follower is
       held off it without the factor): at every sample s of that ray the attraction
-      k_t min(s, d*) beats the weakened push sigma(s) F_r . d, with a margin;
+      k_t min(s, d*) beats the weakened push sigma(s) F_r . d, with a margin, up to where the
+      ray first meets a ball (the vehicle touching it: it is not pushed through) and out to
+      s0 4^(1/n), where sigma = 0.8 (farther the weakened field is within a fifth of the full
+      one, and its equilibria are there without the factor); it reached 2 P_o, where balls
+      20 m out on the ray left slots 6.5 and 2.0 m from their own ball's surface obstructed;
     - the barrier is kept: every ball's surface at least s0 4^(-1/n) from the goal (sigma >=
       1/5 wherever the vehicle meets a ball), or, for a goal nearer a ball than that, the
       weakened repulsion halfway from the goal to the surface, sigma(c/2) F_r, still at least
@@ -129,13 +133,18 @@ def goal_factor(
     s0 = p.gnron_s0_m
     norm = np.sqrt(np.einsum("kx,kx->k", push, push))
     d = push / np.maximum(norm, 1e-12)[:, None]
-    s = _RAY_S * p.p_o_m
+    # out to where the factor still weakens the push by a fifth or more (sigma <= 0.8): farther,
+    # the field is within a fifth of the full one, whose equilibria are there without it
+    s = _RAY_S * min(2.0 * p.p_o_m, s0 * 4.0 ** (1.0 / n))
     pts = (goal[:, None, :] + s[None, :, None] * d[:, None, :]).reshape(-1, 3)
-    f, _, _ = mission_repulsion(p, pts, with_potential=False)
+    f, _, clr = mission_repulsion(p, pts, with_potential=False)
     along = np.einsum("ksx,kx->ks", f.reshape(k, s.size, 3), d)
     sig = s**n / (s**n + s0**n)
     pull = p.k_t * np.minimum(s, p.d_star_m)
-    unique = np.all(sig[None, :] * along < _RAY_MARGIN * pull[None, :], axis=1)
+    # the ray ends where the vehicle would touch a ball: it cannot be pushed through one, and
+    # beyond (inside it or on its far side) no point is a place it could be held at
+    on_ray = np.cumprod(clr.reshape(k, s.size) > 0.0, axis=1).astype(bool)
+    unique = np.all((sig[None, :] * along < _RAY_MARGIN * pull[None, :]) | ~on_ray, axis=1)
     far = goal_clearance_m >= s0 * 4.0 ** (-1.0 / n)
     near = ~far & (goal_clearance_m > 0.0)
     barrier = far.copy()

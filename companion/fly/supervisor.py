@@ -58,7 +58,7 @@ SimKind = Literal["emulator", "arducopter", "px4", "fleet"]
 RUN_RECORD = "run.json"  # in the run folder: how it was made, read back by `iapf report`
 MISSION_COPY = "mission.yaml"  # in the run folder: the mission file that was flown
 #: niceness added to the companions beside a free-running emulator (Child, run)
-COMPANION_NICE = 5
+COMPANION_NICE = 10
 EMULATOR_STATS = "emulator_stats.json"  # in the run folder: the emulator's clock and lockstep
 # in the run folder: the emulator's true positions (sim_bridge --truth-out; report.writer reads it)
 TRUTH = "truth.npz"

@@ -296,6 +296,27 @@ def test_a_slot_a_few_metres_from_a_ball_is_reached_strictly() -> None:
     assert goal_blocked(p2, p2.target_m + p2.offsets_m, np.arange(p2.n))[0][1]
 
 
+def test_a_far_ball_on_the_push_ray_does_not_obstruct_a_slot() -> None:
+    """The GNRON ray test looks only where the factor matters (sigma <= 0.8, out to s0 4^(1/n))
+    and up to where the ray meets a ball: a second ball 20 m out along the ray F1's slot is
+    pushed along (as seen in 12 % random fields) left that slot obstructed when the ray ran
+    to 2 P_o. With it the slot of the test above still carries the factor and is reached."""
+    ball = {"center_m": [91.34, -14.5, 30.0], "radius_m": 4.0}
+    p = control_params(make_mission(obstacles={"balls": [ball]}))
+    goal = p.target_m + p.offsets_m
+    away = goal[1] - np.asarray(ball["center_m"])
+    far = goal[1] + 20.0 * away / np.linalg.norm(away)
+    second = {"center_m": [float(x) for x in far], "radius_m": 3.0}
+    m = make_mission(obstacles={"balls": [ball, second]}).with_escape("rotating")
+    p2 = control_params(m)
+    blocked, may = goal_blocked(p2, p2.target_m + p2.offsets_m, np.arange(p2.n))
+    assert may[1] and not blocked[1]
+    r = simulate(m)
+    s = build_summary(m, r.trajectory, wall_time_s=1.0, reached=r.reached)
+    assert s["reached"] and s["strict_reached"] and s["obstructed_slots"] == []
+    assert s["collisions"] == 0
+
+
 def test_verdict_does_not_depend_on_how_long_it_waits() -> None:
     verdicts = []
     for settle_s in (2.0, 12.0):
