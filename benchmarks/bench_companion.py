@@ -112,7 +112,8 @@ def run(
     lockstep: bool = True,
     rate_hz: float = 25.0,
     keep: Path | None = None,
-) -> bool:
+) -> tuple[bool, float, float]:
+    """Fly N vehicles; (real time, followers' and leader's CPU in flight [% of a core])."""
     with tempfile.TemporaryDirectory() as scratch:
         tmp = scratch if keep is None else str(keep / f"n{n}")
         Path(tmp).mkdir(parents=True, exist_ok=True)
@@ -181,7 +182,7 @@ def run(
             f"{'REAL TIME' if ok else 'not real time'}",
             flush=True,
         )
-        return ok
+        return ok, mean(fol_pct), mean(lead_pct)
 
 
 def graph_name(graph: dict[str, object] | None) -> str:
@@ -212,14 +213,18 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, help="keep each run's folder under this one")
     args = ap.parse_args()
     print(BASELINE, flush=True)
-    largest = 0
+    largest, cpu = 0, ""
     with contextlib.ExitStack() as stack:
         broker = stack.enter_context(mosquitto()) if args.mosquitto else None
         for n in (int(x) for x in args.sizes.split(",")):
-            if run(n, args.speedup, broker, args.graph, not args.no_lockstep, keep=args.keep):
-                largest = max(largest, n)
+            ok, fol, lead = run(
+                n, args.speedup, broker, args.graph, not args.no_lockstep, keep=args.keep
+            )
+            if ok and n > largest:
+                largest = n
+                cpu = f", {fol:.1f} % of a core per follower in flight, the leader {lead:.1f} %"
     print(f"largest real-time swarm with graph {graph_name(args.graph)}: {largest or 'none'} "
-          f"of {args.sizes} ({BASELINE})", flush=True)  # fmt: skip
+          f"of {args.sizes}{cpu} ({BASELINE})", flush=True)  # fmt: skip
 
 
 @contextlib.contextmanager
