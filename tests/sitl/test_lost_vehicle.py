@@ -367,7 +367,7 @@ async def test_a_killed_px4_follower_is_avoided_by_the_others(
     (RTL here) flies F1 back at 10 m to its home, 8 m behind its start, through where F2
     flies. Measured (4 flights): F2 came within 3.09 / 5.55 / 3.68 m of it, 4.9-6.8 s after
     the kill, while going round where F1 had stopped, once 1.88 m as F1 flew back at it; seeing
-    it where it will be over the next 1.5 s as well: 7.35 / 7.55 m (2 flights). Wall time
+    it where it will be over the next 1.5 s as well: 7.35-7.55 m (5 flights). Wall time
     60-80 s."""
     base = 6
     port = PX4_GCS_LOCAL_BASE + base + KILLED_INDEX
